@@ -1,0 +1,541 @@
+"""Virtual fluoroscopes: the camera model of drrreg, in one place.
+
+Conventions
+-----------
+Image
+    An image is ``height x width`` pixels (rows, columns).  ``u`` is the column
+    coordinate and grows to the right, ``v`` the row coordinate and grows down.
+    Pixel ``(u, v) = (0, 0)`` is the *centre* of the top-left pixel, so the
+    image spans ``u`` in [-0.5, width - 0.5].  Sizes are written
+    ``(width, height)`` and spacings ``(along u, along v)``, in mm.
+Perspective (X-ray source and flat detector)
+    The *source frame* has its origin at the X-ray source, +z along the central
+    ray toward the detector, +x along image columns (u), +y along rows (v).
+    A point ``(x, y, z)`` in the source frame reaches the detector at::
+
+        u = fx * x / z + s * y / z + cx,    fx = SID / pixel_spacing_u
+        v = fy * y / z + cy,                fy = SID / pixel_spacing_v
+
+    with ``(cx, cy)`` the principal point (foot of the perpendicular from the
+    source onto the detector), ``s`` an optional skew (0 for a real detector)
+    and SID the source-to-image distance.  In matrix form ``P = K [R | t]``
+    where ``K = pixel_from_camera`` and ``[R | t] = source_from_world``.
+    A point at source-to-object distance SOD is magnified by SID / SOD.
+Orthographic (parallel projection, for comparison with the thesis)
+    The *detector frame* has +z along the projection direction, +x along
+    columns, +y along rows; ``u = x / pixel_spacing_u + cx``,
+    ``v = y / pixel_spacing_v + cy``.  Depth is measured from the frame's
+    ``z = 0`` plane, which must lie in front of the anatomy.
+
+Every fluoroscope offers the same interface: ``image_size_px``,
+``camera_from_world`` (source or detector frame), ``projection_matrix``,
+`project`, `depth`, `rays`, `downsampled`, `to_dict`.
+Build one from a scene-file dictionary with `fluoroscope_from_dict`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.linalg
+
+from .pose import check_rigid, invert_rigid, rigid
+
+__all__ = [
+    "PerspectiveFluoroscope",
+    "OrthographicFluoroscope",
+    "world_from_source_looking_at",
+    "single_plane",
+    "biplane",
+    "orthographic_views",
+    "fluoroscope_from_dict",
+]
+
+_MAX_IMAGE_SIZE = 16384
+
+
+def _positive_pair(values, name: str, integer: bool = False) -> tuple:
+    arr = np.broadcast_to(np.asarray(values, dtype=float), (2,)) if np.ndim(values) == 0 else np.asarray(values, dtype=float)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{name} must be two positive finite numbers, got {values!r}")
+    if integer:
+        if np.any(arr != np.round(arr)) or np.any(arr > _MAX_IMAGE_SIZE):
+            raise ValueError(f"{name} must be two whole numbers of pixels <= {_MAX_IMAGE_SIZE}, got {values!r}")
+        return (int(arr[0]), int(arr[1]))
+    return (float(arr[0]), float(arr[1]))
+
+
+def _principal_point(values, image_size_px) -> tuple[float, float]:
+    if values is None:
+        return ((image_size_px[0] - 1) / 2.0, (image_size_px[1] - 1) / 2.0)
+    arr = np.asarray(values, dtype=float)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"principal_point_px must be two finite numbers, got {values!r}")
+    return (float(arr[0]), float(arr[1]))
+
+
+def _points(points_world) -> np.ndarray:
+    pts = np.asarray(points_world, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+    return pts
+
+
+def _transform(T, pts) -> np.ndarray:
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def _pixel_grid(image_size_px) -> np.ndarray:
+    """(u, v) of every pixel centre, row-major, shape (height * width, 2)."""
+    w, h = image_size_px
+    v, u = np.mgrid[0:h, 0:w]
+    return np.column_stack([u.ravel(), v.ravel()]).astype(float)
+
+
+def _downsampled_principal_point(pp, factor: int) -> tuple[float, float]:
+    # A coarse pixel covers factor x factor fine pixels: u_c = (u_f + 0.5) / f - 0.5.
+    return ((pp[0] + 0.5) / factor - 0.5, (pp[1] + 0.5) / factor - 0.5)
+
+
+def _check_factor(factor, image_size_px) -> int:
+    if int(factor) != factor or factor < 1:
+        raise ValueError(f"downsampling factor must be a positive integer, got {factor!r}")
+    factor = int(factor)
+    if min(image_size_px) // factor < 1:
+        raise ValueError(f"downsampling by {factor} leaves no pixel of a {image_size_px} image")
+    return factor
+
+
+@dataclass(frozen=True, eq=False)
+class PerspectiveFluoroscope:
+    """A point X-ray source and a flat detector (pinhole camera).
+
+    Parameters
+    ----------
+    source_to_image_mm : float
+        Source-to-image distance (SID) along the central ray, mm.
+    pixel_spacing_mm : float or (float, float)
+        Detector pixel spacing along u (columns) and v (rows), mm.
+    image_size_px : (int, int)
+        Image width and height, pixels.
+    principal_point_px : (float, float), optional
+        ``(cx, cy)``; defaults to the image centre ``((w - 1) / 2, (h - 1) / 2)``.
+    world_from_source : (4, 4) array_like, optional
+        Pose of the source frame in the world (rigid); identity by default.
+    skew_px : float, optional
+        ``K[0, 1]``; zero for a real detector, kept so that a calibrated
+        projection matrix recomposes exactly.
+
+    Examples
+    --------
+    >>> f = PerspectiveFluoroscope(1000.0, 0.5, (512, 512))
+    >>> f.project([[10.0, 0.0, 700.0]]).round(3)
+    array([[284.071, 255.5  ]])
+    >>> round(f.magnification(700.0), 4)
+    1.4286
+    """
+
+    source_to_image_mm: float
+    pixel_spacing_mm: tuple[float, float]
+    image_size_px: tuple[int, int]
+    principal_point_px: tuple[float, float] | None = None
+    world_from_source: np.ndarray = field(default_factory=lambda: np.eye(4))
+    skew_px: float = 0.0
+
+    projection = "perspective"
+
+    def __post_init__(self):
+        sid = float(self.source_to_image_mm)
+        if not np.isfinite(sid) or sid <= 0:
+            raise ValueError(f"source_to_image_mm must be a positive finite distance, got {self.source_to_image_mm!r}")
+        size = _positive_pair(self.image_size_px, "image_size_px", integer=True)
+        set_ = object.__setattr__
+        set_(self, "source_to_image_mm", sid)
+        set_(self, "pixel_spacing_mm", _positive_pair(self.pixel_spacing_mm, "pixel_spacing_mm"))
+        set_(self, "image_size_px", size)
+        set_(self, "principal_point_px", _principal_point(self.principal_point_px, size))
+        T = check_rigid(self.world_from_source, "world_from_source").copy()
+        T.flags.writeable = False
+        set_(self, "world_from_source", T)
+        if not np.isfinite(self.skew_px):
+            raise ValueError("skew_px must be finite")
+        set_(self, "skew_px", float(self.skew_px))
+
+    # --- matrices -------------------------------------------------------
+    @property
+    def focal_length_px(self) -> tuple[float, float]:
+        """``(fx, fy)``: SID in pixels along u and v."""
+        return (self.source_to_image_mm / self.pixel_spacing_mm[0], self.source_to_image_mm / self.pixel_spacing_mm[1])
+
+    @property
+    def pixel_from_camera(self) -> np.ndarray:
+        """Intrinsic matrix K, shape (3, 3)."""
+        fx, fy = self.focal_length_px
+        cx, cy = self.principal_point_px
+        return np.array([[fx, self.skew_px, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def source_from_world(self) -> np.ndarray:
+        return invert_rigid(self.world_from_source)
+
+    camera_from_world = source_from_world
+
+    @property
+    def projection_matrix(self) -> np.ndarray:
+        """``P = K [R | t]``, shape (3, 4), mapping homogeneous world points to pixels."""
+        return self.pixel_from_camera @ self.source_from_world[:3]
+
+    @property
+    def source_position_mm(self) -> np.ndarray:
+        """X-ray source position in world coordinates."""
+        return self.world_from_source[:3, 3].copy()
+
+    # --- geometry -------------------------------------------------------
+    def magnification(self, source_to_object_mm) -> np.ndarray | float:
+        """Geometric magnification SID / SOD of an object at distance SOD (mm)."""
+        sod = np.asarray(source_to_object_mm, dtype=float)
+        if np.any(sod <= 0):
+            raise ValueError("source-to-object distance must be positive")
+        out = self.source_to_image_mm / sod
+        return float(out) if out.ndim == 0 else out
+
+    def source_to_object_mm(self, points_world) -> np.ndarray:
+        """Distance along the central ray (source-frame z) of world points, mm."""
+        return _transform(self.source_from_world, _points(points_world))[:, 2]
+
+    def project(self, points_world) -> np.ndarray:
+        """Pixel coordinates ``(u, v)`` of world points, shape (N, 2).
+
+        Points at or behind the source (z <= 0) give NaN.
+        """
+        cam = _transform(self.source_from_world, _points(points_world))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uvw = cam @ self.pixel_from_camera.T
+            uv = uvw[:, :2] / uvw[:, 2:3]
+        uv[cam[:, 2] <= 0] = np.nan
+        return uv
+
+    def depth(self, points_world) -> np.ndarray:
+        """Distance from the source to world points, mm (the depth image's unit)."""
+        return np.linalg.norm(_transform(self.source_from_world, _points(points_world)), axis=1)
+
+    def rays(self, uv=None) -> tuple[np.ndarray, np.ndarray]:
+        """World-space rays through pixel positions.
+
+        Parameters
+        ----------
+        uv : (N, 2) array_like, optional
+            Pixel coordinates; every pixel centre (row-major) by default.
+
+        Returns
+        -------
+        origins, directions : ndarray, shape (N, 3)
+            Ray origins (the source) and unit directions, world coordinates.
+        """
+        uv = _pixel_grid(self.image_size_px) if uv is None else np.asarray(uv, dtype=float).reshape(-1, 2)
+        homog = np.column_stack([uv, np.ones(len(uv))])
+        d_cam = homog @ np.linalg.inv(self.pixel_from_camera).T
+        d = d_cam @ self.world_from_source[:3, :3].T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return np.broadcast_to(self.source_position_mm, d.shape).copy(), d
+
+    # --- derived fluoroscopes --------------------------------------------
+    def downsampled(self, factor: int) -> "PerspectiveFluoroscope":
+        """The same fluoroscope with pixels binned ``factor x factor`` (image pyramid)."""
+        factor = _check_factor(factor, self.image_size_px)
+        w, h = self.image_size_px
+        return replace(
+            self,
+            pixel_spacing_mm=(self.pixel_spacing_mm[0] * factor, self.pixel_spacing_mm[1] * factor),
+            image_size_px=(w // factor, h // factor),
+            principal_point_px=_downsampled_principal_point(self.principal_point_px, factor),
+            skew_px=self.skew_px / factor,
+        )
+
+    @classmethod
+    def from_projection_matrix(cls, P, image_size_px, pixel_spacing_mm: float = 1.0) -> "PerspectiveFluoroscope":
+        """Decompose a 3x4 projection matrix (a calibration or DLT) into a fluoroscope.
+
+        Parameters
+        ----------
+        P : (3, 4) array_like
+            Projection matrix, any non-zero scale, either sign.
+        image_size_px : (int, int)
+            Width and height, pixels.
+        pixel_spacing_mm : float
+            Nominal pixel spacing along u.  P determines focal lengths in
+            pixels only; this spacing sets SID in mm (``SID = fx * spacing``),
+            and the spacing along v follows from the pixel aspect ``fx / fy``.
+
+        Raises
+        ------
+        ValueError
+            If P is not 3x4 and finite or its left 3x3 block is singular.
+        """
+        P = np.asarray(P, dtype=float)
+        if P.shape != (3, 4) or not np.all(np.isfinite(P)):
+            raise ValueError(f"projection matrix must be a finite 3x4 matrix, got shape {P.shape}")
+        M = P[:, :3]
+        if abs(np.linalg.det(M)) < 1e-12 * np.linalg.norm(M) ** 3:
+            raise ValueError("projection matrix is degenerate: its left 3x3 block is singular (an affine camera?)")
+        if np.linalg.det(M) < 0:
+            P, M = -P, -M
+        K, R = scipy.linalg.rq(M)
+        # Make K's diagonal positive: K R = (K D)(D R) with D = diag(+-1).
+        D = np.diag(np.sign(np.diag(K)))
+        K, R = K @ D, D @ R
+        t = np.linalg.solve(K, P[:, 3])  # independent of P's scale
+        K = K / K[2, 2]
+        fx, fy = K[0, 0], K[1, 1]
+        spacing_u = float(pixel_spacing_mm)
+        sid = fx * spacing_u
+        return cls(
+            source_to_image_mm=sid,
+            pixel_spacing_mm=(spacing_u, sid / fy),
+            image_size_px=image_size_px,
+            principal_point_px=(K[0, 2], K[1, 2]),
+            world_from_source=invert_rigid(rigid(R, t)),
+            skew_px=K[0, 1],
+        )
+
+    def to_dict(self) -> dict:
+        """Scene-file form (see `fluoroscope_from_dict`)."""
+        out = {
+            "projection": "perspective",
+            "source_to_image_mm": self.source_to_image_mm,
+            "pixel_spacing_mm": list(self.pixel_spacing_mm),
+            "image_size_px": list(self.image_size_px),
+            "principal_point_px": list(self.principal_point_px),
+            "world_from_source": self.world_from_source.tolist(),
+        }
+        if self.skew_px:
+            out["skew_px"] = self.skew_px
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class OrthographicFluoroscope:
+    """Parallel projection onto a detector (the thesis's idealised projections).
+
+    Parameters
+    ----------
+    pixel_spacing_mm : float or (float, float)
+        Pixel spacing along u and v, mm (object size per pixel).
+    image_size_px : (int, int)
+        Image width and height, pixels.
+    world_from_detector : (4, 4) array_like
+        Pose of the detector frame (+z = projection direction).
+    principal_point_px : (float, float), optional
+        Pixel where the detector frame's origin projects; image centre by default.
+    """
+
+    pixel_spacing_mm: tuple[float, float]
+    image_size_px: tuple[int, int]
+    world_from_detector: np.ndarray = field(default_factory=lambda: np.eye(4))
+    principal_point_px: tuple[float, float] | None = None
+
+    projection = "orthographic"
+
+    def __post_init__(self):
+        size = _positive_pair(self.image_size_px, "image_size_px", integer=True)
+        set_ = object.__setattr__
+        set_(self, "pixel_spacing_mm", _positive_pair(self.pixel_spacing_mm, "pixel_spacing_mm"))
+        set_(self, "image_size_px", size)
+        set_(self, "principal_point_px", _principal_point(self.principal_point_px, size))
+        T = check_rigid(self.world_from_detector, "world_from_detector").copy()
+        T.flags.writeable = False
+        set_(self, "world_from_detector", T)
+
+    @property
+    def pixel_from_camera(self) -> np.ndarray:
+        """Affine map from detector-frame points to pixels, shape (3, 4)."""
+        su, sv = self.pixel_spacing_mm
+        cx, cy = self.principal_point_px
+        return np.array([[1 / su, 0, 0, cx], [0, 1 / sv, 0, cy], [0, 0, 0, 1.0]])
+
+    @property
+    def detector_from_world(self) -> np.ndarray:
+        return invert_rigid(self.world_from_detector)
+
+    camera_from_world = detector_from_world
+
+    @property
+    def projection_matrix(self) -> np.ndarray:
+        """Affine ``P`` (last row ``[0, 0, 0, 1]``), shape (3, 4)."""
+        return self.pixel_from_camera @ self.detector_from_world
+
+    @property
+    def direction(self) -> np.ndarray:
+        """Projection direction in world coordinates (unit vector)."""
+        return self.world_from_detector[:3, 2].copy()
+
+    def project(self, points_world) -> np.ndarray:
+        """Pixel coordinates ``(u, v)`` of world points, shape (N, 2)."""
+        pts = _points(points_world)
+        return np.column_stack([pts, np.ones(len(pts))]) @ self.projection_matrix[:2].T
+
+    def depth(self, points_world) -> np.ndarray:
+        """Distance from the detector frame's z = 0 plane along the projection direction, mm."""
+        return _transform(self.detector_from_world, _points(points_world))[:, 2]
+
+    def rays(self, uv=None) -> tuple[np.ndarray, np.ndarray]:
+        """World-space rays (origins on the z = 0 plane, unit directions), shape (N, 3) each."""
+        uv = _pixel_grid(self.image_size_px) if uv is None else np.asarray(uv, dtype=float).reshape(-1, 2)
+        su, sv = self.pixel_spacing_mm
+        cx, cy = self.principal_point_px
+        local = np.column_stack([(uv[:, 0] - cx) * su, (uv[:, 1] - cy) * sv, np.zeros(len(uv))])
+        origins = _transform(self.world_from_detector, local)
+        return origins, np.broadcast_to(self.direction, origins.shape).copy()
+
+    def downsampled(self, factor: int) -> "OrthographicFluoroscope":
+        """The same projection with pixels binned ``factor x factor``."""
+        factor = _check_factor(factor, self.image_size_px)
+        w, h = self.image_size_px
+        return replace(
+            self,
+            pixel_spacing_mm=(self.pixel_spacing_mm[0] * factor, self.pixel_spacing_mm[1] * factor),
+            image_size_px=(w // factor, h // factor),
+            principal_point_px=_downsampled_principal_point(self.principal_point_px, factor),
+        )
+
+    def to_dict(self) -> dict:
+        return {
+            "projection": "orthographic",
+            "pixel_spacing_mm": list(self.pixel_spacing_mm),
+            "image_size_px": list(self.image_size_px),
+            "principal_point_px": list(self.principal_point_px),
+            "world_from_detector": self.world_from_detector.tolist(),
+        }
+
+
+Fluoroscope = PerspectiveFluoroscope | OrthographicFluoroscope
+
+
+def world_from_source_looking_at(source_mm, target_mm, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Pose of a source (or detector) frame at `source_mm` whose central ray passes `target_mm`.
+
+    Image rows run against `up` (the world's up appears at the top of the image).
+    """
+    source = np.asarray(source_mm, dtype=float)
+    z = np.asarray(target_mm, dtype=float) - source
+    if np.linalg.norm(z) == 0:
+        raise ValueError("source and target coincide")
+    z /= np.linalg.norm(z)
+    up = np.asarray(up, dtype=float)
+    y = -(up - (up @ z) * z)
+    if np.linalg.norm(y) < 1e-9:
+        raise ValueError("the up direction is parallel to the central ray; choose another up")
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    return rigid(np.column_stack([x, y, z]), source)
+
+
+def single_plane(
+    source_to_image_mm=1000.0,
+    source_to_isocentre_mm=700.0,
+    pixel_spacing_mm=0.3,
+    image_size_px=(1024, 1024),
+    isocentre_mm=(0.0, 0.0, 0.0),
+    name: str = "A",
+) -> dict[str, PerspectiveFluoroscope]:
+    """One perspective view looking along world +Y at the isocentre (image: X right, Z up)."""
+    return biplane(source_to_image_mm, source_to_isocentre_mm, pixel_spacing_mm, image_size_px,
+                   isocentre_mm=isocentre_mm, names=(name,))
+
+
+def biplane(
+    source_to_image_mm=1000.0,
+    source_to_isocentre_mm=700.0,
+    pixel_spacing_mm=0.3,
+    image_size_px=(1024, 1024),
+    inter_beam_angle_deg=90.0,
+    isocentre_mm=(0.0, 0.0, 0.0),
+    names=("A", "B"),
+) -> dict[str, PerspectiveFluoroscope]:
+    """Perspective views whose central rays cross at the isocentre.
+
+    View ``names[0]`` looks along world +Y; each further view is turned by
+    `inter_beam_angle_deg` more about world Z (the vertical), so with 90 deg the
+    second looks along -X, as the thesis's XZ and YZ projections.
+    """
+    if source_to_isocentre_mm <= 0 or source_to_isocentre_mm >= source_to_image_mm:
+        raise ValueError("source_to_isocentre_mm must lie between 0 and source_to_image_mm")
+    iso = np.asarray(isocentre_mm, dtype=float)
+    views = {}
+    for i, name in enumerate(names):
+        a = np.radians(inter_beam_angle_deg * i)
+        beam = np.array([-np.sin(a), np.cos(a), 0.0])
+        views[name] = PerspectiveFluoroscope(
+            source_to_image_mm, pixel_spacing_mm, image_size_px,
+            world_from_source=world_from_source_looking_at(iso - source_to_isocentre_mm * beam, iso),
+        )
+    return views
+
+
+def orthographic_views(
+    planes=("XZ", "YZ"), pixel_spacing_mm=0.5, image_size_px=(512, 512), centre_mm=(0.0, 0.0, 0.0),
+    distance_mm=1000.0,
+) -> dict[str, OrthographicFluoroscope]:
+    """The thesis's orthographic projections onto world planes.
+
+    ``"XZ"`` projects along +Y (image: X right, Z up); ``"YZ"`` along -X (image:
+    Y right, Z up); ``"XY"`` along -Z (image: X right, Y up).  The detector
+    frame's origin sits `distance_mm` before `centre_mm`, which maps to the
+    image centre.
+    """
+    directions = {"XZ": ((0, 1, 0), (0, 0, 1)), "YZ": ((-1, 0, 0), (0, 0, 1)), "XY": ((0, 0, -1), (0, 1, 0))}
+    centre = np.asarray(centre_mm, dtype=float)
+    views = {}
+    for plane in planes:
+        if plane not in directions:
+            raise ValueError(f"unknown plane {plane!r}: use one of {sorted(directions)}")
+        d, up = (np.asarray(a, dtype=float) for a in directions[plane])
+        views[plane] = OrthographicFluoroscope(
+            pixel_spacing_mm, image_size_px,
+            world_from_detector=world_from_source_looking_at(centre - distance_mm * d, centre, up),
+        )
+    return views
+
+
+def _get(d: dict, key: str, where: str):
+    if key not in d:
+        raise ValueError(f"{where}: missing key {key!r}")
+    return d[key]
+
+
+def fluoroscope_from_dict(d: dict, where: str = "fluoroscope") -> Fluoroscope:
+    """Build a fluoroscope from its scene-file dictionary.
+
+    Three forms are accepted::
+
+        {"projection": "perspective", "source_to_image_mm": 1000, "pixel_spacing_mm": [0.3, 0.3],
+         "image_size_px": [w, h], "principal_point_px": [cx, cy], "world_from_source": 4x4}
+        {"projection_matrix": 3x4, "image_size_px": [w, h], "pixel_spacing_mm": 0.3}
+        {"projection": "orthographic", "pixel_spacing_mm": [...], "image_size_px": [...],
+         "world_from_detector": 4x4}
+
+    Errors name `where` and the offending key.
+    """
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: must be an object, got {type(d).__name__}")
+    try:
+        if "projection_matrix" in d:
+            spacing = d.get("pixel_spacing_mm", 1.0)
+            spacing = spacing[0] if isinstance(spacing, (list, tuple)) else spacing
+            return PerspectiveFluoroscope.from_projection_matrix(
+                _get(d, "projection_matrix", where), _get(d, "image_size_px", where), spacing)
+        kind = d.get("projection", "perspective")
+        if kind == "perspective":
+            return PerspectiveFluoroscope(
+                _get(d, "source_to_image_mm", where), _get(d, "pixel_spacing_mm", where),
+                _get(d, "image_size_px", where), d.get("principal_point_px"),
+                d.get("world_from_source", np.eye(4)), d.get("skew_px", 0.0))
+        if kind == "orthographic":
+            return OrthographicFluoroscope(
+                _get(d, "pixel_spacing_mm", where), _get(d, "image_size_px", where),
+                d.get("world_from_detector", np.eye(4)), d.get("principal_point_px"))
+    except (TypeError, ValueError) as exc:
+        msg = str(exc)
+        raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from None
+    raise ValueError(f"{where}: unknown projection {kind!r}: use 'perspective' or 'orthographic'")
