@@ -36,6 +36,7 @@ Build one from a scene-file dictionary with `fluoroscope_from_dict`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg
@@ -53,6 +54,11 @@ __all__ = [
 ]
 
 _MAX_IMAGE_SIZE = 16384
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 def _positive_pair(values, name: str, integer: bool = False) -> tuple:
@@ -155,9 +161,7 @@ class PerspectiveFluoroscope:
         set_(self, "pixel_spacing_mm", _positive_pair(self.pixel_spacing_mm, "pixel_spacing_mm"))
         set_(self, "image_size_px", size)
         set_(self, "principal_point_px", _principal_point(self.principal_point_px, size))
-        T = check_rigid(self.world_from_source, "world_from_source").copy()
-        T.flags.writeable = False
-        set_(self, "world_from_source", T)
+        set_(self, "world_from_source", _read_only(check_rigid(self.world_from_source, "world_from_source").copy()))
         if not np.isfinite(self.skew_px):
             raise ValueError("skew_px must be finite")
         set_(self, "skew_px", float(self.skew_px))
@@ -175,11 +179,14 @@ class PerspectiveFluoroscope:
         cx, cy = self.principal_point_px
         return np.array([[fx, self.skew_px, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
-    @property
+    @cached_property
     def source_from_world(self) -> np.ndarray:
-        return invert_rigid(self.world_from_source)
+        return _read_only(invert_rigid(self.world_from_source))
 
-    camera_from_world = source_from_world
+    @property
+    def camera_from_world(self) -> np.ndarray:
+        """The camera frame of this fluoroscope is its source frame."""
+        return self.source_from_world
 
     @property
     def projection_matrix(self) -> np.ndarray:
@@ -343,9 +350,7 @@ class OrthographicFluoroscope:
         set_(self, "pixel_spacing_mm", _positive_pair(self.pixel_spacing_mm, "pixel_spacing_mm"))
         set_(self, "image_size_px", size)
         set_(self, "principal_point_px", _principal_point(self.principal_point_px, size))
-        T = check_rigid(self.world_from_detector, "world_from_detector").copy()
-        T.flags.writeable = False
-        set_(self, "world_from_detector", T)
+        set_(self, "world_from_detector", _read_only(check_rigid(self.world_from_detector, "world_from_detector").copy()))
 
     @property
     def pixel_from_camera(self) -> np.ndarray:
@@ -354,11 +359,14 @@ class OrthographicFluoroscope:
         cx, cy = self.principal_point_px
         return np.array([[1 / su, 0, 0, cx], [0, 1 / sv, 0, cy], [0, 0, 0, 1.0]])
 
-    @property
+    @cached_property
     def detector_from_world(self) -> np.ndarray:
-        return invert_rigid(self.world_from_detector)
+        return _read_only(invert_rigid(self.world_from_detector))
 
-    camera_from_world = detector_from_world
+    @property
+    def camera_from_world(self) -> np.ndarray:
+        """The camera frame of this fluoroscope is its detector frame."""
+        return self.detector_from_world
 
     @property
     def projection_matrix(self) -> np.ndarray:

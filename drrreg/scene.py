@@ -1,0 +1,243 @@
+"""Scene files: the mesh, the fluoroscope views with their images, the initial pose.
+
+A scene is a JSON file (YAML too, when PyYAML is installed)::
+
+    {
+      "mesh": "humerus.stl",                 # STL, PLY, OBJ or VTP; relative to this file
+      "mesh_scale": 1.0,                     # or "m" / "cm" / "mm": units of the mesh file
+      "repair_mesh": false,                  # fix holes/winding of a non-watertight mesh
+      "views": [
+        {"name": "A",
+         "image": "a.png",                   # grey-level image, or "mask": ..., or "contour": "a.csv"
+         "roi": "a_roi.png",                 # optional region of interest (mask)
+         "fluoroscope": {"projection": "perspective", "source_to_image_mm": 1000.0,
+                         "pixel_spacing_mm": [0.3, 0.3], "image_size_px": [512, 512],
+                         "principal_point_px": [255.5, 255.5], "world_from_source": 4x4}}
+      ],
+      "initial_pose": {"world_from_mesh": 4x4}
+         # or {"rotation_deg": [a, b, g], "translation_mm": [x, y, z],
+         #     "convention": "thesis", "pivot": "centroid" | [x, y, z]}
+      "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration
+    }
+
+The fluoroscope forms are those of `drrreg.fluoroscope.fluoroscope_from_dict`.
+Every error is a `SceneError` naming the file and the key to fix.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .fluoroscope import fluoroscope_from_dict
+from .mesh import load_mesh, mesh_centroid
+from .pose import check_rigid, world_from_mesh
+
+__all__ = ["SceneError", "View", "Scene", "load_scene", "scene_dict", "write_json"]
+
+TARGET_KEYS = ("image", "mask", "contour")
+
+
+class SceneError(ValueError):
+    """An unreadable or inconsistent scene file; the message names file and key."""
+
+
+@dataclass
+class View:
+    """One fluoroscope view of a scene and the paths of its target data (absolute)."""
+
+    name: str
+    fluoroscope: object
+    image: Path | None = None
+    mask: Path | None = None
+    contour: Path | None = None
+    roi: Path | None = None
+
+
+@dataclass
+class Scene:
+    """A parsed scene file.
+
+    Attributes
+    ----------
+    path : Path or None
+        The scene file (None for a scene built in Python).
+    mesh_path : Path
+    mesh : trimesh.Trimesh
+        Loaded, validated and scaled to mm.
+    views : dict[str, View]
+    initial_world_from_mesh : ndarray (4, 4)
+    pivot_mm : ndarray (3,)
+        Centre of rotation in mesh coordinates.
+    settings : dict
+        The remaining sections ("search", "objective", "optimizer", ...) as written.
+    """
+
+    path: Path | None
+    mesh_path: Path
+    mesh: object
+    views: dict[str, View]
+    initial_world_from_mesh: np.ndarray
+    pivot_mm: np.ndarray
+    settings: dict = field(default_factory=dict)
+
+    @property
+    def fluoroscopes(self) -> dict:
+        return {name: view.fluoroscope for name, view in self.views.items()}
+
+
+def _read_document(path: Path) -> dict:
+    if not path.is_file():
+        raise SceneError(f"{path}: scene file not found")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            try:
+                import yaml
+            except ImportError:
+                raise SceneError(f"{path}: YAML scene files need PyYAML (pip install pyyaml), or use JSON") from None
+            doc = yaml.safe_load(text)
+        else:
+            doc = json.loads(text)
+    except (json.JSONDecodeError, ValueError) as exc:
+        if isinstance(exc, SceneError):
+            raise
+        raise SceneError(f"{path}: not valid {'YAML' if path.suffix.lower() in ('.yaml', '.yml') else 'JSON'}: {exc}") from None
+    if not isinstance(doc, dict):
+        raise SceneError(f"{path}: the scene must be an object with keys 'mesh', 'views', 'initial_pose'")
+    return doc
+
+
+def _resolve(base: Path, value, where: str, must_exist: bool = True) -> Path:
+    if not isinstance(value, str) or not value:
+        raise SceneError(f"{where}: must be a file path (string)")
+    p = Path(value).expanduser()
+    p = p if p.is_absolute() else base / p
+    if must_exist and not p.is_file():
+        raise SceneError(f"{where}: file not found: {p}")
+    return p
+
+
+def _pivot(spec, mesh, where: str) -> np.ndarray:
+    if spec is None or spec == "centroid":
+        return mesh_centroid(mesh)
+    if spec == "origin":
+        return np.zeros(3)
+    arr = np.asarray(spec, dtype=float) if isinstance(spec, (list, tuple)) else None
+    if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise SceneError(f"{where}: pivot must be 'centroid', 'origin' or three numbers (mm, mesh frame)")
+    return arr
+
+
+def _initial_pose(spec, pivot, where: str) -> np.ndarray:
+    if not isinstance(spec, dict):
+        raise SceneError(f"{where}: must be an object with 'world_from_mesh' or 'rotation_deg' + 'translation_mm'")
+    try:
+        if "world_from_mesh" in spec:
+            return check_rigid(spec["world_from_mesh"], "world_from_mesh")
+        if "rotation_deg" in spec or "translation_mm" in spec:
+            return world_from_mesh(spec.get("rotation_deg", [0, 0, 0]), spec.get("translation_mm", [0, 0, 0]),
+                                   spec.get("convention", "thesis"), pivot)
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{where}: {exc}") from None
+    raise SceneError(f"{where}: give 'world_from_mesh' (4x4) or 'rotation_deg' and 'translation_mm'")
+
+
+def _views(specs, base: Path, where: str) -> dict[str, View]:
+    if not isinstance(specs, list) or not specs:
+        raise SceneError(f"{where}: 'views' must be a non-empty list of views")
+    views = {}
+    for i, spec in enumerate(specs):
+        at = f"{where}: views[{i}]"
+        if not isinstance(spec, dict):
+            raise SceneError(f"{at}: must be an object")
+        name = str(spec.get("name", chr(ord("A") + i) if i < 26 else f"view{i}"))
+        if name in views:
+            raise SceneError(f"{at}: duplicate view name {name!r}")
+        if "fluoroscope" not in spec:
+            raise SceneError(f"{at}: missing key 'fluoroscope'")
+        try:
+            fluoro = fluoroscope_from_dict(spec["fluoroscope"], "fluoroscope")
+        except ValueError as exc:
+            raise SceneError(f"{at}.{exc}") from None
+        paths = {key: _resolve(base, spec[key], f"{at}.{key}") for key in TARGET_KEYS + ("roi",) if spec.get(key) is not None}
+        if sum(key in paths for key in TARGET_KEYS) > 1:
+            raise SceneError(f"{at}: give one of 'image', 'mask' or 'contour', not several")
+        views[name] = View(name, fluoro, **paths)
+    return views
+
+
+def load_scene(path) -> Scene:
+    """Read and validate a scene file; relative paths resolve against its folder.
+
+    Raises
+    ------
+    SceneError
+        On any missing key, wrong value or missing file, naming the file and key.
+    """
+    path = Path(path).expanduser().resolve()
+    doc = _read_document(path)
+    base = path.parent
+    where = str(path)
+    if "mesh" not in doc:
+        raise SceneError(f"{where}: missing key 'mesh' (path of the bone mesh)")
+    mesh_path = _resolve(base, doc["mesh"], f"{where}: mesh")
+    try:
+        mesh = load_mesh(mesh_path, scale=doc.get("mesh_scale", 1.0), repair=bool(doc.get("repair_mesh", False)))
+    except (OSError, ValueError) as exc:
+        raise SceneError(f"{where}: mesh: {exc}") from None
+    views = _views(doc.get("views"), base, where)
+    search = doc.get("search") or {}
+    pivot = _pivot(search.get("pivot") if isinstance(search, dict) else None, mesh, f"{where}: search.pivot")
+    if "initial_pose" not in doc:
+        raise SceneError(f"{where}: missing key 'initial_pose'")
+    initial = _initial_pose(doc["initial_pose"], pivot, f"{where}: initial_pose")
+    settings = {k: v for k, v in doc.items() if k not in ("mesh", "mesh_scale", "repair_mesh", "views", "initial_pose")}
+    return Scene(path, mesh_path, mesh, views, initial, pivot, settings)
+
+
+def scene_dict(mesh_path, fluoroscopes: dict, world_from_mesh, targets: dict | None = None, **settings) -> dict:
+    """A scene-file dictionary (the inverse of `load_scene`).
+
+    Parameters
+    ----------
+    mesh_path : str or Path
+        Written as given (use a path relative to the scene file's folder).
+    fluoroscopes : dict[str, fluoroscope]
+    world_from_mesh : (4, 4) array_like
+        Initial pose.
+    targets : dict[str, dict], optional
+        Per view, e.g. ``{"A": {"mask": "a_mask.png"}}``.
+    **settings
+        Further sections: search, objective, optimizer.
+    """
+    targets = targets or {}
+    return {
+        "mesh": str(mesh_path),
+        "views": [{"name": name, **targets.get(name, {}), "fluoroscope": f.to_dict()} for name, f in fluoroscopes.items()],
+        "initial_pose": {"world_from_mesh": np.asarray(world_from_mesh, dtype=float).tolist()},
+        **settings,
+    }
+
+
+def write_json(path, data) -> Path:
+    """Write JSON atomically (a temporary file renamed into place): never half-written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
