@@ -284,7 +284,7 @@ class PerspectiveFluoroscope:
         if P.shape != (3, 4) or not np.all(np.isfinite(P)):
             raise ValueError(f"projection matrix must be a finite 3x4 matrix, got shape {P.shape}")
         M = P[:, :3]
-        if abs(np.linalg.det(M)) < 1e-12 * np.linalg.norm(M) ** 3:
+        if abs(np.linalg.det(M)) <= 1e-12 * np.linalg.norm(M) ** 3:
             raise ValueError("projection matrix is degenerate: its left 3x3 block is singular (an affine camera?)")
         if np.linalg.det(M) < 0:
             P, M = -P, -M
@@ -295,6 +295,7 @@ class PerspectiveFluoroscope:
         t = np.linalg.solve(K, P[:, 3])  # independent of P's scale
         K = K / K[2, 2]
         fx, fy = K[0, 0], K[1, 1]
+        skew = K[0, 1] if abs(K[0, 1]) > 1e-9 * fx else 0.0  # RQ leaves ~1e-13 of round-off skew
         spacing_u = float(pixel_spacing_mm)
         sid = fx * spacing_u
         return cls(
@@ -303,7 +304,7 @@ class PerspectiveFluoroscope:
             image_size_px=image_size_px,
             principal_point_px=(K[0, 2], K[1, 2]),
             world_from_source=invert_rigid(rigid(R, t)),
-            skew_px=K[0, 1],
+            skew_px=skew,
         )
 
     def to_dict(self) -> dict:
