@@ -85,24 +85,101 @@ def cmd_render(args) -> int:
     return 0
 
 
+class _Progress:
+    """A tqdm bar fed by `drrreg.register.register`'s progress callback."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.bar = enabled, None
+
+    def __call__(self, stage: str, done: int, budget: int) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=budget, unit="eval", leave=False, file=sys.stderr, mininterval=0.2)
+        self.bar.set_description(stage, refresh=False)
+        self.bar.total = max(self.bar.total, done)
+        self.bar.update(done - self.bar.n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bool, **overrides):
+    from .register import register_scene
+    from .scene import write_json
+
+    progress = _Progress(not quiet)
+    try:
+        result = register_scene(scene, renderer, progress, **overrides)
+    finally:
+        progress.close()
+    doc = {"scene": str(scene.path), **result.to_dict()}
+    write_json(out_json, doc)
+    if overlay_dir is not None:
+        _write_overlays(scene, renderer, result.world_from_mesh, Path(overlay_dir))
+    return result
+
+
+def _write_overlays(scene, renderer, world_from_mesh, out: Path) -> None:
+    from .features import outline_contours, read_image
+    from .overlay import write_overlay
+    from .register import targets_from_scene
+
+    targets = targets_from_scene(scene)
+    for name, view in scene.views.items():
+        projection = renderer.render(view.fluoroscope, scene.mesh, world_from_mesh, "silhouette")
+        target = targets[name]
+        image = read_image(view.image) if view.image is not None else None
+        write_overlay(out / f"{name}_overlay.png", target.mask, projection, image,
+                      list(target.contours), outline_contours(projection))
+
+
+def cmd_register(args) -> int:
+    from .scene import load_scene
+
+    scene = load_scene(args.scene)
+    with _renderer(args.platform) as renderer:
+        result = _register_and_report(scene, renderer, Path(args.out), args.overlay, args.quiet,
+                                      seed=args.seed, global_max_evals=args.max_evals)
+    rot = ", ".join(f"{a:.3f}" for a in result.rotation_deg)
+    tra = ", ".join(f"{t:.3f}" for t in result.translation_mm)
+    print(f"pose ({result.convention}): rotation [{rot}] deg, translation [{tra}] mm; objective "
+          f"{result.objective:.4g} after {result.evaluations} evaluations in {result.seconds:.1f} s -> {args.out}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .fluoroscope import biplane
     from .mesh import load_mesh, mesh_centroid
-    from .pose import world_from_mesh
-    from .scene import scene_dict, write_json
+    from .pose import geodesic_angle_deg, world_from_mesh
+    from .scene import load_scene
+    from .synthetic import write_case
 
     out = Path(args.out)
     mesh_path = DATA_DIR / "humerus_phantom.stl"
     mesh = load_mesh(mesh_path)
-    views = biplane(source_to_image_mm=1000.0, source_to_isocentre_mm=700.0, pixel_spacing_mm=0.9,
+    pivot = mesh_centroid(mesh)
+    views = biplane(source_to_image_mm=1000.0, source_to_isocentre_mm=700.0, pixel_spacing_mm=0.9 * 512 / args.size,
                     image_size_px=(args.size, args.size), inter_beam_angle_deg=90.0)
-    pose = world_from_mesh([10.0, -20.0, 5.0], [2.0, -3.0, 4.0], "thesis", mesh_centroid(mesh))
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "scene.json", scene_dict(mesh_path, views, pose))
+    truth = world_from_mesh([10.0, -20.0, 5.0], [2.0, -3.0, 4.0], "thesis", pivot)
+    start = world_from_mesh([12.0, -8.0, 6.0], [9.0, -6.0, 5.0], "rotvec", pivot) @ truth
     with _renderer(args.platform) as renderer:
-        written = _render_views(renderer, views, mesh, pose, ["silhouette", "depth", "drr"], out)
-    print(f"rendered the bundled humerus phantom ({len(mesh.faces)} faces) through a biplane fluoroscope "
-          f"on {renderer.platform}: {len(written)} images and scene.json in {out}")
+        written = _render_views(renderer, views, mesh, truth, ["silhouette", "depth", "drr"], out / "renders")
+        scene_path = write_case(out, mesh_path, mesh, views, truth, start, renderer, target="mask",
+                                search={"rotation_deg": 20, "translation_mm": 20},
+                                objective={"distance": 1.0}, optimizer={"seed": 0})
+        scene = load_scene(scene_path)
+        result = _register_and_report(scene, renderer, out / "result.json", out / "overlays", args.quiet)
+    error_deg = geodesic_angle_deg(result.world_from_mesh, truth)
+    error_mm = np.linalg.norm((result.world_from_mesh - truth)[:3, :3] @ pivot + (result.world_from_mesh - truth)[:3, 3])
+    print(f"rendered the bundled humerus phantom ({len(mesh.faces)} faces) through a biplane fluoroscope on "
+          f"{renderer.platform} ({len(written)} images in {out / 'renders'}); registered it from a start "
+          f"{geodesic_angle_deg(start, truth):.1f} deg / {np.linalg.norm(start[:3, 3] - truth[:3, 3]):.1f} mm away: "
+          f"error {error_deg:.4f} deg, {error_mm:.4f} mm at the centroid, {result.evaluations} evaluations, "
+          f"{result.seconds:.1f} s. Result: {out / 'result.json'}, overlays: {out / 'overlays'}")
     return 0
 
 
@@ -130,11 +207,28 @@ def build_parser() -> argparse.ArgumentParser:
     platform_option(p)
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("demo", help="render the bundled humerus phantom through a biplane fluoroscope",
-                       description="The main job on bundled data: writes a scene file and the silhouette, "
-                                   "depth and DRR-like images of both views of a biplane fluoroscope.")
+    p = sub.add_parser("register", help="find the pose of the scene's mesh that matches its images",
+                       description="Register the mesh of SCENE to its views' images, masks or contours: a global "
+                                   "nlopt search on coarse renders, then local refinement at full resolution. "
+                                   "Writes the pose, objective, evaluations and time as JSON, and with --overlay "
+                                   "one PNG per view (target blue, projection red, overlap green).")
+    p.add_argument("scene", help="scene file (JSON or YAML) with views, targets and the initial pose")
+    p.add_argument("--out", required=True, help="result JSON file (written atomically)")
+    p.add_argument("--overlay", metavar="DIR", help="write overlay pictures into DIR")
+    p.add_argument("--seed", type=int, help="random seed (overrides the scene's optimizer.seed)")
+    p.add_argument("--max-evals", type=int, help="global-stage evaluation budget (overrides optimizer.max_evals)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    platform_option(p)
+    p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("demo", help="the main job on bundled data: render and register the humerus phantom",
+                       description="Renders the bundled humerus phantom through a biplane fluoroscope (silhouette, "
+                                   "depth, DRR-like images), writes a synthetic registration case from it (masks + "
+                                   "scene.json), registers it from a displaced start and reports the error against "
+                                   "the known pose, with result.json and overlay pictures.")
     p.add_argument("--out", default="demo-output", help="output folder (default: %(default)s)")
     p.add_argument("--size", type=int, default=512, help="image size in pixels (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     p.set_defaults(func=cmd_demo)
     return parser

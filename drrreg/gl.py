@@ -32,22 +32,36 @@ class GLUnavailableError(RuntimeError):
 
 
 def _egl_can_open_display() -> bool:
-    """Probe libEGL with ctypes, without importing PyOpenGL (which would fix the platform)."""
+    """Probe libEGL with ctypes, without importing PyOpenGL (which would fix the platform).
+
+    Opens the first EGL device's display (EGL_EXT_platform_device), as
+    pyrender's EGL platform does: it needs no X server or window system.
+    """
     name = ctypes.util.find_library("EGL") or "libEGL.so.1"
     try:
         egl = ctypes.CDLL(name)
     except OSError:
         return False
-    egl.eglGetDisplay.restype = ctypes.c_void_p
-    egl.eglGetDisplay.argtypes = [ctypes.c_void_p]
-    egl.eglInitialize.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-    display = egl.eglGetDisplay(None)
+    c_void_p, c_int = ctypes.c_void_p, ctypes.c_int
+    egl.eglGetProcAddress.restype = c_void_p
+    egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+    query = egl.eglGetProcAddress(b"eglQueryDevicesEXT")
+    get_display = egl.eglGetProcAddress(b"eglGetPlatformDisplayEXT")
+    if not query or not get_display:
+        return False
+    query = ctypes.CFUNCTYPE(c_int, c_int, ctypes.POINTER(c_void_p), ctypes.POINTER(c_int))(query)
+    get_display = ctypes.CFUNCTYPE(c_void_p, c_int, c_void_p, c_void_p)(get_display)
+    devices, count = (c_void_p * 4)(), c_int()
+    if not query(4, devices, ctypes.byref(count)) or count.value < 1:
+        return False
+    egl_platform_device_ext = 0x313F
+    display = get_display(egl_platform_device_ext, devices[0], None)
     if not display:
         return False
-    major, minor = ctypes.c_int(), ctypes.c_int()
-    ok = bool(egl.eglInitialize(display, ctypes.byref(major), ctypes.byref(minor)))
-    # No eglTerminate: other users of the default display in this process would lose it.
-    return ok
+    egl.eglInitialize.argtypes = [c_void_p, c_void_p, c_void_p]
+    major, minor = c_int(), c_int()
+    # No eglTerminate: other users of this display in the process would lose it.
+    return bool(egl.eglInitialize(display, ctypes.byref(major), ctypes.byref(minor)))
 
 
 def _osmesa_library_present() -> bool:

@@ -246,14 +246,13 @@ class Renderer:
         if key in self._targets:
             return self._targets[key]
         GL = self._gl
-        color_format = GL.GL_R8 if kind == "silhouette" else GL.GL_R32F
+        color_format = GL.GL_R8 if kind in ("silhouette", "coverage") else GL.GL_R32F
         samples = self.coverage_samples if kind == "coverage" else 0
         fbo = GL.glGenFramebuffers(1)
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
         color, depth = GL.glGenRenderbuffers(2)
         GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, color)
-        GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, GL.GL_R8 if kind == "coverage" else color_format,
-                                            width, height)
+        GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, color_format, width, height)
         GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER, color)
         GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, depth)
         GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, GL.GL_DEPTH_COMPONENT24, width, height)
@@ -262,12 +261,13 @@ class Renderer:
         renderbuffers = [int(color), int(depth)]
         resolve = None
         if samples:
-            # Averaging the samples in a float target gives the covered fraction.
+            # Resolving averages the samples: the covered fraction, in steps of
+            # 1/samples, which 8 bits hold exactly enough.
             resolve = GL.glGenFramebuffers(1)
             GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, resolve)
             resolved = GL.glGenRenderbuffers(1)
             GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, resolved)
-            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_R32F, width, height)
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_R8, width, height)
             GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER, resolved)
             self._check_framebuffer(kind, width, height)
             renderbuffers.append(int(resolved))
@@ -399,7 +399,7 @@ class Renderer:
             GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, target.resolve_fbo)
             GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, target.resolve_fbo)
-        dtype, gl_type = (np.uint8, GL.GL_UNSIGNED_BYTE) if kind == "silhouette" else (np.float32, GL.GL_FLOAT)
+        dtype, gl_type = (np.uint8, GL.GL_UNSIGNED_BYTE) if kind in ("silhouette", "coverage") else (np.float32, GL.GL_FLOAT)
         key = (dtype, height, width)
         buffer = self._buffers.get(key)
         if buffer is None:
@@ -409,6 +409,8 @@ class Renderer:
         if kind == "silhouette":
             # R8 stores 1.0 as 255; the silhouette is binary, so map it to 0/1.
             return np.minimum(tiles[:count], 1)
+        if kind == "coverage":
+            return tiles[:count] * np.float32(1 / 255)
         return tiles[:count]
 
     # --- lifetime ---------------------------------------------------------

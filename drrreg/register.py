@@ -1,0 +1,472 @@
+"""2D/3D registration: the pose of a mesh whose renders match the target views.
+
+The search runs in a well-conditioned parametrisation around the initial pose
+``T0``: ``x = (r, t)`` with ``r`` a rotation vector (deg) applied in the world
+frame about the pivot, and ``t`` the pivot's displacement (mm)::
+
+    R(x) = exp([r]) R0,    pivot(x) = T0 pivot + t
+
+so ``x = 0`` is the initial pose and the box ``|r_i| <= rotation range``,
+``|t_i| <= translation range`` has no gimbal lock anywhere.  Results are
+reported in any convention of `drrreg.pose`.
+
+Stages: a global nlopt search (GN_CRS2_LM by default) on a coarse level of
+the image pyramid (small renders, light mesh), then local refinement
+(LN_BOBYQA by default) on each finer level down to full resolution.  The
+refinement's objective defaults to ``contour_distance`` (the mesh's exact
+projected contour, smooth at sub-pixel scale) when the search objective is
+outline-based.  When the final objective is above ``restart_threshold`` the
+global stage restarts with the next seed, up to ``restarts`` times, and the
+best result is kept.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import objectives as obj
+from .contour import contour_model, projected_contour
+from .optimize import GLOBAL_ALGORITHMS, LOCAL_ALGORITHMS, minimize
+from .pose import check_rigid, pose_parameters, rigid
+
+__all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
+           "settings_from_scene", "targets_from_scene"]
+
+
+@dataclass
+class RegistrationSettings:
+    """How to search; the scene file's "search", "objective" and "optimizer" sections.
+
+    Attributes
+    ----------
+    rotation_range_deg, translation_range_mm : float or (3,) floats
+        Half-widths of the search box around the initial pose (> 0).
+    objective : dict[str, float]
+        Objective name -> weight (see `drrreg.objectives.OBJECTIVES`) of the
+        global stage, and of the refinement unless `refine_objective` says otherwise.
+    refine_objective : dict[str, float] or "auto"
+        Objective of the local stages; "auto" is ``{"contour_distance": 1}``
+        for outline distances (``distance``, ``symmetric_distance``), else `objective`.
+    antialias : bool
+        Render multisampled coverage instead of binary silhouettes for the
+        image-based terms (slower on CPU GL; sub-pixel edges).
+    objective_options : dict[str, dict]
+        Keyword arguments per objective.
+    global_algorithm, local_algorithm : str
+        nlopt algorithms; ``local_algorithm=None`` skips refinement.
+    global_max_evals, local_max_evals : int
+        Budgets of the global stage and of each local stage.
+    coarse_size_px : int
+        Longest image side at the global stage (the pyramid's coarsest level).
+    global_faces : int or None
+        Decimate the mesh to about this many faces for the coarser levels
+        (None: always the full mesh).
+    seed : int
+    restarts : int
+        Extra global searches allowed when the result is poor.
+    restart_threshold : float or None
+        Final objective above which to restart (None: never).
+    max_seconds : float or None
+        Wall-time limit of each stage.
+    xtol_deg, xtol_mm : float
+        Local stages stop when steps are below these.
+    population : int or None
+        Population of the global algorithm (nlopt's default otherwise).
+    convention : str
+        Rotation convention of the reported 6-DOF pose.
+    """
+
+    rotation_range_deg: float | tuple = 20.0
+    translation_range_mm: float | tuple = 20.0
+    objective: dict = field(default_factory=lambda: {"distance": 1.0})
+    refine_objective: dict | str = "auto"
+    antialias: bool = False
+    objective_options: dict = field(default_factory=dict)
+    global_algorithm: str | None = "GN_CRS2_LM"
+    local_algorithm: str | None = "LN_BOBYQA"
+    global_max_evals: int = 2000
+    local_max_evals: int = 400
+    coarse_size_px: int = 128
+    global_faces: int | None = 3000
+    seed: int = 0
+    restarts: int = 2
+    restart_threshold: float | None = 0.5
+    max_seconds: float | None = None
+    xtol_deg: float = 1e-3
+    xtol_mm: float = 1e-3
+    population: int | None = None
+    convention: str = "thesis"
+
+    def __post_init__(self):
+        for name in ("rotation_range_deg", "translation_range_mm"):
+            arr = np.broadcast_to(np.asarray(getattr(self, name), dtype=float), (3,))
+            if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+                raise ValueError(f"{name} must be positive (a search range of 0 or less is empty), got {getattr(self, name)!r}")
+            setattr(self, name, tuple(float(a) for a in arr))
+        if not isinstance(self.objective, dict) or not self.objective:
+            raise ValueError("objective must map objective names to weights, e.g. {'distance': 1.0}")
+        if self.refine_objective == "auto":
+            outline_only = set(self.objective) <= {"distance", "symmetric_distance"}
+            self.refine_objective = {"contour_distance": 1.0} if outline_only else dict(self.objective)
+        if not isinstance(self.refine_objective, dict) or not self.refine_objective:
+            raise ValueError("refine_objective must be 'auto' or map objective names to weights")
+        for name, weights in (("objective", self.objective), ("refine_objective", self.refine_objective)):
+            unknown = sorted(set(weights) - set(obj.OBJECTIVES))
+            if unknown:
+                raise ValueError(f"{name}: unknown objective(s) {unknown}: use {', '.join(obj.OBJECTIVES)}")
+        if self.global_algorithm is not None and self.global_algorithm not in GLOBAL_ALGORITHMS:
+            raise ValueError(f"unknown global algorithm {self.global_algorithm!r}: use one of {', '.join(GLOBAL_ALGORITHMS)}")
+        if self.local_algorithm is not None and self.local_algorithm not in LOCAL_ALGORITHMS:
+            raise ValueError(f"unknown local algorithm {self.local_algorithm!r}: use one of {', '.join(LOCAL_ALGORITHMS)}")
+        if self.global_algorithm is None and self.local_algorithm is None:
+            raise ValueError("give a global or a local algorithm (or both)")
+        for name in ("global_max_evals", "local_max_evals", "coarse_size_px"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a positive integer")
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """Upper bounds of x (the lower ones are their negatives)."""
+        return np.r_[self.rotation_range_deg, self.translation_range_mm]
+
+
+_SCENE_KEYS = {
+    "search": {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm", "pivot": None},
+    "objective": None,  # the section is the weights dict itself
+    "optimizer": {"global": "global_algorithm", "local": "local_algorithm", "max_evals": "global_max_evals",
+                  "local_max_evals": "local_max_evals", "coarse_size_px": "coarse_size_px",
+                  "global_faces": "global_faces", "seed": "seed", "restarts": "restarts",
+                  "restart_threshold": "restart_threshold", "time_limit_s": "max_seconds",
+                  "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm", "population": "population",
+                  "convention": "convention", "objective_options": "objective_options",
+                  "refine_objective": "refine_objective", "antialias": "antialias"},
+}
+
+
+def settings_from_scene(settings: dict, where: str = "scene", **overrides) -> RegistrationSettings:
+    """`RegistrationSettings` from a scene's "search", "objective", "optimizer" sections."""
+    kwargs = {}
+    for section, keys in _SCENE_KEYS.items():
+        spec = settings.get(section)
+        if spec is None:
+            continue
+        if not isinstance(spec, dict):
+            raise ValueError(f"{where}: {section} must be an object")
+        if keys is None:
+            kwargs["objective"] = spec
+            continue
+        unknown = sorted(set(spec) - set(keys))
+        if unknown:
+            raise ValueError(f"{where}: {section}: unknown key(s) {unknown}; known: {', '.join(keys)}")
+        kwargs.update({keys[k]: v for k, v in spec.items() if keys[k] is not None})
+    kwargs.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return RegistrationSettings(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def pose_from_x(x, initial_world_from_mesh, pivot_mm) -> np.ndarray:
+    """``world_from_mesh`` of search coordinates ``x = (rotvec deg, translation mm)``."""
+    x = np.asarray(x, dtype=float)
+    T0 = np.asarray(initial_world_from_mesh, dtype=float)
+    c = np.asarray(pivot_mm, dtype=float)
+    R = Rotation.from_rotvec(np.radians(x[:3])).as_matrix() @ T0[:3, :3]
+    pivot_world = T0[:3, :3] @ c + T0[:3, 3] + x[3:6]
+    return rigid(R, pivot_world - R @ c)
+
+
+class Problem:
+    """The objective of one pyramid level: x -> render -> weighted objectives.
+
+    Parameters
+    ----------
+    renderer : drrreg.render.Renderer
+    mesh : trimesh.Trimesh
+    fluoroscopes : dict[str, fluoroscope]
+    targets : dict[str, ViewTarget]
+    weights : dict[str, float]
+        Objective name -> weight.
+    initial_world_from_mesh, pivot_mm
+        Define the search coordinates (see `pose_from_x`).
+    options : dict, optional
+        Keyword arguments per objective.
+    antialias : bool
+        "coverage" renders multisampled instead of as binary silhouettes.
+    """
+
+    def __init__(self, renderer, mesh, fluoroscopes, targets, weights, initial_world_from_mesh, pivot_mm,
+                 options=None, antialias=False):
+        self.renderer, self.mesh, self.fluoroscopes, self.targets = renderer, mesh, fluoroscopes, targets
+        self.weights, self.options = weights, options or {}
+        self.initial, self.pivot = initial_world_from_mesh, pivot_mm
+        self.kinds = sorted({obj.RENDER_KIND[name] for name, w in weights.items() if w})
+        self._coverage_kind = "coverage" if antialias else "silhouette"
+        self._contour = contour_model(mesh) if "contour" in self.kinds else None
+        sizes = {f.image_size_px for f in fluoroscopes.values()}
+        # Views of one size render in one call (tiles of one framebuffer).
+        self._groups = [list(fluoroscopes)] if len(sizes) == 1 else [[n] for n in fluoroscopes]
+        self.evaluations = 0
+
+    def renders(self, world_from_mesh) -> dict:
+        out = {name: {} for name in self.fluoroscopes}
+        for kind in self.kinds:
+            if kind == "contour":
+                for name, fluoro in self.fluoroscopes.items():
+                    out[name][kind] = projected_contour(self._contour, fluoro, world_from_mesh)
+                continue
+            render_kind = self._coverage_kind if kind == "coverage" else kind
+            for group in self._groups:
+                images = self.renderer.render([self.fluoroscopes[n] for n in group], self.mesh, world_from_mesh,
+                                              render_kind)
+                for name, image in zip(group, images):
+                    out[name][kind] = image
+        return out
+
+    def terms(self, world_from_mesh) -> tuple[float, dict]:
+        return obj.evaluate(self.weights, self.targets, self.renders(world_from_mesh), self.options)
+
+    def __call__(self, x) -> float:
+        self.evaluations += 1
+        try:
+            return self.terms(pose_from_x(x, self.initial, self.pivot))[0]
+        except ValueError as exc:
+            if "behind the X-ray source" in str(exc):  # a pose the bounds allow but the geometry does not
+                return math.inf
+            raise
+
+
+@dataclass
+class RegistrationResult:
+    """Outcome of `register`.
+
+    Attributes
+    ----------
+    world_from_mesh : ndarray (4, 4)
+    convention : str
+    rotation_deg, translation_mm : ndarray (3,)
+        6-DOF pose in `convention`, rotating about `pivot_mm`.
+    pivot_mm : ndarray (3,)
+    objective : float
+        Final weighted objective at full resolution.
+    terms : dict[str, dict[str, float]]
+        Unweighted value per objective term and view.
+    evaluations : int
+    seconds : float
+    stages : list[dict]
+        Per stage: algorithm, level (downsampling factor), evaluations, seconds, value, status.
+    history : ndarray
+        Best objective so far after each evaluation (all stages in order;
+        values of different levels are not comparable).
+    restarts : int
+    """
+
+    world_from_mesh: np.ndarray
+    convention: str
+    rotation_deg: np.ndarray
+    translation_mm: np.ndarray
+    pivot_mm: np.ndarray
+    objective: float
+    terms: dict
+    evaluations: int
+    seconds: float
+    stages: list
+    history: np.ndarray
+    restarts: int = 0
+
+    def to_dict(self) -> dict:
+        return {
+            "world_from_mesh": np.asarray(self.world_from_mesh).tolist(),
+            "pose": {"convention": self.convention, "rotation_deg": np.asarray(self.rotation_deg).tolist(),
+                     "translation_mm": np.asarray(self.translation_mm).tolist(),
+                     "pivot_mm": np.asarray(self.pivot_mm).tolist()},
+            "objective": self.objective,
+            "terms": self.terms,
+            "evaluations": self.evaluations,
+            "seconds": self.seconds,
+            "restarts": self.restarts,
+            "stages": self.stages,
+            "history": np.asarray(self.history).tolist(),
+        }
+
+
+def _levels(fluoroscopes, coarse_size_px: int) -> list[int]:
+    """Downsampling factors from coarse to 1, halving (powers of two)."""
+    longest = max(max(f.image_size_px) for f in fluoroscopes.values())
+    shortest = min(min(f.image_size_px) for f in fluoroscopes.values())
+    factor = 1
+    while longest / (2 * factor) >= coarse_size_px and shortest // (2 * factor) >= 16:
+        factor *= 2
+    levels = []
+    while factor >= 1:
+        levels.append(factor)
+        factor //= 2
+    return levels
+
+
+def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, pivot_mm=None,
+             settings: RegistrationSettings | None = None, renderer=None, progress=None) -> RegistrationResult:
+    """Find the pose of `mesh` whose renders best match `targets`.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        The bone model, mm.
+    fluoroscopes : dict[str, fluoroscope]
+        The views.
+    targets : dict[str, ViewTarget]
+        Per view, from `drrreg.objectives.make_target` (same names and image sizes).
+    initial_world_from_mesh : (4, 4) array_like
+        Centre of the search.
+    pivot_mm : (3,) array_like, optional
+        Centre of rotation in mesh coordinates (default: the mesh centroid).
+    settings : RegistrationSettings, optional
+    renderer : drrreg.render.Renderer, optional
+        Reused if given; otherwise one is created and closed.
+    progress : callable, optional
+        Called as ``progress(stage_description, evaluations_done, evaluations_budget)``.
+
+    Returns
+    -------
+    RegistrationResult
+    """
+    from .mesh import levels_of_detail, mesh_centroid
+
+    settings = settings or RegistrationSettings()
+    T0 = check_rigid(initial_world_from_mesh, "initial world_from_mesh")
+    pivot = mesh_centroid(mesh) if pivot_mm is None else np.asarray(pivot_mm, dtype=float)
+    if set(fluoroscopes) != set(targets):
+        raise ValueError(f"views {sorted(fluoroscopes)} and targets {sorted(targets)} must have the same names")
+    for name, f in fluoroscopes.items():
+        if tuple(targets[name].image_size_px) != tuple(f.image_size_px):
+            raise ValueError(f"view {name!r}: target is {targets[name].image_size_px} px but the fluoroscope "
+                             f"images are {f.image_size_px} px (width, height)")
+    own_renderer = renderer is None
+    if own_renderer:
+        from .render import Renderer
+
+        renderer = Renderer()
+    try:
+        return _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail)
+    finally:
+        if own_renderer:
+            renderer.close()
+
+
+def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail):
+    start = time.perf_counter()
+    levels = _levels(fluoroscopes, settings.coarse_size_px)
+    light = mesh
+    if settings.global_faces and len(mesh.faces) > 1.5 * settings.global_faces and len(levels) > 1:
+        light = levels_of_detail(mesh, [settings.global_faces])[0]
+    views = {f: {n: v.downsampled(f) for n, v in fluoroscopes.items()} for f in levels}
+    pyramid = {f: {n: t.downsampled(f) for n, t in targets.items()} for f in levels}
+
+    def problem(level, weights):
+        return Problem(renderer, light if level > 1 else mesh, views[level], pyramid[level], weights, T0, pivot,
+                       settings.objective_options, settings.antialias)
+
+    search = problem(levels[0], settings.objective)
+    refine = {f: problem(f, settings.refine_objective) for f in levels}
+    upper = settings.bounds
+    lower = -upper
+    xtol = np.r_[[settings.xtol_deg] * 3, [settings.xtol_mm] * 3]
+    stages, history = [], []
+    budget = ((settings.global_max_evals if settings.global_algorithm else 0)
+              + (settings.local_max_evals * len(levels) if settings.local_algorithm else 0))
+    done = 0
+
+    def run(problem, level, algorithm, x0, max_evals, seed, step=None):
+        nonlocal done
+
+        def fun(x):
+            value = problem(x)
+            if progress is not None:
+                progress(f"{algorithm} @1/{level}", done + problem.evaluations - first, budget)
+            return value
+
+        first = problem.evaluations
+        res = minimize(fun, lower, upper, x0, algorithm, max_evals, seed, xtol_abs=xtol if algorithm.startswith("LN_") else None,
+                       ftol_rel=1e-10 if algorithm.startswith("LN_") else None, max_seconds=settings.max_seconds,
+                       initial_step=step, population=settings.population)
+        done += res.evaluations
+        stages.append({"algorithm": algorithm, "level": level, "evaluations": res.evaluations,
+                       "seconds": res.seconds, "value": res.value, "status": res.status})
+        history.extend(res.history.tolist())
+        return res
+
+    best = None
+    attempt = 0
+    for attempt in range(settings.restarts + 1):
+        x = np.zeros(6)
+        if settings.global_algorithm:
+            x = run(search, levels[0], settings.global_algorithm, x,
+                    settings.global_max_evals, settings.seed + attempt).x
+        if settings.local_algorithm:
+            for level in levels:
+                # Steps of a few coarse pixels: the staircase of whole-pixel renders
+                # would stall a smaller first step.
+                step = np.minimum(upper / 4, np.r_[[0.5 * level] * 3, [0.5 * level] * 3])
+                x = run(refine[level], level, settings.local_algorithm, x, settings.local_max_evals,
+                        settings.seed + attempt, step).x
+        pose = pose_from_x(x, T0, pivot)
+        value, terms = refine[1].terms(pose)
+        if best is None or value < best[0]:
+            best = (value, terms, pose)
+        if settings.restart_threshold is None or best[0] <= settings.restart_threshold:
+            break
+    value, terms, pose = best
+    rotation, translation = pose_parameters(pose, settings.convention, pivot)
+    return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
+                              sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
+                              np.asarray(history), attempt)
+
+
+def targets_from_scene(scene, polarity: str = "dark") -> dict:
+    """`ViewTarget` per view of a loaded scene, from its image, mask or contour files.
+
+    Raises
+    ------
+    ValueError
+        A view without target data, an unreadable file, or one whose size is
+        not the fluoroscope's image size (the message names view and file).
+    """
+    from .features import read_image, read_mask, read_outline_csv
+
+    targets = {}
+    for name, view in scene.views.items():
+        size = view.fluoroscope.image_size_px
+        try:
+            roi = None if view.roi is None else read_mask(view.roi)
+            if view.mask is not None:
+                targets[name] = obj.make_target(size, mask=read_mask(view.mask), roi=roi)
+            elif view.contour is not None:
+                targets[name] = obj.make_target(size, outline=read_outline_csv(view.contour), roi=roi)
+            elif view.image is not None:
+                targets[name] = obj.make_target(size, image=read_image(view.image), roi=roi, polarity=polarity)
+            else:
+                raise ValueError("no target: give 'image', 'mask' or 'contour'")
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{scene.path}: view {name!r}: {exc}") from None
+    return targets
+
+
+def register_scene(scene, renderer=None, progress=None, **overrides) -> RegistrationResult:
+    """`register` with everything read from a loaded scene (`drrreg.scene.load_scene`).
+
+    Keyword overrides replace settings of the scene file (e.g. ``seed=3``).
+    """
+    settings = settings_from_scene(scene.settings, str(scene.path), **overrides)
+    needs_image = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
+    targets = targets_from_scene(scene, polarity=scene.settings.get("polarity", "dark"))
+    for name, target in targets.items():
+        if target.has_silhouette is False and not needs_image:
+            raise ValueError(f"{scene.path}: view {name!r} has a grey image only; outline objectives need a mask "
+                             "or contour, or use the intensity objectives ('ncc', 'gradient_correlation')")
+    return register(scene.mesh, scene.fluoroscopes, targets, scene.initial_world_from_mesh, scene.pivot_mm,
+                    settings, renderer, progress)
