@@ -162,7 +162,7 @@ def cmd_demo(args) -> int:
     mesh_path = DATA_DIR / "humerus_phantom.stl"
     mesh = load_mesh(mesh_path)
     pivot = mesh_centroid(mesh)
-    views = biplane(source_to_image_mm=1000.0, source_to_isocentre_mm=700.0, pixel_spacing_mm=0.9 * 512 / args.size,
+    views = biplane(source_to_image_mm=1000.0, source_to_isocentre_mm=700.0, pixel_spacing_mm=0.5 * 1024 / args.size,
                     image_size_px=(args.size, args.size), inter_beam_angle_deg=90.0)
     truth = world_from_mesh([10.0, -20.0, 5.0], [2.0, -3.0, 4.0], "thesis", pivot)
     start = world_from_mesh([12.0, -8.0, 6.0], [9.0, -6.0, 5.0], "rotvec", pivot) @ truth
@@ -227,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "scene.json), registers it from a displaced start and reports the error against "
                                    "the known pose, with result.json and overlay pictures.")
     p.add_argument("--out", default="demo-output", help="output folder (default: %(default)s)")
-    p.add_argument("--size", type=int, default=512, help="image size in pixels (default: %(default)s)")
+    p.add_argument("--size", type=int, default=1024, help="image size in pixels (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     p.set_defaults(func=cmd_demo)

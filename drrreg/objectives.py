@@ -544,7 +544,7 @@ def symmetric_distance(target: ViewTarget, coverage) -> float:
     return _finite(np.mean(d * d) + np.mean(back * back), target, cov, bound)
 
 
-def _nearest_segment_distance2(points, segments, piece_px: float = 1.0, k: int = 4) -> np.ndarray:
+def _nearest_segment_distance2(points, segments, piece_px: float = 2.0, k: int = 3) -> np.ndarray:
     """Squared distance (px^2) from each point to the nearest of `segments` (K, 2, 2).
 
     Segments are cut into pieces of at most `piece_px`; the nearest piece is
@@ -572,9 +572,9 @@ def contour_distance(target: ViewTarget, contour) -> float:
 
         J = (1 / r) sum_j min_k dist(g_j, s_k)^2
 
-    over the target outline points ``g_j`` every pixel (off the image border)
-    and the projected contour edges ``s_k`` of the mesh (exact point-to-segment
-    distances).  The contour moves continuously with the pose, so J is smooth
+    over the target outline points ``g_j`` every 2 pixels (off the image
+    border) and the projected contour edges ``s_k`` of the mesh (exact
+    point-to-segment distances).  The contour moves continuously with the pose, so J is smooth
     at sub-pixel scale where rendered outlines are a staircase: it is the
     objective of the local refinement.  Interior contour pieces can only
     shorten distances, so the optimum is that of the outline.  An empty
@@ -587,7 +587,7 @@ def contour_distance(target: ViewTarget, contour) -> float:
     bound = _distance_bound(target)
     if len(segments) == 0 or len(target.outline_1px) == 0:
         return float(bound * (PENALTY_OFFSET + 1.0))
-    d2 = _nearest_segment_distance2(target.outline_1px, segments)
+    d2 = _nearest_segment_distance2(target.outline_1px[::2], segments)
     value = float(d2.mean())
     return value if math.isfinite(value) else float(bound * (PENALTY_OFFSET + 1.0))
 

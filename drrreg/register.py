@@ -89,10 +89,10 @@ class RegistrationSettings:
     objective_options: dict = field(default_factory=dict)
     global_algorithm: str | None = "GN_CRS2_LM"
     local_algorithm: str | None = "LN_BOBYQA"
-    global_max_evals: int = 2000
+    global_max_evals: int = 1000
     local_max_evals: int = 400
-    coarse_size_px: int = 128
-    global_faces: int | None = 3000
+    coarse_size_px: int = 64
+    global_faces: int | None = 1000
     seed: int = 0
     restarts: int = 2
     restart_threshold: float | None = 0.5
@@ -296,16 +296,20 @@ class RegistrationResult:
 
 
 def _levels(fluoroscopes, coarse_size_px: int) -> list[int]:
-    """Downsampling factors from coarse to 1, halving (powers of two)."""
+    """Downsampling factors of the pyramid, coarse to 1: powers of two, 4x apart.
+
+    The coarsest keeps the longest image side at or above `coarse_size_px`
+    (and every side at 16 px or more); a 1024 px image with 64 px at the
+    global stage gives [16, 4, 1].
+    """
     longest = max(max(f.image_size_px) for f in fluoroscopes.values())
     shortest = min(min(f.image_size_px) for f in fluoroscopes.values())
     factor = 1
     while longest / (2 * factor) >= coarse_size_px and shortest // (2 * factor) >= 16:
         factor *= 2
-    levels = []
-    while factor >= 1:
-        levels.append(factor)
-        factor //= 2
+    levels = [factor]
+    while levels[-1] > 1:
+        levels.append(max(1, levels[-1] // 4))
     return levels
 
 
