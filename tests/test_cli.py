@@ -1,0 +1,155 @@
+"""The drrreg command line: outputs, and one clear message with exit status 2 for every bad input."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from drrreg.cli import main
+from drrreg.fluoroscope import biplane
+from drrreg.mesh import mesh_centroid
+from drrreg.pose import world_from_mesh
+from drrreg.scene import load_scene, scene_dict, write_json
+from drrreg.synthetic import write_case
+
+from conftest import DATA
+
+MESH = DATA / "humerus_phantom.stl"
+
+
+@pytest.fixture
+def scene_file(tmp_path, humerus):
+    pose = world_from_mesh([5, -10, 20], [1, 2, 3], "thesis", mesh_centroid(humerus))
+    return write_json(tmp_path / "scene.json", scene_dict(MESH, biplane(1000, 700, 2.0, (128, 128)), pose))
+
+
+@pytest.fixture
+def case(tmp_path, renderer, humerus, gl_platform):
+    pivot = mesh_centroid(humerus)
+    views = biplane(1000, 700, 1.6, (320, 320))
+    truth = world_from_mesh([10, -20, 5], [2, -3, 4], "thesis", pivot)
+    start = world_from_mesh([3, -2, 2], [2, 2, -1], "rotvec", truth[:3, :3] @ pivot + truth[:3, 3]) @ truth
+    return write_case(tmp_path / "case", MESH, humerus, views, truth, start, renderer, target="mask",
+                      search={"rotation_deg": 5, "translation_mm": 5},
+                      optimizer={"max_evals": 300, "local_max_evals": 150, "seed": 1})
+
+
+def test_render_writes_png_and_npy_per_view_and_kind(scene_file, tmp_path, gl_platform):
+    out = tmp_path / "renders"
+    assert main(["render", str(scene_file), "--kind", "silhouette", "depth", "drr", "--out", str(out),
+                 "--platform", gl_platform]) == 0
+    index = json.loads((out / "renders.json").read_text())
+    assert len(index) == 6
+    for stem, entry in index.items():
+        image = np.load(out / entry["npy"])
+        assert image.dtype == np.float32 and image.shape == (128, 128)
+        png = cv2.imread(str(out / entry["png"]), cv2.IMREAD_UNCHANGED)
+        assert png.dtype == (np.uint8 if entry["kind"] == "silhouette" else np.uint16)
+    drr = np.load(out / "A_drr.npy")
+    png = cv2.imread(str(out / "A_drr.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_allclose(png * index["A_drr"]["png_scale"]["mm_per_level"], drr, atol=0.01)
+    assert 20 < drr.max() < 80  # mm of bone through a humerus
+    assert np.isnan(np.load(out / "A_depth.npy")[0, 0])
+
+
+def test_register_writes_result_and_overlays(case, tmp_path, gl_platform, capsys):
+    out = tmp_path / "result.json"
+    assert main(["register", str(case), "--out", str(out), "--overlay", str(tmp_path / "ov"), "--quiet",
+                 "--platform", gl_platform]) == 0
+    result = json.loads(out.read_text())
+    assert result["pose"]["convention"] == "thesis"
+    found = np.array(result["world_from_mesh"])
+    truth = np.array(json.loads(case.read_text())["truth"]["world_from_mesh"])
+    assert np.abs(found - truth)[:3, 3].max() < 0.1
+    for view in ("A", "B"):
+        overlay = cv2.imread(str(tmp_path / "ov" / f"{view}_overlay.png"))
+        assert overlay.shape == (320, 320, 3)
+        b, g, r = (overlay[..., i].astype(int) for i in range(3))
+        green = (g > 60) & (g > 2 * b) & (g > 2 * r)  # target and projection overlap
+        blue_or_red = ((b > 60) & (b > 2 * g)) | ((r > 60) & (r > 2 * g))  # either alone, or outlines
+        assert green.sum() > 1000 and blue_or_red.sum() < 0.25 * green.sum()
+    assert "pose (thesis)" in capsys.readouterr().out
+
+
+def _edit(path, change):
+    doc = json.loads(path.read_text())
+    change(doc)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _fails(args, capsys, *fragments):
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("drrreg: error:") and "Traceback" not in err
+    for fragment in fragments:
+        assert fragment in err, err
+    return err
+
+
+@pytest.mark.parametrize("change, fragments", [
+    (lambda d: d.pop("mesh"), ["missing key 'mesh'"]),
+    (lambda d: d.update(mesh="nowhere.stl"), ["mesh", "not found"]),
+    (lambda d: d.pop("views"), ["'views'"]),
+    (lambda d: d["views"][0]["fluoroscope"].pop("image_size_px"), ["views[0]", "image_size_px"]),
+    (lambda d: d["views"][1]["fluoroscope"].update(world_from_source=np.diag([1, 1, 2, 1]).tolist()),
+     ["views[1]", "world_from_source", "not rigid"]),
+    (lambda d: d["views"][0]["fluoroscope"].update(source_to_image_mm=-5), ["source_to_image_mm"]),
+    (lambda d: d["views"][0]["fluoroscope"].update(projection="fisheye"), ["unknown projection"]),
+    (lambda d: d["initial_pose"].update(world_from_mesh=[[1, 0], [0, 1]]), ["initial_pose", "4x4"]),
+    (lambda d: d["initial_pose"].update(world_from_mesh=np.full((4, 4), np.nan).tolist()), ["NaN"]),
+])
+def test_bad_scenes_name_file_and_key(scene_file, tmp_path, capsys, change, fragments, gl_platform):
+    _edit(scene_file, change)
+    err = _fails(["render", str(scene_file), "--out", str(tmp_path / "r"), "--platform", gl_platform],
+                 capsys, *fragments)
+    assert str(scene_file) in err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("change, fragments", [
+    (lambda d: d.update(search={"rotation_deg": 0, "translation_mm": 5}), ["rotation_range_deg", "positive"]),
+    (lambda d: d.update(objective={"areas": 1.0}), ["unknown objective", "areas"]),
+    (lambda d: d.update(optimizer={"global": "GA"}), ["unknown global algorithm"]),
+    (lambda d: d.update(optimizer={"generations": 5}), ["unknown key", "generations"]),
+    (lambda d: d["views"][0].pop("mask"), ["view 'A'", "no target"]),
+])
+def test_bad_registration_settings_write_nothing(case, tmp_path, capsys, change, fragments, gl_platform):
+    _edit(case, change)
+    out = tmp_path / "result.json"
+    _fails(["register", str(case), "--out", str(out), "--quiet", "--platform", gl_platform], capsys, *fragments)
+    assert not out.exists()
+
+
+def test_target_of_the_wrong_size(case, tmp_path, capsys, gl_platform):
+    cv2.imwrite(str(case.parent / "A_mask.png"), np.zeros((100, 90), np.uint8))
+    _fails(["register", str(case), "--out", str(tmp_path / "r.json"), "--quiet", "--platform", gl_platform],
+           capsys, "view 'A'", "320")
+
+
+def test_missing_and_broken_files(tmp_path, capsys, gl_platform):
+    _fails(["render", str(tmp_path / "none.json"), "--out", str(tmp_path)], capsys, "not found")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{ not json")
+    _fails(["render", str(bad), "--out", str(tmp_path)], capsys, "not valid JSON")
+    empty = tmp_path / "empty.stl"
+    empty.write_bytes(b"")
+    scene = write_json(tmp_path / "s.json", scene_dict(empty, biplane(1000, 700, 2.0, (64, 64)), np.eye(4)))
+    _fails(["render", str(scene), "--out", str(tmp_path / "o"), "--platform", gl_platform], capsys, "mesh")
+
+
+def test_load_scene_accepts_six_dof_initial_pose(scene_file):
+    _edit(scene_file, lambda d: d.update(initial_pose={"rotation_deg": [0, 90, 0], "translation_mm": [1, 2, 3],
+                                                     "convention": "thesis"}))
+    scene = load_scene(scene_file)
+    c = scene.pivot_mm
+    np.testing.assert_allclose(scene.initial_world_from_mesh @ np.r_[c, 1], np.r_[c + [1, 2, 3], 1], atol=1e-9)
+
+
+def test_help_explains_every_command(capsys):
+    for command in ("render", "register", "demo"):
+        with pytest.raises(SystemExit) as exit_info:
+            main([command, "--help"])
+        assert exit_info.value.code == 0
+        assert "--platform" in capsys.readouterr().out

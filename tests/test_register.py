@@ -1,0 +1,136 @@
+"""Registration end to end on small synthetic cases (the benchmarks hold the full-size figures)."""
+
+import numpy as np
+import pytest
+
+from drrreg.fluoroscope import biplane, orthographic_views
+from drrreg.mesh import levels_of_detail, mesh_centroid
+from drrreg.objectives import make_target
+from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
+from drrreg.register import Problem, RegistrationSettings, pose_from_x, register, settings_from_scene
+
+
+@pytest.fixture(scope="module")
+def case(renderer, humerus):
+    model = levels_of_detail(humerus, [4000])[0]
+    pivot = mesh_centroid(humerus)
+    views = biplane(1000.0, 700.0, 1.0, (512, 512))
+    truth = world_from_mesh([10.0, -20.0, 5.0], [2.0, -3.0, 4.0], "thesis", pivot)
+    targets = {n: make_target(f.image_size_px, mask=renderer.render(f, model, truth, "silhouette"))
+               for n, f in views.items()}
+    start = world_from_mesh([6.0, -4.0, 3.0], [5.0, 4.0, -3.0], "rotvec", truth[:3, :3] @ pivot + truth[:3, 3]) @ truth
+    return model, pivot, views, truth, targets, start
+
+
+def _errors(result, truth, pivot):
+    rotation = geodesic_angle_deg(result.world_from_mesh, truth)
+    centre = lambda T: T[:3, :3] @ pivot + T[:3, 3]  # noqa: E731
+    return rotation, np.linalg.norm(centre(result.world_from_mesh) - centre(truth))
+
+
+def test_pose_from_x_is_the_initial_pose_at_zero_and_rotates_about_the_pivot():
+    T0 = world_from_mesh([30, 10, -20], [5, 6, 7], "thesis", [1, 2, 3])
+    np.testing.assert_allclose(pose_from_x(np.zeros(6), T0, [1, 2, 3]), T0, atol=1e-12)
+    T = pose_from_x([0, 0, 40, 0, 0, 0], T0, [1, 2, 3])
+    pivot_world = T0 @ [1, 2, 3, 1]
+    np.testing.assert_allclose(T @ [1, 2, 3, 1], pivot_world, atol=1e-9)
+    assert geodesic_angle_deg(T, T0) == pytest.approx(40.0)
+
+
+def test_biplane_registration_recovers_the_pose(renderer, case):
+    model, pivot, views, truth, targets, start = case
+    settings = RegistrationSettings(rotation_range_deg=10, translation_range_mm=10, global_max_evals=600, seed=0)
+    result = register(model, views, targets, start, pivot, settings, renderer)
+    rotation, translation = _errors(result, truth, pivot)
+    assert rotation < 0.1 and translation < 0.05  # 512 px, 1 mm pixels: coarser than the benchmark
+    assert result.evaluations == sum(s["evaluations"] for s in result.stages) == len(result.history)
+    assert [s["algorithm"] for s in result.stages][0] == "GN_CRS2_LM"
+    assert result.stages[-1]["level"] == 1
+    angles, t = pose_parameters(result.world_from_mesh, "thesis", pivot)
+    np.testing.assert_allclose(result.rotation_deg, angles)
+    np.testing.assert_allclose(result.translation_mm, t)
+    doc = result.to_dict()
+    assert set(doc) >= {"world_from_mesh", "pose", "objective", "evaluations", "seconds", "history", "stages"}
+
+
+def test_seeded_registration_is_reproducible(renderer, case):
+    model, pivot, views, truth, targets, start = case
+    settings = RegistrationSettings(rotation_range_deg=5, translation_range_mm=5, global_max_evals=150,
+                                    local_max_evals=40, seed=3, restarts=0)
+    a = register(model, views, targets, start, pivot, settings, renderer)
+    b = register(model, views, targets, start, pivot, settings, renderer)
+    np.testing.assert_array_equal(a.world_from_mesh, b.world_from_mesh)
+    np.testing.assert_array_equal(a.history, b.history)
+
+
+def test_poor_result_triggers_a_restart(renderer, case):
+    model, pivot, views, truth, targets, start = case
+    # A 20-evaluation global stage cannot find the bone; the threshold makes it retry.
+    settings = RegistrationSettings(rotation_range_deg=10, translation_range_mm=10, global_max_evals=20,
+                                    local_max_evals=20, restarts=2, restart_threshold=1e-6, seed=0)
+    result = register(model, views, targets, start, pivot, settings, renderer)
+    assert result.restarts == 2
+    assert sum(s["algorithm"] == "GN_CRS2_LM" for s in result.stages) == 3
+
+
+def test_every_objective_is_minimal_near_the_truth(renderer, case):
+    model, pivot, views, truth, targets, start = case
+    small = {n: f.downsampled(4) for n, f in views.items()}
+    coarse = {n: t.downsampled(4) for n, t in targets.items()}
+    image_targets = {n: make_target(f.image_size_px, image=-renderer.render(f, model, truth, "path_length"))
+                     for n, f in small.items()}
+    for weights in ({"distance": 1}, {"symmetric_distance": 1}, {"contour_distance": 1}, {"iou": 1},
+                    {"area": 1}, {"inertia": 1}, {"ncc": 1}, {"gradient_correlation": 1}):
+        tg = image_targets if set(weights) & {"ncc", "gradient_correlation"} else coarse
+        problem = Problem(renderer, model, small, tg, weights, truth, pivot)
+        at_truth = problem(np.zeros(6))
+        for axis in range(6):
+            for sign in (-1, 1):
+                x = np.zeros(6)
+                x[axis] = sign * 3.0
+                assert problem(x) > at_truth, (weights, axis, sign)
+
+
+def test_orthographic_single_plane_leaves_depth_unobservable(renderer, humerus):
+    # Translation along the projection direction does not change an orthographic image at all.
+    view = orthographic_views(["XZ"], 1.0, (256, 256))
+    pivot = mesh_centroid(humerus)
+    targets = {"XZ": make_target((256, 256), mask=renderer.render(view["XZ"], humerus, np.eye(4), "silhouette"))}
+    problem = Problem(renderer, humerus, view, targets, {"distance": 1}, np.eye(4), pivot)
+    assert problem([0, 0, 0, 0, 7.0, 0]) == pytest.approx(problem(np.zeros(6)))
+    assert problem([0, 0, 0, 7.0, 0, 0]) > problem(np.zeros(6)) + 1
+
+
+def test_mismatched_targets_are_refused(renderer, case):
+    model, pivot, views, truth, targets, start = case
+    with pytest.raises(ValueError, match="same names"):
+        register(model, views, {"A": targets["A"]}, start, pivot, RegistrationSettings(), renderer)
+    wrong = {"A": targets["A"].downsampled(2), "B": targets["B"]}
+    with pytest.raises(ValueError, match="target is"):
+        register(model, views, wrong, start, pivot, RegistrationSettings(), renderer)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"rotation_range_deg": 0}, "positive"),
+    ({"translation_range_mm": [1, -1, 1]}, "positive"),
+    ({"objective": {"areas": 1}}, "unknown objective"),
+    ({"global_algorithm": "GA"}, "unknown global algorithm"),
+    ({"local_algorithm": "LN_FOO"}, "unknown local algorithm"),
+    ({"global_algorithm": None, "local_algorithm": None}, "global or a local"),
+    ({"global_max_evals": 0}, "positive integer"),
+])
+def test_bad_settings(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        RegistrationSettings(**kwargs)
+
+
+def test_settings_from_scene_sections():
+    s = settings_from_scene({"search": {"rotation_deg": 5, "translation_mm": [1, 2, 3], "pivot": "centroid"},
+                             "objective": {"iou": 1.0},
+                             "optimizer": {"global": "GN_ISRES", "local": "LN_SBPLX", "max_evals": 99, "seed": 4}})
+    assert s.rotation_range_deg == (5.0, 5.0, 5.0) and s.translation_range_mm == (1.0, 2.0, 3.0)
+    assert s.global_algorithm == "GN_ISRES" and s.local_algorithm == "LN_SBPLX" and s.global_max_evals == 99
+    assert s.refine_objective == {"iou": 1.0}
+    assert settings_from_scene({}).refine_objective == {"contour_distance": 1.0}
+    with pytest.raises(ValueError, match="unknown key"):
+        settings_from_scene({"optimizer": {"generations": 200}}, "s.json")
