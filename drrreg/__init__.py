@@ -1,3 +1,14 @@
-"""drrreg: 3D pose of bones from X-ray fluoroscopy by 2D/3D registration."""
+"""drrreg: the 3D pose of bones from X-ray fluoroscopy by 2D/3D registration.
 
+The stages, each a module that knows only those below it: `pose` ->
+`fluoroscope` -> `mesh` -> `render` (with `gl`, `raycast`, `contour`) ->
+`features` -> `objectives` -> `optimize` -> `register` -> `scene`, `cli`.
+
+>>> import drrreg
+>>> result = drrreg.register_scene("scene.json")   # doctest: +SKIP
+"""
+
+from .register import RegistrationResult, RegistrationSettings, register, register_scene
+
+__all__ = ["register", "register_scene", "RegistrationSettings", "RegistrationResult"]
 __version__ = "0.1.0"

@@ -70,11 +70,15 @@ class RegistrationSettings:
     restarts : int
         Extra global searches allowed when the result is poor.
     restart_threshold : float or None
-        Final objective above which to restart (None: never).
+        Final objective above which to restart (None: never; 0: always, i.e.
+        a plain multi-start of ``restarts + 1`` global searches keeping the best).
     max_seconds : float or None
         Wall-time limit of each stage.
     xtol_deg, xtol_mm : float
         Local stages stop when steps are below these.
+    ftol_rel, ftol_abs : float or None
+        Local stages also stop when the objective changes by less than this
+        fraction of itself, or than this amount.
     population : int or None
         Population of the global algorithm (nlopt's default otherwise).
     convention : str
@@ -99,6 +103,8 @@ class RegistrationSettings:
     max_seconds: float | None = None
     xtol_deg: float = 1e-3
     xtol_mm: float = 1e-3
+    ftol_rel: float | None = 1e-10
+    ftol_abs: float | None = None
     population: int | None = None
     convention: str = "thesis"
 
@@ -142,7 +148,8 @@ _SCENE_KEYS = {
                   "local_max_evals": "local_max_evals", "coarse_size_px": "coarse_size_px",
                   "global_faces": "global_faces", "seed": "seed", "restarts": "restarts",
                   "restart_threshold": "restart_threshold", "time_limit_s": "max_seconds",
-                  "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm", "population": "population",
+                  "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm", "ftol_rel": "ftol_rel", "ftol_abs": "ftol_abs",
+                  "population": "population",
                   "convention": "convention", "objective_options": "objective_options",
                   "refine_objective": "refine_objective", "antialias": "antialias"},
 }
@@ -395,8 +402,10 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
             return value
 
         first = problem.evaluations
-        res = minimize(fun, lower, upper, x0, algorithm, max_evals, seed, xtol_abs=xtol if algorithm.startswith("LN_") else None,
-                       ftol_rel=1e-10 if algorithm.startswith("LN_") else None, max_seconds=settings.max_seconds,
+        local = algorithm.startswith("LN_")
+        res = minimize(fun, lower, upper, x0, algorithm, max_evals, seed, xtol_abs=xtol if local else None,
+                       ftol_rel=settings.ftol_rel if local else None, ftol_abs=settings.ftol_abs if local else None,
+                       max_seconds=settings.max_seconds,
                        initial_step=step, population=settings.population)
         done += res.evaluations
         stages.append({"algorithm": algorithm, "level": level, "evaluations": res.evaluations,
@@ -461,10 +470,14 @@ def targets_from_scene(scene, polarity: str = "dark") -> dict:
 
 
 def register_scene(scene, renderer=None, progress=None, **overrides) -> RegistrationResult:
-    """`register` with everything read from a loaded scene (`drrreg.scene.load_scene`).
+    """`register` with everything read from a scene file (a path) or a loaded `drrreg.scene.Scene`.
 
     Keyword overrides replace settings of the scene file (e.g. ``seed=3``).
     """
+    if not hasattr(scene, "views"):
+        from .scene import load_scene
+
+        scene = load_scene(scene)
     settings = settings_from_scene(scene.settings, str(scene.path), **overrides)
     needs_image = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
     targets = targets_from_scene(scene, polarity=scene.settings.get("polarity", "dark"))
