@@ -65,7 +65,7 @@ def _setup(size: int, faces: int):
 
 def _run(job):
     from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
-    from drrreg.register import RegistrationSettings, register
+    from drrreg.registration import RegistrationSettings, register
 
     objective, seed, span, options = job
     s = _state

@@ -2,13 +2,16 @@
 
 The stages, each a module that knows only those below it: `pose` ->
 `fluoroscope` -> `mesh` -> `render` (with `gl`, `raycast`, `contour`) ->
-`features` -> `objectives` -> `optimize` -> `register` -> `scene`, `cli`.
+`features` -> `objectives` -> `optimize` -> `registration` -> `scene`, `cli`.
 
 >>> import drrreg
 >>> result = drrreg.register_scene("scene.json")   # doctest: +SKIP
+
+`drrreg.register` registers a mesh to targets given in Python (see
+`drrreg.registration.register`).
 """
 
-from .register import RegistrationResult, RegistrationSettings, register, register_scene
+from .registration import RegistrationResult, RegistrationSettings, register, register_scene
 
 __all__ = ["register", "register_scene", "RegistrationSettings", "RegistrationResult"]
 __version__ = "0.1.0"

@@ -86,7 +86,7 @@ def cmd_render(args) -> int:
 
 
 class _Progress:
-    """A tqdm bar fed by `drrreg.register.register`'s progress callback."""
+    """A tqdm bar fed by `drrreg.registration.register`'s progress callback."""
 
     def __init__(self, enabled: bool):
         self.enabled, self.bar = enabled, None
@@ -108,7 +108,7 @@ class _Progress:
 
 
 def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bool, **overrides):
-    from .register import register_scene
+    from .registration import register_scene
     from .scene import write_json
 
     progress = _Progress(not quiet)
@@ -126,7 +126,7 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
 def _write_overlays(scene, renderer, world_from_mesh, out: Path) -> None:
     from .features import outline_contours, read_image
     from .overlay import write_overlay
-    from .register import targets_from_scene
+    from .registration import targets_from_scene
 
     targets = targets_from_scene(scene)
     for name, view in scene.views.items():

@@ -7,7 +7,7 @@ from drrreg.fluoroscope import biplane, orthographic_views
 from drrreg.mesh import levels_of_detail, mesh_centroid
 from drrreg.objectives import make_target
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
-from drrreg.register import Problem, RegistrationSettings, pose_from_x, register, settings_from_scene
+from drrreg.registration import Problem, RegistrationSettings, pose_from_x, register, settings_from_scene
 
 
 @pytest.fixture(scope="module")
