@@ -321,7 +321,8 @@ def _levels(fluoroscopes, coarse_size_px: int) -> list[int]:
 
 
 def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, pivot_mm=None,
-             settings: RegistrationSettings | None = None, renderer=None, progress=None) -> RegistrationResult:
+             settings: RegistrationSettings | None = None, renderer=None, progress=None,
+             start_x=None) -> RegistrationResult:
     """Find the pose of `mesh` whose renders best match `targets`.
 
     Parameters
@@ -341,6 +342,11 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
         Reused if given; otherwise one is created and closed.
     progress : callable, optional
         Called as ``progress(stage_description, evaluations_done, evaluations_budget)``.
+    start_x : (6,) array_like, optional
+        First point of the search in search coordinates (rotation vector deg,
+        translation mm; see `pose_from_x`), inside the box; default 0, the
+        initial pose.  With it the box stays centred on
+        `initial_world_from_mesh` while the optimiser starts elsewhere.
 
     Returns
     -------
@@ -350,6 +356,10 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
 
     settings = settings or RegistrationSettings()
     T0 = check_rigid(initial_world_from_mesh, "initial world_from_mesh")
+    x0 = np.zeros(6) if start_x is None else np.asarray(start_x, dtype=float)
+    if x0.shape != (6,) or not np.all(np.isfinite(x0)) or np.any(np.abs(x0) > settings.bounds):
+        raise ValueError(f"start_x must be 6 finite values inside the search box +/-{settings.bounds.tolist()}, "
+                         f"got {np.asarray(start_x).tolist()}")
     pivot = mesh_centroid(mesh) if pivot_mm is None else np.asarray(pivot_mm, dtype=float)
     if set(fluoroscopes) != set(targets):
         raise ValueError(f"views {sorted(fluoroscopes)} and targets {sorted(targets)} must have the same names")
@@ -363,13 +373,13 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
 
         renderer = Renderer()
     try:
-        return _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail)
+        return _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail, x0)
     finally:
         if own_renderer:
             renderer.close()
 
 
-def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail):
+def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail, x0):
     start = time.perf_counter()
     levels = _levels(fluoroscopes, settings.coarse_size_px)
     light = mesh
@@ -416,15 +426,17 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
     best = None
     attempt = 0
     for attempt in range(settings.restarts + 1):
-        x = np.zeros(6)
+        x = x0
         if settings.global_algorithm:
             x = run(search, levels[0], settings.global_algorithm, x,
                     settings.global_max_evals, settings.seed + attempt).x
         if settings.local_algorithm:
-            for level in levels:
-                # Steps of a few coarse pixels: the staircase of whole-pixel renders
-                # would stall a smaller first step.
-                step = np.minimum(upper / 4, np.r_[[0.5 * level] * 3, [0.5 * level] * 3])
+            # Steps of a few coarse pixels: the staircase of whole-pixel renders would
+            # stall a smaller first step.  The last level runs twice: a fresh trust region
+            # leaves the shallow local minima of the flattest direction (the rotation
+            # about a long bone's axis).
+            for level in levels + [1]:
+                step = np.minimum(upper / 4, np.full(6, 0.5 * level))
                 x = run(refine[level], level, settings.local_algorithm, x, settings.local_max_evals,
                         settings.seed + attempt, step).x
         pose = pose_from_x(x, T0, pivot)
