@@ -144,7 +144,8 @@ class Renderer:
     Meshes are uploaded to the GPU on first use and cached for as long as the
     ``trimesh.Trimesh`` object lives; call `forget` after changing a mesh's
     vertices in place.  Use the renderer as a context manager, or call
-    `close`, to release the GL context.
+    `close`, to release the GL context.  A renderer belongs to the thread
+    that made it; give each process of a pool its own.
     """
 
     def __init__(self, platform: str | None = None, max_framebuffer_px: int = 4096):
@@ -195,8 +196,6 @@ class Renderer:
         return program
 
     def _gpu_mesh(self, mesh) -> _GPUMesh:
-        if isinstance(mesh, _GPUMesh):
-            return mesh
         key = id(mesh)
         cached = self._meshes.get(key)
         if cached is not None and cached[0]() is mesh:
@@ -316,8 +315,7 @@ class Renderer:
         size = views[0].image_size_px
         if any(v.image_size_px != size for v in views):
             raise ValueError("views rendered together must share one image size; render them separately")
-        single_mesh = hasattr(meshes, "vertices") or isinstance(meshes, _GPUMesh)
-        mesh_list = [meshes] if single_mesh else list(meshes)
+        mesh_list = [meshes] if hasattr(meshes, "vertices") else list(meshes)
         if not mesh_list:
             raise ValueError("no mesh to render")
         self._context.make_current()
@@ -385,9 +383,7 @@ class Renderer:
         err = GL.glGetError()
         if err != GL.GL_NO_ERROR:
             raise RuntimeError(f"{self.platform}: OpenGL error 0x{int(err):x} while rendering {kind!r}")
-        if kind == "silhouette":
-            return out.view(bool) if out.max(initial=0) <= 1 else out > 0
-        return out
+        return out.view(bool) if kind == "silhouette" else out
 
     def _read_tiles(self, target: _Target, kind: str, count: int, cols: int, w: int, h: int) -> np.ndarray:
         GL = self._gl

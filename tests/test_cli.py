@@ -41,7 +41,7 @@ def test_render_writes_png_and_npy_per_view_and_kind(scene_file, tmp_path, gl_pl
                  "--platform", gl_platform]) == 0
     index = json.loads((out / "renders.json").read_text())
     assert len(index) == 6
-    for stem, entry in index.items():
+    for entry in index.values():
         image = np.load(out / entry["npy"])
         assert image.dtype == np.float32 and image.shape == (128, 128)
         png = cv2.imread(str(out / entry["png"]), cv2.IMREAD_UNCHANGED)
