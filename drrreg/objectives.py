@@ -88,6 +88,7 @@ __all__ = [
     "gradient_correlation",
     "OBJECTIVES",
     "RENDER_KIND",
+    "LOSSES",
     "SIDES",
     "PENALTY_OFFSET",
     "evaluate",
@@ -489,18 +490,52 @@ def _render_points(cov, view: _View) -> np.ndarray:
     return F._crossings(cov[r0:r1, c0:c1], view.above[r0:r1, c0:c1], _LEVEL, c0, r0)
 
 
-def distance(target: ViewTarget, coverage) -> float:
+LOSSES = ("squared", "huber", "truncated")
+
+
+def _robust(d2: np.ndarray, loss: str, scale_px: float) -> np.ndarray:
+    """Per-point loss of squared distances (px^2), robust to missing or extra outline.
+
+    ``"squared"``: ``d^2`` (the thesis); ``"huber"``: ``d^2`` up to `scale_px`,
+    then linear ``2 s d - s^2``; ``"truncated"``: ``min(d^2, s^2)``, so that an
+    outline piece farther than `scale_px` (overlap, a segmentation cut) pulls
+    no harder than any other.
+    """
+    if loss == "squared":
+        return d2
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}: use one of {', '.join(LOSSES)}")
+    if not scale_px > 0:
+        raise ValueError(f"scale_px must be positive, got {scale_px!r}")
+    s2 = scale_px * scale_px
+    if loss == "truncated":
+        return np.minimum(d2, s2)
+    return np.where(d2 <= s2, d2, 2.0 * scale_px * np.sqrt(d2) - s2)
+
+
+def _in_roi(target: ViewTarget, points: np.ndarray) -> np.ndarray:
+    """The points (u, v) whose nearest pixel lies in the target's ROI (all without one)."""
+    if target.roi is None or len(points) == 0:
+        return points
+    h, w = target.roi.shape
+    u = np.clip(np.rint(points[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.rint(points[:, 1]).astype(int), 0, h - 1)
+    return points[target.roi[v, u]]
+
+
+def distance(target: ViewTarget, coverage, loss: str = "squared", scale_px: float = 3.0) -> float:
     """Mean squared distance from the render's outline to the target's (thesis eq. 11), px^2.
 
     ::
 
-        J = (1 / q) sum_i d_i^2,   d_i = min_j |P_i - g_j|
+        J = (1 / q) sum_i rho(d_i^2),   d_i = min_j |P_i - g_j|
 
     over the q outline points ``P_i`` of the render (0.5 iso-line crossings,
-    `drrreg.features.level_crossings`) and the target outline ``g_j``
-    resampled every `OUTLINE_STEP_PX` px, so ``d_i`` approximates the distance
-    to the target curve.  One view of the thesis's sum over planes k.
-    Penalty bound ``w^2 + h^2``.
+    `drrreg.features.level_crossings`) inside the target's ROI, and the
+    target outline ``g_j`` resampled every `OUTLINE_STEP_PX` px, so ``d_i``
+    approximates the distance to the target curve.  ``rho`` is the identity
+    (the thesis) or a robust `loss` with `scale_px` (see `_robust`).  One view
+    of the thesis's sum over planes k.  Penalty bound ``w^2 + h^2``.
     """
     _need_silhouette(target, "distance")
     cov = _render(target, coverage, "coverage")
@@ -508,11 +543,11 @@ def distance(target: ViewTarget, coverage) -> float:
     bound = _distance_bound(target)
     if not view.ok:
         return _penalty(target, cov, bound)
-    pts = _render_points(cov, view)
+    pts = _in_roi(target, _render_points(cov, view))
     if len(pts) == 0:
         return _penalty(target, cov, bound)
     d, _ = target.tree.query(pts)
-    return _finite(np.mean(d * d), target, cov, bound)
+    return _finite(np.mean(_robust(d * d, loss, scale_px)), target, cov, bound)
 
 
 def symmetric_distance(target: ViewTarget, coverage) -> float:
@@ -565,16 +600,19 @@ def _nearest_segment_distance2(points, segments, piece_px: float = 2.0, k: int =
     return (r * r).sum(axis=2).min(axis=1)
 
 
-def contour_distance(target: ViewTarget, contour) -> float:
+def contour_distance(target: ViewTarget, contour, loss: str = "squared", scale_px: float = 3.0) -> float:
     """Mean squared distance from the target outline to the mesh's projected contour, px^2.
 
     ::
 
-        J = (1 / r) sum_j min_k dist(g_j, s_k)^2
+        J = (1 / r) sum_j rho(min_k dist(g_j, s_k)^2)
 
     over the target outline points ``g_j`` every 2 pixels (off the image
-    border) and the projected contour edges ``s_k`` of the mesh (exact
-    point-to-segment distances).  The contour moves continuously with the pose, so J is smooth
+    border, inside the ROI) and the projected contour edges ``s_k`` of the
+    mesh (exact point-to-segment distances); ``rho`` is the identity or a
+    robust `loss` (see `_robust`): target outline that the bone cannot
+    explain (a neighbouring bone's edge, a segmentation error) then pulls
+    no harder than `scale_px`.  The contour moves continuously with the pose, so J is smooth
     at sub-pixel scale where rendered outlines are a staircase: it is the
     objective of the local refinement.  Interior contour pieces can only
     shorten distances, so the optimum is that of the outline.  An empty
@@ -585,10 +623,10 @@ def contour_distance(target: ViewTarget, contour) -> float:
     if segments.ndim != 3 or segments.shape[1:] != (2, 2):
         raise ValueError(f"the contour render must have shape (K, 2, 2), got {segments.shape}")
     bound = _distance_bound(target)
-    if len(segments) == 0 or len(target.outline_1px) == 0:
+    points = _in_roi(target, target.outline_1px[::2])
+    if len(segments) == 0 or len(points) == 0:
         return float(bound * (PENALTY_OFFSET + 1.0))
-    d2 = _nearest_segment_distance2(target.outline_1px[::2], segments)
-    value = float(d2.mean())
+    value = float(_robust(_nearest_segment_distance2(points, segments), loss, scale_px).mean())
     return value if math.isfinite(value) else float(bound * (PENALTY_OFFSET + 1.0))
 
 

@@ -134,3 +134,28 @@ def test_settings_from_scene_sections():
     assert settings_from_scene({}).refine_objective == {"contour_distance": 1.0}
     with pytest.raises(ValueError, match="unknown key"):
         settings_from_scene({"optimizer": {"generations": 200}}, "s.json")
+
+
+def test_robust_losses_ignore_outline_the_bone_cannot_explain(renderer, case):
+    # A blob overlapping the bone in one view's mask (another bone, a segmentation error)
+    # pulls the squared distance off the truth; the truncated loss stays.
+    model, pivot, views, truth, targets, start = case
+    from drrreg.features import mask_from_outline
+
+    masks = {n: targets[n].mask.copy() for n in views}
+    rows, cols = np.nonzero(masks["A"])
+    centre = np.array([cols.mean() + 25.0, rows.mean()])
+    angle = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    masks["A"] |= mask_from_outline(centre + 22.0 * np.c_[np.cos(angle), np.sin(angle)], (512, 512))
+    spoiled = {n: make_target((512, 512), mask=m) for n, m in masks.items()}
+    shifts = np.linspace(-1.0, 1.0, 11)
+
+    def best_shift(options):
+        problem = Problem(renderer, model, views, spoiled, {"contour_distance": 1}, truth, pivot,
+                          {"contour_distance": options})
+        profiles = [[problem(np.r_[0, 0, 0, np.eye(3)[axis] * s]) for s in shifts] for axis in range(3)]
+        return np.abs(shifts[np.argmin(profiles, axis=1)]).max()
+
+    assert best_shift({"loss": "truncated", "scale_px": 2.0}) <= 0.1
+    assert best_shift({"loss": "huber", "scale_px": 1.0}) <= 0.2
+    assert best_shift({"loss": "squared"}) >= 0.4
