@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -83,6 +83,12 @@ class RegistrationSettings:
         Population of the global algorithm (nlopt's default otherwise).
     convention : str
         Rotation convention of the reported 6-DOF pose.
+    estimate_sid : bool
+        Fit each perspective view's source-to-image distance with the pose
+        (unknown magnification), within +/- `sid_range_mm` of the nominal one;
+        the result reports the objective's profile along it.
+    sid_range_mm : float
+        Half-width of the SID search, mm.
     """
 
     rotation_range_deg: float | tuple = 20.0
@@ -107,6 +113,8 @@ class RegistrationSettings:
     ftol_abs: float | None = None
     population: int | None = None
     convention: str = "thesis"
+    estimate_sid: bool = False
+    sid_range_mm: float = 100.0
 
     def __post_init__(self):
         for name in ("rotation_range_deg", "translation_range_mm"):
@@ -131,6 +139,8 @@ class RegistrationSettings:
             raise ValueError(f"unknown local algorithm {self.local_algorithm!r}: use one of {', '.join(LOCAL_ALGORITHMS)}")
         if self.global_algorithm is None and self.local_algorithm is None:
             raise ValueError("give a global or a local algorithm (or both)")
+        if not (np.isfinite(self.sid_range_mm) and self.sid_range_mm > 0):
+            raise ValueError(f"sid_range_mm must be positive, got {self.sid_range_mm!r}")
         for name in ("global_max_evals", "local_max_evals", "coarse_size_px"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer")
@@ -151,7 +161,8 @@ _SCENE_KEYS = {
                   "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm", "ftol_rel": "ftol_rel", "ftol_abs": "ftol_abs",
                   "population": "population",
                   "convention": "convention", "objective_options": "objective_options",
-                  "refine_objective": "refine_objective", "antialias": "antialias"},
+                  "refine_objective": "refine_objective", "antialias": "antialias",
+                  "estimate_sid": "estimate_sid", "sid_range_mm": "sid_range_mm"},
 }
 
 
@@ -205,10 +216,12 @@ class Problem:
         Keyword arguments per objective.
     antialias : bool
         "coverage" renders multisampled instead of as binary silhouettes.
+    sid_views : sequence of str
+        Views whose SID offsets (mm) follow the pose in x: ``x[6 + i]`` for ``sid_views[i]``.
     """
 
     def __init__(self, renderer, mesh, fluoroscopes, targets, weights, initial_world_from_mesh, pivot_mm,
-                 options=None, antialias=False):
+                 options=None, antialias=False, sid_views=()):
         self.renderer, self.mesh, self.fluoroscopes, self.targets = renderer, mesh, fluoroscopes, targets
         self.weights, self.options = weights, options or {}
         self.initial, self.pivot = initial_world_from_mesh, pivot_mm
@@ -218,30 +231,42 @@ class Problem:
         sizes = {f.image_size_px for f in fluoroscopes.values()}
         # Views of one size render in one call (tiles of one framebuffer).
         self._groups = [list(fluoroscopes)] if len(sizes) == 1 else [[n] for n in fluoroscopes]
+        self.sid_views = tuple(sid_views)
         self.evaluations = 0
 
-    def renders(self, world_from_mesh) -> dict:
-        out = {name: {} for name in self.fluoroscopes}
+    def views(self, x) -> dict:
+        """The fluoroscopes at search point x (their SIDs moved by ``x[6:]``)."""
+        if not self.sid_views:
+            return self.fluoroscopes
+        views = dict(self.fluoroscopes)
+        for name, offset in zip(self.sid_views, np.asarray(x, dtype=float)[6:]):
+            f = views[name]
+            views[name] = replace(f, source_to_image_mm=f.source_to_image_mm + offset)
+        return views
+
+    def renders(self, world_from_mesh, fluoroscopes=None) -> dict:
+        fluoroscopes = fluoroscopes or self.fluoroscopes
+        out = {name: {} for name in fluoroscopes}
         for kind in self.kinds:
             if kind == "contour":
-                for name, fluoro in self.fluoroscopes.items():
+                for name, fluoro in fluoroscopes.items():
                     out[name][kind] = projected_contour(self._contour, fluoro, world_from_mesh)
                 continue
             render_kind = self._coverage_kind if kind == "coverage" else kind
             for group in self._groups:
-                images = self.renderer.render([self.fluoroscopes[n] for n in group], self.mesh, world_from_mesh,
+                images = self.renderer.render([fluoroscopes[n] for n in group], self.mesh, world_from_mesh,
                                               render_kind)
                 for name, image in zip(group, images):
                     out[name][kind] = image
         return out
 
-    def terms(self, world_from_mesh) -> tuple[float, dict]:
-        return obj.evaluate(self.weights, self.targets, self.renders(world_from_mesh), self.options)
+    def terms(self, world_from_mesh, fluoroscopes=None) -> tuple[float, dict]:
+        return obj.evaluate(self.weights, self.targets, self.renders(world_from_mesh, fluoroscopes), self.options)
 
     def __call__(self, x) -> float:
         self.evaluations += 1
         try:
-            return self.terms(pose_from_x(x, self.initial, self.pivot))[0]
+            return self.terms(pose_from_x(x, self.initial, self.pivot), self.views(x))[0]
         except ValueError as exc:
             if "behind the X-ray source" in str(exc):  # a pose the bounds allow but the geometry does not
                 return math.inf
@@ -271,6 +296,13 @@ class RegistrationResult:
         Best objective so far after each evaluation (all stages in order;
         values of different levels are not comparable).
     restarts : int
+    sid_mm : dict[str, float]
+        With ``estimate_sid``: the fitted SID per perspective view.
+    sid_profiles : dict[str, dict]
+        Per such view: the objective along its SID with the pose fixed
+        (``sid_mm``, ``objective`` lists), the parabola's ``curvature``
+        (objective units per mm^2) and ``uncertainty_mm``, the SID change that
+        raises the objective by 10% of its minimum: how well it is determined.
     """
 
     world_from_mesh: np.ndarray
@@ -285,6 +317,8 @@ class RegistrationResult:
     stages: list
     history: np.ndarray
     restarts: int = 0
+    sid_mm: dict = field(default_factory=dict)
+    sid_profiles: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
@@ -297,6 +331,7 @@ class RegistrationResult:
             "evaluations": self.evaluations,
             "seconds": self.seconds,
             "restarts": self.restarts,
+            **({"sid_mm": self.sid_mm, "sid_profiles": self.sid_profiles} if self.sid_mm else {}),
             "stages": self.stages,
             "history": np.asarray(self.history).tolist(),
         }
@@ -388,15 +423,19 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
     views = {f: {n: v.downsampled(f) for n, v in fluoroscopes.items()} for f in levels}
     pyramid = {f: {n: t.downsampled(f) for n, t in targets.items()} for f in levels}
 
+    sid_views = [n for n, f in fluoroscopes.items() if f.projection == "perspective"] if settings.estimate_sid else []
+
     def problem(level, weights):
         return Problem(renderer, light if level > 1 else mesh, views[level], pyramid[level], weights, T0, pivot,
-                       settings.objective_options, settings.antialias)
+                       settings.objective_options, settings.antialias, sid_views)
 
     search = problem(levels[0], settings.objective)
     refine = {f: problem(f, settings.refine_objective) for f in levels}
-    upper = settings.bounds
+    extra = len(sid_views)
+    upper = np.r_[settings.bounds, [settings.sid_range_mm] * extra]
     lower = -upper
-    xtol = np.r_[[settings.xtol_deg] * 3, [settings.xtol_mm] * 3]
+    x0 = np.r_[x0, np.zeros(extra)]
+    xtol = np.r_[[settings.xtol_deg] * 3, [settings.xtol_mm] * 3, [10 * settings.xtol_mm] * extra]
     stages, history = [], []
     budget = ((settings.global_max_evals if settings.global_algorithm else 0)
               + (settings.local_max_evals * len(levels) if settings.local_algorithm else 0))
@@ -436,20 +475,42 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
             # leaves the shallow local minima of the flattest direction (the rotation
             # about a long bone's axis).
             for level in levels + [1]:
-                step = np.minimum(upper / 4, np.full(6, 0.5 * level))
+                # SID moves the image 1/magnification as much as the bone: ten times the step.
+                step = np.minimum(upper / 4, np.r_[np.full(6, 0.5 * level), np.full(extra, 5.0 * level)])
                 x = run(refine[level], level, settings.local_algorithm, x, settings.local_max_evals,
                         settings.seed + attempt, step).x
         pose = pose_from_x(x, T0, pivot)
-        value, terms = refine[1].terms(pose)
+        value, terms = refine[1].terms(pose, refine[1].views(x))
         if best is None or value < best[0]:
-            best = (value, terms, pose)
+            best = (value, terms, pose, x)
         if settings.restart_threshold is None or best[0] <= settings.restart_threshold:
             break
-    value, terms, pose = best
+    value, terms, pose, x = best
     rotation, translation = pose_parameters(pose, settings.convention, pivot)
+    fitted = refine[1].views(x)
     return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
                               sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
-                              np.asarray(history), attempt)
+                              np.asarray(history), attempt,
+                              sid_mm={n: fitted[n].source_to_image_mm for n in sid_views},
+                              sid_profiles={n: _sid_profile(refine[1], x, 6 + i, lower, upper)
+                                            for i, n in enumerate(sid_views)})
+
+
+def _sid_profile(problem, x, index, lower, upper, half_width_mm: float = 20.0, samples: int = 11) -> dict:
+    """The objective along one SID parameter about the optimum, the others fixed."""
+    offsets = np.linspace(max(lower[index], x[index] - half_width_mm), min(upper[index], x[index] + half_width_mm),
+                          samples)
+    values = []
+    for offset in offsets:
+        xi = np.array(x, dtype=float)
+        xi[index] = offset
+        values.append(problem(xi))
+    values = np.asarray(values)
+    nominal = problem.fluoroscopes[problem.sid_views[index - 6]].source_to_image_mm
+    curvature = float(np.polyfit(offsets - x[index], values, 2)[0])
+    rise = 0.1 * max(float(values.min()), 1e-12)
+    return {"sid_mm": (nominal + offsets).tolist(), "objective": values.tolist(), "curvature": curvature,
+            "uncertainty_mm": float(np.sqrt(rise / curvature)) if curvature > 0 else float("inf")}
 
 
 def targets_from_scene(scene, polarity: str = "dark") -> dict:

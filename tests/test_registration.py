@@ -159,3 +159,25 @@ def test_robust_losses_ignore_outline_the_bone_cannot_explain(renderer, case):
     assert best_shift({"loss": "truncated", "scale_px": 2.0}) <= 0.1
     assert best_shift({"loss": "huber", "scale_px": 1.0}) <= 0.2
     assert best_shift({"loss": "squared"}) >= 0.4
+
+
+def test_unknown_magnification_is_estimated_with_the_pose(renderer, case):
+    from dataclasses import replace
+
+    model, pivot, views, truth, targets, start = case
+    nominal = {n: replace(f, source_to_image_mm=f.source_to_image_mm * s) for (n, f), s in zip(views.items(), (1.05, 0.96))}
+    settings = RegistrationSettings(rotation_range_deg=10, translation_range_mm=10, global_max_evals=600,
+                                    estimate_sid=True, sid_range_mm=80)
+    result = register(model, nominal, targets, start, pivot, settings, renderer)
+    for name, f in views.items():
+        assert result.sid_mm[name] == pytest.approx(f.source_to_image_mm, rel=0.01)
+        profile = result.sid_profiles[name]
+        assert profile["curvature"] > 0 and 0 < profile["uncertainty_mm"] < 10
+        assert np.argmin(profile["objective"]) == len(profile["objective"]) // 2  # the fit is the profile's minimum
+    rotation, translation = _errors(result, truth, pivot)
+    assert rotation < 0.1 and translation < 0.1
+    assert set(result.to_dict()) >= {"sid_mm", "sid_profiles"}
+    wrong = register(model, nominal, targets, start, pivot,
+                     RegistrationSettings(rotation_range_deg=10, translation_range_mm=10, global_max_evals=600,
+                                          restarts=0), renderer)
+    assert _errors(wrong, truth, pivot)[0] > 0.3  # a wrong magnification fails, as the thesis saw
