@@ -89,6 +89,10 @@ class RegistrationSettings:
         the result reports the objective's profile along it.
     sid_range_mm : float
         Half-width of the SID search, mm.
+    second_stage_range : (deg, mm) or None
+        The thesis's two-stage fit: after the first registration, search again
+        around its result within +/- these ranges (e.g. (30, 30)); the better
+        of the two results is kept and both stages are reported.
     """
 
     rotation_range_deg: float | tuple = 20.0
@@ -115,6 +119,7 @@ class RegistrationSettings:
     convention: str = "thesis"
     estimate_sid: bool = False
     sid_range_mm: float = 100.0
+    second_stage_range: tuple | None = None
 
     def __post_init__(self):
         for name in ("rotation_range_deg", "translation_range_mm"):
@@ -139,6 +144,12 @@ class RegistrationSettings:
             raise ValueError(f"unknown local algorithm {self.local_algorithm!r}: use one of {', '.join(LOCAL_ALGORITHMS)}")
         if self.global_algorithm is None and self.local_algorithm is None:
             raise ValueError("give a global or a local algorithm (or both)")
+        if self.second_stage_range is not None:
+            second = np.asarray(self.second_stage_range, dtype=float)
+            if second.shape != (2,) or not np.all(np.isfinite(second)) or np.any(second <= 0):
+                raise ValueError(f"second_stage_range must be two positive numbers (deg, mm), "
+                                 f"got {self.second_stage_range!r}")
+            self.second_stage_range = (float(second[0]), float(second[1]))
         if not (np.isfinite(self.sid_range_mm) and self.sid_range_mm > 0):
             raise ValueError(f"sid_range_mm must be positive, got {self.sid_range_mm!r}")
         for name in ("global_max_evals", "local_max_evals", "coarse_size_px"):
@@ -162,7 +173,8 @@ _SCENE_KEYS = {
                   "population": "population",
                   "convention": "convention", "objective_options": "objective_options",
                   "refine_objective": "refine_objective", "antialias": "antialias",
-                  "estimate_sid": "estimate_sid", "sid_range_mm": "sid_range_mm"},
+                  "estimate_sid": "estimate_sid", "sid_range_mm": "sid_range_mm",
+                  "second_stage_range": "second_stage_range"},
 }
 
 
@@ -408,7 +420,18 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
 
         renderer = Renderer()
     try:
-        return _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail, x0)
+        first = _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail, x0)
+        if settings.second_stage_range is None:
+            return first
+        deg, mm = settings.second_stage_range
+        wider = replace(settings, rotation_range_deg=deg, translation_range_mm=mm, second_stage_range=None)
+        second = _register(mesh, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer, progress,
+                           levels_of_detail, np.zeros(6))
+        best = second if second.objective < first.objective else first
+        return replace(best, evaluations=first.evaluations + second.evaluations,
+                       seconds=first.seconds + second.seconds,
+                       stages=[{**s, "stage": 1} for s in first.stages] + [{**s, "stage": 2} for s in second.stages],
+                       history=np.r_[first.history, second.history])
     finally:
         if own_renderer:
             renderer.close()

@@ -181,3 +181,15 @@ def test_unknown_magnification_is_estimated_with_the_pose(renderer, case):
                      RegistrationSettings(rotation_range_deg=10, translation_range_mm=10, global_max_evals=600,
                                           restarts=0), renderer)
     assert _errors(wrong, truth, pivot)[0] > 0.3  # a wrong magnification fails, as the thesis saw
+
+
+def test_two_stage_fit_searches_again_around_the_first_result(renderer, case):
+    model, pivot, views, truth, targets, start = case
+    settings = RegistrationSettings(rotation_range_deg=3, translation_range_mm=3, global_max_evals=150,
+                                    local_max_evals=60, restarts=0, second_stage_range=(12, 12))
+    result = register(model, views, targets, start, pivot, settings, renderer)
+    assert {s["stage"] for s in result.stages} == {1, 2}
+    assert result.evaluations == sum(s["evaluations"] for s in result.stages) == len(result.history)
+    # The start is ~7 deg / 7 mm off: the first box (+/-3) cannot reach the truth, the second can.
+    rotation, translation = _errors(result, truth, pivot)
+    assert rotation < 0.1 and translation < 0.1
