@@ -1,0 +1,91 @@
+"""DICOM XA images: pixel data, geometry tags, missing tags, orientation."""
+
+import numpy as np
+import pytest
+
+pydicom = pytest.importorskip("pydicom")
+
+from pydicom.dataset import FileDataset, FileMetaDataset  # noqa: E402
+from pydicom.uid import ExplicitVRLittleEndian, generate_uid  # noqa: E402
+
+from drrreg.dicom import read_dicom_fluoroscopy  # noqa: E402
+
+
+def _write(path, pixels, **tags):
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.12.1"  # X-Ray Angiographic Image Storage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = FileDataset(str(path), {}, file_meta=meta, preamble=b"\0" * 128)
+    ds.Modality = "XA"
+    ds.SOPClassUID, ds.SOPInstanceUID = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID
+    pixels = np.asarray(pixels, dtype=np.uint16)
+    if pixels.ndim == 3:
+        ds.NumberOfFrames = pixels.shape[0]
+    ds.Rows, ds.Columns = pixels.shape[-2:]
+    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 12, 11, 0
+    ds.PixelData = pixels.tobytes()
+    for key, value in tags.items():
+        setattr(ds, key, value)
+    ds.save_as(path, enforce_file_format=True)
+    return path
+
+
+GEOMETRY = dict(DistanceSourceToDetector=1100.0, DistanceSourceToPatient=760.0, ImagerPixelSpacing=[0.3, 0.25],
+                PositionerPrimaryAngle=0.0, PositionerSecondaryAngle=0.0)
+
+
+def test_geometry_from_tags(tmp_path):
+    pixels = np.arange(60 * 80).reshape(60, 80) % 4096
+    d = read_dicom_fluoroscopy(_write(tmp_path / "a.dcm", pixels, **GEOMETRY, PatientOrientation=["R", "F"]))
+    np.testing.assert_array_equal(d.image, pixels)
+    f = d.fluoroscope
+    assert f.source_to_image_mm == 1100.0 and f.pixel_spacing_mm == (0.25, 0.3) and f.image_size_px == (80, 60)
+    np.testing.assert_allclose(f.source_position_mm, [0, 760.0, 0], atol=1e-9)  # posterior of the isocentre
+    np.testing.assert_allclose(f.project([[0, 0, 0]]), [f.principal_point_px], atol=1e-9)
+    # The head (+z in LPS) is up in the image, the patient's right (-x) to the right.
+    uv0, up, right = f.project([[0, 0, 0], [0, 0, 10], [-10, 0, 0]])
+    assert up[1] < uv0[1] and right[0] > uv0[0]
+    assert d.missing == [] and not d.flipped_columns
+
+
+def test_orientation_that_mirrors_the_image_is_undone(tmp_path):
+    pixels = np.tile(np.arange(80), (60, 1))
+    d = read_dicom_fluoroscopy(_write(tmp_path / "m.dcm", pixels, **GEOMETRY, PatientOrientation=["L", "F"]))
+    assert d.flipped_columns
+    np.testing.assert_array_equal(d.image, pixels[:, ::-1])
+    # The stored columns ran toward the patient's left; the camera (right-handed, head up)
+    # puts the left at small u, and so does the flipped image: the last stored column is first.
+    uv0, left = d.fluoroscope.project([[0, 0, 0], [10, 0, 0]])
+    assert left[0] < uv0[0] and d.image[0, 0] == pixels[0, -1]
+
+
+@pytest.mark.parametrize("primary, secondary, beam", [(90.0, 0.0, [1, 0, 0]), (-90.0, 0.0, [-1, 0, 0]),
+                                                      (0.0, 30.0, [0, -np.cos(np.pi / 6), 0.5])])
+def test_positioner_angles_turn_the_beam(tmp_path, primary, secondary, beam):
+    tags = {**GEOMETRY, "PositionerPrimaryAngle": primary, "PositionerSecondaryAngle": secondary}
+    f = read_dicom_fluoroscopy(_write(tmp_path / "p.dcm", np.zeros((32, 32)), **tags)).fluoroscope
+    np.testing.assert_allclose(f.world_from_source[:3, 2], beam, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(f.source_position_mm), 760.0)
+
+
+def test_missing_tags_are_reported(tmp_path):
+    d = read_dicom_fluoroscopy(_write(tmp_path / "n.dcm", np.zeros((16, 16)), DistanceSourceToDetector=1000.0))
+    assert d.fluoroscope is None
+    assert set(d.missing) == {"DistanceSourceToPatient", "ImagerPixelSpacing", "PositionerPrimaryAngle",
+                              "PositionerSecondaryAngle", "PatientOrientation"}
+
+
+def test_frames_and_errors(tmp_path):
+    run = np.stack([np.full((8, 8), i) for i in range(3)])
+    path = _write(tmp_path / "run.dcm", run, **GEOMETRY)
+    assert read_dicom_fluoroscopy(path, frame=2).image.max() == 2
+    with pytest.raises(ValueError, match="frame 3 out of range"):
+        read_dicom_fluoroscopy(path, frame=3)
+    with pytest.raises(FileNotFoundError):
+        read_dicom_fluoroscopy(tmp_path / "none.dcm")
+    junk = tmp_path / "junk.dcm"
+    junk.write_bytes(b"not dicom at all")
+    with pytest.raises(ValueError, match="not a readable DICOM"):
+        read_dicom_fluoroscopy(junk)
