@@ -43,7 +43,7 @@ __all__ = [
     "downsample_points",
 ]
 
-_IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
+_IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".dcm")
 
 
 # --------------------------------------------------------------------------
@@ -476,8 +476,9 @@ def read_image(path) -> np.ndarray:
     """Read a grey image as float32, values unscaled.
 
     Supported: PNG (8- or 16-bit, grey, grey+alpha, RGB or RGBA), TIFF (8-
-    or 16-bit integer or 32/64-bit float, single page) and NPY (any real 2-D
-    array or a (h, w, 3|4) colour array).  Values keep their range: an 8-bit
+    or 16-bit integer or 32/64-bit float, single page), NPY (any real 2-D
+    array or a (h, w, 3|4) colour array) and DICOM (first frame, rescaled and
+    oriented as `drrreg.dicom.read_dicom_fluoroscopy` does).  Values keep their range: an 8-bit
     image gives 0..255, a 16-bit one 0..65535.  Colour images become grey by
     the Rec. 709 luminance ``0.2125 R + 0.7154 G + 0.0721 B``; an alpha
     channel is dropped.
@@ -501,6 +502,10 @@ def read_image(path) -> np.ndarray:
     try:
         if suffix == ".npy":
             arr = np.load(p, allow_pickle=False)
+        elif suffix == ".dcm":
+            from .dicom import read_dicom_fluoroscopy
+
+            arr = read_dicom_fluoroscopy(p).image
         elif suffix in (".tif", ".tiff"):
             import tifffile
 

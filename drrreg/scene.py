@@ -20,7 +20,9 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
       "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration
     }
 
-The fluoroscope forms are those of `drrreg.fluoroscope.fluoroscope_from_dict`.
+The fluoroscope forms are those of `drrreg.fluoroscope.fluoroscope_from_dict`,
+plus ``{"dicom": "a.dcm"}``: the geometry of a DICOM image's tags
+(`drrreg.dicom.read_dicom_fluoroscopy`).
 Every error is a `SceneError` naming the file and the key to fix.
 """
 
@@ -146,6 +148,19 @@ def _initial_pose(spec, pivot, where: str) -> np.ndarray:
     raise SceneError(f"{where}: give 'world_from_mesh' (4x4) or 'rotation_deg' and 'translation_mm'")
 
 
+def _fluoroscope(spec, base: Path, where: str):
+    if isinstance(spec, dict) and "dicom" in spec:
+        from .dicom import read_dicom_fluoroscopy
+
+        path = _resolve(base, spec["dicom"], f"{where}.dicom")
+        dicom = read_dicom_fluoroscopy(path)
+        if dicom.fluoroscope is None:
+            raise SceneError(f"{where}.dicom: {path} lacks the geometry tags {', '.join(dicom.missing)}; "
+                             "give the fluoroscope explicitly or calibrate it")
+        return dicom.fluoroscope
+    return fluoroscope_from_dict(spec, "fluoroscope")
+
+
 def _views(specs, base: Path, where: str) -> dict[str, View]:
     if not isinstance(specs, list) or not specs:
         raise SceneError(f"{where}: 'views' must be a non-empty list of views")
@@ -160,9 +175,9 @@ def _views(specs, base: Path, where: str) -> dict[str, View]:
         if "fluoroscope" not in spec:
             raise SceneError(f"{at}: missing key 'fluoroscope'")
         try:
-            fluoro = fluoroscope_from_dict(spec["fluoroscope"], "fluoroscope")
+            fluoro = _fluoroscope(spec["fluoroscope"], base, f"{at}.fluoroscope")
         except ValueError as exc:
-            raise SceneError(f"{at}.{exc}") from None
+            raise SceneError(f"{at}.{exc}" if not str(exc).startswith(at) else str(exc)) from None
         paths = {key: _resolve(base, spec[key], f"{at}.{key}") for key in TARGET_KEYS + ("roi",) if spec.get(key) is not None}
         if sum(key in paths for key in TARGET_KEYS) > 1:
             raise SceneError(f"{at}: give one of 'image', 'mask' or 'contour', not several")

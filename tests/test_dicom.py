@@ -89,3 +89,23 @@ def test_frames_and_errors(tmp_path):
     junk.write_bytes(b"not dicom at all")
     with pytest.raises(ValueError, match="not a readable DICOM"):
         read_dicom_fluoroscopy(junk)
+
+
+def test_scene_views_take_geometry_and_image_from_dicom(tmp_path):
+    from drrreg.features import read_image
+    from drrreg.scene import SceneError, load_scene, write_json
+
+    from conftest import DATA
+
+    pixels = (np.arange(40 * 50).reshape(40, 50) % 4000).astype(np.uint16)
+    _write(tmp_path / "a.dcm", pixels, **GEOMETRY, PatientOrientation=["R", "F"])
+    _write(tmp_path / "b.dcm", pixels, DistanceSourceToDetector=1000.0)
+    view = {"name": "A", "image": "a.dcm", "fluoroscope": {"dicom": "a.dcm"}}
+    scene = {"mesh": str(DATA / "humerus_phantom.stl"), "views": [view],
+             "initial_pose": {"world_from_mesh": np.eye(4).tolist()}}
+    loaded = load_scene(write_json(tmp_path / "s.json", scene))
+    assert loaded.views["A"].fluoroscope.source_to_image_mm == 1100.0
+    np.testing.assert_array_equal(read_image(tmp_path / "a.dcm"), pixels)
+    view["fluoroscope"] = {"dicom": "b.dcm"}
+    with pytest.raises(SceneError, match="lacks the geometry tags.*ImagerPixelSpacing"):
+        load_scene(write_json(tmp_path / "s.json", scene))
