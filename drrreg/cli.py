@@ -183,6 +183,73 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    from . import calibration
+
+    out = Path(args.out)
+    if args.format == "dlt":
+        if args.image_size is None:
+            raise UsageError("calibration needs --image-size W H")
+        fluoro, report = calibration.calibrate_dlt_file(args.file, tuple(args.image_size), args.pixel_spacing)
+        calibration.write_fluoroscope(out, fluoro, report)
+        print(f"calibrated from {report['points_csv']}: reprojection RMS {report['rms_reprojection_px']:.3f} px, "
+              f"SID {report['source_to_image']:.2f} {report['source_to_image_unit']}, principal point "
+              f"({fluoro.principal_point_px[0]:.1f}, {fluoro.principal_point_px[1]:.1f}) px -> {out}")
+        return 0
+    if args.format == "xmalab":
+        if args.image_size is None:
+            raise UsageError("XMALab DLT coefficients need --image-size W H")
+        fluoros = calibration.read_xmalab_dlt(args.file, tuple(args.image_size), args.pixel_spacing or 1.0)
+    else:
+        fluoros = [calibration.read_mayacam(args.file, args.pixel_spacing or 1.0)]
+    names = [f"{out.stem}_{i}{out.suffix}" for i in range(len(fluoros))] if len(fluoros) > 1 else [out.name]
+    for name, fluoro in zip(names, fluoros):
+        calibration.write_fluoroscope(out.with_name(name), fluoro, {"source": str(args.file), "format": args.format})
+    print(f"imported {len(fluoros)} fluoroscope(s) from {args.file}: {', '.join(names)}")
+    return 0
+
+
+def cmd_segment(args) -> int:
+    import cv2
+
+    from .features import outline_contours, read_image, read_mask, write_outline_csv
+    from .overlay import write_overlay
+    from .segmentation import roi_from_box, segment_bone
+
+    image = read_image(args.image)
+    h, w = image.shape
+    if (args.roi is None) == (args.roi_box is None):
+        raise UsageError("give the region of interest as --roi MASK.png or --roi-box U0 V0 U1 V1")
+    roi = read_mask(args.roi) if args.roi is not None else roi_from_box((w, h), args.roi_box)
+    if roi.shape != image.shape:
+        raise UsageError(f"--roi is {roi.shape[1]}x{roi.shape[0]} px but the image is {w}x{h}")
+    mask = segment_bone(image, roi, args.method, args.polarity, args.seed)
+    pieces = outline_contours(mask)
+    write_outline_csv(args.out, max(pieces, key=len))
+    if args.mask:
+        cv2.imwrite(str(args.mask), mask.astype(np.uint8) * 255)
+    if args.overlay:
+        write_overlay(args.overlay, mask, None, image, pieces)
+    print(f"segmented {mask.sum()} px with {args.method}: outline of {len(max(pieces, key=len))} points -> {args.out}")
+    return 0
+
+
+def cmd_study(args) -> int:
+    from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
+
+    cases = thesis_cases(args.poses, args.ranges, args.objectives, args.planes, args.projection)
+    settings = StudySettings() if args.size is None else StudySettings(image_size_px=args.size)
+    result = run_study(args.out, cases, args.runs, args.mesh, settings, args.jobs, args.platform,
+                       progress=not args.quiet)
+    selected = {(c.projection, c.planes, c.objective, c.range_deg_mm, c.pose) for c in cases}
+    rows = [r for r in result.summary if (r["projection"], r["planes"], r["study_objective"],
+                                          float(r["range_deg_mm"]), r["pose"]) in selected]
+    print("\n".join(comparison_lines(rows, read_thesis_errors())))
+    print(f"{result.computed} runs computed in {result.wall_seconds:.0f} s ({result.skipped} already in "
+          f"{Path(args.out) / 'runs.csv'}); report: {Path(args.out) / 'report.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drrreg",
@@ -221,6 +288,35 @@ def build_parser() -> argparse.ArgumentParser:
     platform_option(p)
     p.set_defaults(func=cmd_register)
 
+    p = sub.add_parser("calibrate", help="a fluoroscope from a calibration object, XMALab DLT or Autoscoper MayaCam",
+                       description="dlt: fit P to markers of a 3D calibration object (CSV columns X,Y,Z,u,v; mm, "
+                                   "pixels; >= 6 non-coplanar points) by DLT and reprojection-error refinement, "
+                                   "decompose it into SID, principal point, pixel aspect and pose. xmalab / "
+                                   "mayacam: import those tools' camera files. Writes the scene's fluoroscope form "
+                                   "as JSON with the calibration report.")
+    p.add_argument("format", choices=["dlt", "xmalab", "mayacam"])
+    p.add_argument("file", help="markers CSV (dlt), XMALab DLT coefficients, or a MayaCam file")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), help="image width and height, px")
+    p.add_argument("--pixel-spacing", type=float, metavar="MM",
+                   help="nominal detector pixel spacing along u, mm (gives SID in mm)")
+    p.add_argument("--out", required=True, help="fluoroscope JSON (one per camera: NAME_0.json, ...)")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("segment", help="outline a bone in a fluoroscopic image inside a region of interest",
+                       description="Segment the bone inside the ROI (morphological Chan-Vese, geodesic active "
+                                   "contour or three-class Otsu) and write its outline as CSV (x,y pixels), with "
+                                   "optional mask and overlay pictures to check it.")
+    p.add_argument("image", help="grey image (PNG, TIFF, NPY, DICOM)")
+    p.add_argument("--roi", help="ROI mask image (nonzero inside)")
+    p.add_argument("--roi-box", type=float, nargs=4, metavar=("U0", "V0", "U1", "V1"), help="ROI box, px")
+    p.add_argument("--method", choices=["chan_vese", "geodesic", "otsu"], default="chan_vese")
+    p.add_argument("--polarity", choices=["dark", "bright"], default="dark", help="bone darker or brighter")
+    p.add_argument("--seed", type=float, nargs=2, metavar=("U", "V"), help="a pixel inside the bone")
+    p.add_argument("--out", required=True, help="outline CSV")
+    p.add_argument("--mask", help="also write the mask PNG")
+    p.add_argument("--overlay", help="also write an overlay PNG")
+    p.set_defaults(func=cmd_segment)
+
     p = sub.add_parser("demo", help="the main job on bundled data: render and register the humerus phantom",
                        description="Renders the bundled humerus phantom through a biplane fluoroscope (silhouette, "
                                    "depth, DRR-like images), writes a synthetic registration case from it (masks + "
@@ -231,6 +327,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("study", help="run a published study's protocol and compare with its numbers",
+                       description="Run a study's protocol with drrreg and write its tables beside the published "
+                                   "ones.")
+    studies = p.add_subparsers(dest="study", required=True, metavar="STUDY")
+    p = studies.add_parser("thesis", help="the thesis's idealised-environment tests (Tables 4.1-4.6)",
+                           description="The five poses of the thesis's Table 3.1, search ranges +/-5 and +/-20 "
+                                       "(deg, mm) around the truth, seeded runs from uniform starts, objectives "
+                                       "distance, area, inertia and ncc, dual (XZ + YZ) and single (XZ) plane, "
+                                       "orthographic as the thesis and a perspective twin. Every run is appended "
+                                       "to OUT/runs.csv as it finishes (runs already there are not redone); "
+                                       "errors.csv, report.md and figures/ are written from it at the end.")
+    p.add_argument("--poses", nargs="+", metavar="POSE", help="poses of Table 3.1 (default: all)")
+    p.add_argument("--ranges", nargs="+", type=float, metavar="R", help="search ranges, deg and mm (default: 5 20)")
+    p.add_argument("--objectives", nargs="+", metavar="NAME",
+                   help="distance, area, inertia, ncc (default: all in dual plane, distance in single plane)")
+    p.add_argument("--planes", nargs="+", metavar="PLANES", help="dual, single (default: both)")
+    p.add_argument("--projection", nargs="+", metavar="KIND", help="orthographic, perspective (default: both)")
+    p.add_argument("--runs", type=int, default=20, help="seeded runs per case (default: %(default)s)")
+    p.add_argument("--out", default="thesis-study", help="output folder (default: %(default)s)")
+    p.add_argument("--mesh", default=str(DATA_DIR / "humerus_phantom.stl"),
+                   help="bone mesh, centred at its centroid (default: the bundled humerus phantom)")
+    p.add_argument("--size", type=int, help="image size in pixels (default: 256; the field of view stays 420 mm)")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    platform_option(p)
+    p.set_defaults(func=cmd_study)
     return parser
 
 

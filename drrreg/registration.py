@@ -69,9 +69,11 @@ class RegistrationSettings:
     seed : int
     restarts : int
         Extra global searches allowed when the result is poor.
-    restart_threshold : float or None
+    restart_threshold : float, "auto" or None
         Final objective above which to restart (None: never; 0: always, i.e.
-        a plain multi-start of ``restarts + 1`` global searches keeping the best).
+        a plain multi-start of ``restarts + 1`` global searches keeping the
+        best).  "auto": 0.5 px^2 when the refinement is ``contour_distance``
+        (a converged whole-pixel target gives about 0.1 per view), else None.
     max_seconds : float or None
         Wall-time limit of each stage.
     xtol_deg, xtol_mm : float
@@ -109,7 +111,7 @@ class RegistrationSettings:
     global_faces: int | None = 1000
     seed: int = 0
     restarts: int = 2
-    restart_threshold: float | None = 0.5
+    restart_threshold: float | str | None = "auto"
     max_seconds: float | None = None
     xtol_deg: float = 1e-3
     xtol_mm: float = 1e-3
@@ -132,6 +134,9 @@ class RegistrationSettings:
         if self.refine_objective == "auto":
             outline_only = set(self.objective) <= {"distance", "symmetric_distance"}
             self.refine_objective = {"contour_distance": 1.0} if outline_only else dict(self.objective)
+        if self.restart_threshold == "auto":
+            # 0.5 px^2: several times the floor of whole-pixel targets (~0.1 px^2 a view).
+            self.restart_threshold = 0.5 if set(self.refine_objective) == {"contour_distance"} else None
         if not isinstance(self.refine_objective, dict) or not self.refine_objective:
             raise ValueError("refine_objective must be 'auto' or map objective names to weights")
         for name, weights in (("objective", self.objective), ("refine_objective", self.refine_objective)):

@@ -94,7 +94,9 @@ def segment_bone(image, roi, method: str = "chan_vese", polarity: str = "dark", 
     sub, sub_roi = img[box], roi[box]
     # Three classes (background, overlapping soft tissue or bone, the bone itself):
     # two would lump a neighbouring bone's shadow in with the bone.
-    threshold = filters.threshold_multiotsu(sub[sub_roi], classes=3)[-1]
+    values = sub[sub_roi]
+    threshold = (filters.threshold_multiotsu(values, classes=3)[-1] if len(np.unique(values)) > 2
+                 else filters.threshold_otsu(values))
     if method == "otsu":
         inside = sub > threshold
     elif method == "chan_vese":

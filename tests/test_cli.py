@@ -153,3 +153,38 @@ def test_help_explains_every_command(capsys):
             main([command, "--help"])
         assert exit_info.value.code == 0
         assert "--platform" in capsys.readouterr().out
+
+
+def test_calibrate_dlt_writes_a_fluoroscope_the_scene_accepts(tmp_path, capsys):
+    from drrreg.calibration import calibration_cage
+    from drrreg.fluoroscope import fluoroscope_from_dict
+
+    true = biplane(1100, 760, 0.35, (1024, 1024))["A"]
+    cage = calibration_cage(64)
+    uv = true.project(cage) + np.random.default_rng(0).normal(0, 0.2, (len(cage), 2))
+    points = tmp_path / "points.csv"
+    points.write_text("X,Y,Z,u,v\n" + "".join(f"{x},{y},{z},{u},{v}\n" for (x, y, z), (u, v) in zip(cage, uv)))
+    out = tmp_path / "fluoro.json"
+    assert main(["calibrate", "dlt", str(points), "--image-size", "1024", "1024", "--pixel-spacing", "0.35",
+                 "--out", str(out)]) == 0
+    f = fluoroscope_from_dict(json.loads(out.read_text())["fluoroscope"])
+    assert f.source_to_image_mm == pytest.approx(1100, rel=0.005)
+    assert "reprojection RMS" in capsys.readouterr().out
+    plane = cage[:, 2] == cage[:, 2].min()
+    points.write_text("X,Y,Z,u,v\n" + "".join(f"{x},{y},{z},{u},{v}\n" for (x, y, z), (u, v) in zip(cage[plane], uv[plane])))
+    _fails(["calibrate", "dlt", str(points), "--image-size", "1024", "1024", "--out", str(out)], capsys, "coplanar")
+
+
+def test_segment_writes_an_outline_csv(tmp_path, capsys):
+    from drrreg.features import read_outline_csv
+
+    v, u = np.mgrid[0:120, 0:160]
+    image = np.where((u - 80) ** 2 / 30**2 + (v - 60) ** 2 / 20**2 < 1, 60, 200).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "img.png"), image)
+    out = tmp_path / "outline.csv"
+    assert main(["segment", str(tmp_path / "img.png"), "--roi-box", "30", "20", "130", "100", "--method", "otsu",
+                 "--out", str(out), "--overlay", str(tmp_path / "ov.png")]) == 0
+    outline = read_outline_csv(out)
+    radius = np.hypot((outline[:, 0] - 80) / 30, (outline[:, 1] - 60) / 20)
+    assert np.abs(radius - 1).max() < 0.06 and (tmp_path / "ov.png").exists()
+    _fails(["segment", str(tmp_path / "img.png"), "--out", str(out)], capsys, "--roi")
