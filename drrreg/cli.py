@@ -74,10 +74,20 @@ def _render_views(renderer, fluoroscopes: dict, meshes, poses, kinds, out: Path,
     return written
 
 
+def _scale(text):
+    """A --mesh-scale value: a unit name or a number."""
+    if text is None or text in ("m", "cm", "mm"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise UsageError(f"--mesh-scale must be a number or one of m, cm, mm, got {text!r}") from None
+
+
 def cmd_render(args) -> int:
     from .scene import load_scene
 
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, _scale(args.mesh_scale))
     with _renderer(args.platform) as renderer:
         written = _render_views(renderer, scene.fluoroscopes, scene.mesh, scene.initial_world_from_mesh,
                                 args.kind, Path(args.out))
@@ -140,7 +150,7 @@ def _write_overlays(scene, renderer, world_from_mesh, out: Path) -> None:
 def cmd_register(args) -> int:
     from .scene import load_scene
 
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, _scale(args.mesh_scale))
     with _renderer(args.platform) as renderer:
         result = _register_and_report(scene, renderer, Path(args.out), args.overlay, args.quiet,
                                       seed=args.seed, global_max_evals=args.max_evals)
@@ -262,6 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--platform", choices=PLATFORMS,
                        help="headless GL platform (default: $PYOPENGL_PLATFORM, else EGL if it works, else OSMesa)")
 
+    def scale_option(p):
+        p.add_argument("--mesh-scale", metavar="S",
+                       help="units of the mesh file: m, cm, mm or a factor to mm (overrides the scene's mesh_scale)")
+
     p = sub.add_parser("render", help="render every view of a scene file at its initial pose",
                        description="Render every view of SCENE at its initial pose and write, per view and kind, "
                                    "a PNG (8-bit silhouette, 16-bit depth/drr; scales in renders.json) and a "
@@ -272,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "drr (X-ray path length, mm); several allowed")
     p.add_argument("--out", required=True, help="output folder (created)")
     platform_option(p)
+    scale_option(p)
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("register", help="find the pose of the scene's mesh that matches its images",
@@ -286,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-evals", type=int, help="global-stage evaluation budget (overrides optimizer.max_evals)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
+    scale_option(p)
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("calibrate", help="a fluoroscope from a calibration object, XMALab DLT or Autoscoper MayaCam",

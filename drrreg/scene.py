@@ -185,8 +185,15 @@ def _views(specs, base: Path, where: str) -> dict[str, View]:
     return views
 
 
-def load_scene(path) -> Scene:
+def load_scene(path, mesh_scale=None) -> Scene:
     """Read and validate a scene file; relative paths resolve against its folder.
+
+    Parameters
+    ----------
+    path : str or Path
+    mesh_scale : float or {"m", "cm", "mm"}, optional
+        Units of the mesh file, overriding the scene's ``mesh_scale`` (e.g.
+        "m" or 1000 for an OpenSim mesh in metres).
 
     Raises
     ------
@@ -201,7 +208,8 @@ def load_scene(path) -> Scene:
         raise SceneError(f"{where}: missing key 'mesh' (path of the bone mesh)")
     mesh_path = _resolve(base, doc["mesh"], f"{where}: mesh")
     try:
-        mesh = load_mesh(mesh_path, scale=doc.get("mesh_scale", 1.0), repair=bool(doc.get("repair_mesh", False)))
+        scale = doc.get("mesh_scale", 1.0) if mesh_scale is None else mesh_scale
+        mesh = load_mesh(mesh_path, scale=scale, repair=bool(doc.get("repair_mesh", False)))
     except (OSError, ValueError) as exc:
         raise SceneError(f"{where}: mesh: {exc}") from None
     views = _views(doc.get("views"), base, where)

@@ -188,3 +188,16 @@ def test_segment_writes_an_outline_csv(tmp_path, capsys):
     radius = np.hypot((outline[:, 0] - 80) / 30, (outline[:, 1] - 60) / 20)
     assert np.abs(radius - 1).max() < 0.06 and (tmp_path / "ov.png").exists()
     _fails(["segment", str(tmp_path / "img.png"), "--out", str(out)], capsys, "--roi")
+
+
+def test_mesh_scale_for_meshes_in_metres(tmp_path, humerus, gl_platform):
+    metres = tmp_path / "humerus_m.stl"
+    humerus.copy().apply_scale(0.001).export(metres)
+    scene = write_json(tmp_path / "s.json", scene_dict(metres, biplane(1000, 700, 2.0, (96, 96)), np.eye(4)))
+    assert main(["render", str(scene), "--mesh-scale", "m", "--kind", "drr", "--out", str(tmp_path / "m"),
+                 "--platform", gl_platform]) == 0
+    assert main(["render", str(scene), "--mesh-scale", "1000", "--kind", "drr", "--out", str(tmp_path / "k"),
+                 "--platform", gl_platform]) == 0
+    in_m, in_k = (np.load(tmp_path / d / "A_drr.npy") for d in ("m", "k"))
+    np.testing.assert_allclose(in_m, in_k)
+    assert 20 < in_m.max() < 80
