@@ -68,10 +68,14 @@ def _errors(found, truth, pivot, view=None):
     centre = lambda T: T[:3, :3] @ pivot + T[:3, 3]  # noqa: E731
     d = centre(found) - centre(truth)
     out = {"rotation_deg": geodesic_angle_deg(found, truth), "translation_mm": float(np.linalg.norm(d))}
-    if view is not None:  # split along the beam (out of plane) and across it
+    if view is not None:  # split along the beam (out of plane) and across it (in plane)
+        from scipy.spatial.transform import Rotation
+
         beam = view.world_from_source[:3, 2]
         out["out_of_plane_mm"] = float(abs(d @ beam))
         out["in_plane_mm"] = float(np.linalg.norm(d - (d @ beam) * beam))
+        error = Rotation.from_matrix(found[:3, :3] @ truth[:3, :3].T).as_rotvec(degrees=True)
+        out["in_plane_deg"] = float(abs(error @ beam))  # rotation about the beam
     return out
 
 
@@ -101,7 +105,8 @@ def main(argv=None) -> int:
                          for i, (n, f) in enumerate(views.items())}
             cases = [
                 ("biplane, calibrated", views, targets, {}),
-                ("biplane, SID estimated (nominal +5%/-4%)", uncertain, targets, {"estimate_sid": True}),
+                ("biplane, SID estimated (nominal +5%/-4%)", uncertain, targets,
+                 {"estimate_sid": True, "local_max_evals": 400}),
                 ("biplane, magnification 20% wrong", wrong, targets, {}),
                 ("single plane, calibrated", {"A": views["A"]}, {"A": targets["A"]}, {}),
                 ("single plane, magnification 20% wrong", {"A": wrong["A"]}, {"A": targets["A"]}, {}),
@@ -117,16 +122,17 @@ def main(argv=None) -> int:
                        "evaluations": result.evaluations, "seconds": time.perf_counter() - t0}
                 rows.append(row)
                 print(f"{label:42} seed {seed}: {row['rotation_deg']:.3f} deg {row['translation_mm']:.3f} mm"
-                      + (f" (in-plane {row['in_plane_mm']:.3f}, out-of-plane {row['out_of_plane_mm']:.2f} mm)"
-                         if "in_plane_mm" in row else "")
+                      + (f" (in-plane {row['in_plane_deg']:.3f} deg {row['in_plane_mm']:.3f} mm, out-of-plane "
+                         f"{row['out_of_plane_mm']:.2f} mm)" if "in_plane_mm" in row else "")
                       + (f", SID error {row['sid_error_percent']:.2f}%" if result.sid_mm else "")
                       + f", segmentation IoU {row['segmentation_iou']:.3f}, {row['seconds']:.1f} s", flush=True)
-    print(f"\n{'case':42} {'max deg':>8} {'max mm':>8} {'in-plane':>9} {'SID %':>6}")
+    print(f"\n{'case (max over runs)':42} {'deg':>7} {'mm':>7} {'in-plane deg':>12} {'in-plane mm':>11} {'SID %':>6}")
     for label in dict.fromkeys(r["case"] for r in rows):
         part = [r for r in rows if r["case"] == label]
-        inplane = max((r.get("in_plane_mm", np.nan) for r in part), default=np.nan)
-        print(f"{label:42} {max(r['rotation_deg'] for r in part):8.3f} {max(r['translation_mm'] for r in part):8.3f} "
-              f"{inplane:9.3f} {max(r['sid_error_percent'] for r in part):6.2f}")
+        worst = {k: max(r.get(k, np.nan) for r in part) for k in
+                 ("rotation_deg", "translation_mm", "in_plane_deg", "in_plane_mm", "sid_error_percent")}
+        print(f"{label:42} {worst['rotation_deg']:7.3f} {worst['translation_mm']:7.3f} {worst['in_plane_deg']:12.3f} "
+              f"{worst['in_plane_mm']:11.3f} {worst['sid_error_percent']:6.2f}")
     out = Path(args.csv)
     out.parent.mkdir(parents=True, exist_ok=True)
     with out.open("w", newline="") as f:
