@@ -443,12 +443,15 @@ def world_from_source_looking_at(source_mm, target_mm, up=(0.0, 0.0, 1.0)) -> np
 def single_plane(
     source_to_image_mm=1000.0,
     source_to_isocentre_mm=700.0,
-    pixel_spacing_mm=0.3,
+    pixel_spacing_mm=0.5,
     image_size_px=(1024, 1024),
     isocentre_mm=(0.0, 0.0, 0.0),
     name: str = "A",
 ) -> dict[str, PerspectiveFluoroscope]:
-    """One perspective view looking along world +Y at the isocentre (image: X right, Z up)."""
+    """One perspective view looking along world +Y at the isocentre (image: X right, Z up).
+
+    The defaults see 358 mm at the isocentre: a whole humerus fits.
+    """
     return biplane(source_to_image_mm, source_to_isocentre_mm, pixel_spacing_mm, image_size_px,
                    isocentre_mm=isocentre_mm, names=(name,))
 
@@ -456,7 +459,7 @@ def single_plane(
 def biplane(
     source_to_image_mm=1000.0,
     source_to_isocentre_mm=700.0,
-    pixel_spacing_mm=0.3,
+    pixel_spacing_mm=0.5,
     image_size_px=(1024, 1024),
     inter_beam_angle_deg=90.0,
     isocentre_mm=(0.0, 0.0, 0.0),
@@ -466,7 +469,9 @@ def biplane(
 
     View ``names[0]`` looks along world +Y; each further view is turned by
     `inter_beam_angle_deg` more about world Z (the vertical), so with 90 deg the
-    second looks along -X, as the thesis's XZ and YZ projections.
+    second looks along -X, as the thesis's XZ and YZ projections.  The
+    defaults (SID 1000 mm, isocentre at 700 mm, 1024 px of 0.5 mm) see 358 mm
+    at the isocentre.
     """
     if source_to_isocentre_mm <= 0 or source_to_isocentre_mm >= source_to_image_mm:
         raise ValueError("source_to_isocentre_mm must lie between 0 and source_to_image_mm")

@@ -288,8 +288,9 @@ class Renderer:
 
         Parameters
         ----------
-        fluoroscope : fluoroscope or sequence of fluoroscopes
+        fluoroscope : fluoroscope, sequence of fluoroscopes, or dict name -> fluoroscope
             Several views must share one image size (render separately otherwise).
+            A dict (a rig, as `drrreg.fluoroscope.biplane` makes) gives a dict of images.
         meshes : trimesh.Trimesh or sequence of M meshes
         world_from_mesh : ndarray
             ``(4, 4)`` or a batch ``(B, 4, 4)`` for one mesh; ``(M, 4, 4)`` or
@@ -300,10 +301,14 @@ class Renderer:
 
         Returns
         -------
-        images : ndarray
+        images : ndarray or dict
             Shape ``[B,] [V,] height, width``: the batch axis when a batch of
-            poses was given, the view axis when a sequence of fluoroscopes was.
+            poses was given, the view axis when a sequence of fluoroscopes was;
+            for a dict of views, a dict of ``[B,] height, width`` arrays.
         """
+        if isinstance(fluoroscope, dict):
+            images = self.render(list(fluoroscope.values()), meshes, world_from_mesh, kind, attenuation)
+            return {name: images[..., i, :, :] for i, name in enumerate(fluoroscope)}
         if self._closed:
             raise RuntimeError("this Renderer is closed")
         if kind not in KINDS:

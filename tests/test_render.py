@@ -254,3 +254,14 @@ def test_beer_lambert_polarity():
     np.testing.assert_allclose(beer_lambert(L, 0.1, "bright"), 1 - np.exp([-0.0, -1.0]), rtol=1e-6)
     with pytest.raises(ValueError):
         beer_lambert(L, 0.1, "grey")
+
+
+def test_a_rig_renders_to_a_dict_of_views(renderer, humerus):
+    views = biplane(1000.0, 700.0, 1.8, (128, 128))
+    pose = np.eye(4)
+    images = renderer.render(views, humerus, pose, "silhouette")
+    assert list(images) == ["A", "B"]
+    for name, fluoro in views.items():
+        np.testing.assert_array_equal(images[name], renderer.render(fluoro, humerus, pose, "silhouette"))
+    batch = renderer.render(views, humerus, np.stack([pose, pose]), "silhouette")
+    assert batch["B"].shape == (2, 128, 128)

@@ -1,0 +1,170 @@
+"""Execute every notebook under notebooks/ and check what the examples show.
+
+Each notebook runs top to bottom with nbclient in a fresh kernel of *this*
+interpreter (the venv's Python: a kernel spec written to a temporary folder,
+so a user-wide ``python3`` kernel of another Python cannot shadow it), with
+the working directory set to the notebook's folder and ``PYOPENGL_PLATFORM``
+set from ``DRRREG_TEST_PLATFORM`` (EGL by default) before the kernel starts,
+since PyOpenGL binds its platform when it is first imported.  Notebooks are
+executed in memory: nothing is written back to notebooks/.
+
+``DRRREG_NOTEBOOK_CELL_TIMEOUT`` sets the per-cell timeout in seconds (600).
+"""
+
+import functools
+import json
+import math
+import os
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+
+from jupyter_client.kernelspec import KernelSpecManager
+from jupyter_client.manager import KernelManager
+from nbclient.exceptions import CellControlSignal, DeadKernelError
+
+NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
+NOTEBOOKS = sorted(p for p in NOTEBOOK_DIR.rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
+PLATFORM = os.environ.get("DRRREG_TEST_PLATFORM", "egl")
+CELL_TIMEOUT_S = int(os.environ.get("DRRREG_NOTEBOOK_CELL_TIMEOUT", "600"))
+KERNEL_NAME = "drrreg-test-python"
+ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _kernel_manager(folder: Path) -> KernelManager:
+    """A kernel manager whose only kernel runs ipykernel in this interpreter."""
+    spec_dir = folder / "kernels" / KERNEL_NAME
+    spec_dir.mkdir(parents=True, exist_ok=True)
+    (spec_dir / "kernel.json").write_text(json.dumps({
+        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+        "display_name": f"Python ({sys.executable})",
+        "language": "python",
+    }))
+    specs = KernelSpecManager(kernel_dirs=[str(folder / "kernels")], ensure_native_kernel=False)
+    # The connection file goes there too: no need for a writable ~/.local/share/jupyter/runtime.
+    return KernelManager(kernel_name=KERNEL_NAME, kernel_spec_manager=specs,
+                         connection_file=str(folder / "kernel-connection.json"))
+
+
+@functools.cache
+def _execute(path: Path):
+    """The executed notebook (once per session), or the exception its execution raised."""
+    import tempfile
+
+    nb = nbformat.read(path, as_version=4)
+    env = {**os.environ, "PYOPENGL_PLATFORM": PLATFORM, "PYDEVD_DISABLE_FILE_VALIDATION": "1"}
+    env.pop("MPLBACKEND", None)  # let the kernel use matplotlib-inline
+    with tempfile.TemporaryDirectory(prefix="drrreg-kernels-") as tmp:
+        client = nbclient.NotebookClient(nb, km=_kernel_manager(Path(tmp)), timeout=CELL_TIMEOUT_S,
+                                         resources={"metadata": {"path": str(path.parent)}})
+        try:
+            client.execute(env=env)
+        except (CellControlSignal, DeadKernelError, RuntimeError, TimeoutError) as exc:  # a cell's error, timeouts
+            return exc
+    return nb
+
+
+def _outputs(nb, output_type=None):
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            for out in cell.get("outputs", []):
+                if output_type is None or out.get("output_type") == output_type:
+                    yield cell, out
+
+
+def _stdout(cell) -> str:
+    return "".join(o.get("text", "") for o in cell.get("outputs", [])
+                   if o.get("output_type") == "stream" and o.get("name") == "stdout")
+
+
+def _figures(nb) -> int:
+    return sum("image/png" in out.get("data", {}) for _, out in _outputs(nb, "display_data"))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[str(p.relative_to(NOTEBOOK_DIR)) for p in NOTEBOOKS])
+def test_notebook_executes_without_error(path):
+    nb = _execute(path)
+    if isinstance(nb, Exception):
+        pytest.fail(f"{path.name} failed to execute:\n{ANSI.sub('', str(nb))}", pytrace=False)
+    errors = [out for _, out in _outputs(nb, "error")]
+    assert not errors, f"{path.name}: error outputs: {[e.get('ename') + ': ' + e.get('evalue', '') for e in errors]}"
+    assert all(cell.get("execution_count") for cell in nb.cells if cell.cell_type == "code" and cell.source.strip()), \
+        f"{path.name}: some code cells did not run"
+
+
+# --- notebooks/perspective_vs_orthographic.ipynb --------------------------------------------------
+PVO = NOTEBOOK_DIR / "perspective_vs_orthographic.ipynb"
+
+
+@pytest.fixture(scope="module")
+def pvo():
+    assert PVO in NOTEBOOKS, f"{PVO} is missing"
+    nb = _execute(PVO)
+    if isinstance(nb, Exception):
+        pytest.fail(f"{PVO.name} failed to execute:\n{ANSI.sub('', str(nb))}", pytrace=False)
+    last = next(c for c in reversed(nb.cells) if c.cell_type == "code")
+    lines = [line for line in _stdout(last).splitlines() if line.startswith("SUMMARY ")]
+    assert len(lines) == 1, f"the last cell of {PVO.name} must print one 'SUMMARY {{json}}' line:\n{_stdout(last)}"
+    return nb, json.loads(lines[0][len("SUMMARY "):])
+
+
+def test_perspective_vs_orthographic_draws_its_figures_on_the_test_platform(pvo):
+    nb, _ = pvo
+    first = next(c for c in nb.cells if c.cell_type == "code")
+    assert f"GL platform {PLATFORM}" in _stdout(first), _stdout(first)
+    assert _figures(nb) >= 10, f"expected at least 10 figures, got {_figures(nb)}"
+
+
+def test_orthographic_single_plane_cannot_see_y(pvo):
+    _, s = pvo
+    assert s["ortho_changed_px"] == 0           # identical silhouettes at y and y + 10 mm
+    assert s["ortho_y_profile_range"] < 1e-6    # a flat objective along y
+    planes = s["planes_mae"]
+    y = 4
+    # Single-plane orthographic y error is the luck of the search; a second view or perspective fixes it.
+    assert planes["orthographic, XZ"][y] > 2 * planes["perspective, single"][y]
+    assert planes["orthographic, XZ"][y] > 10 * planes["orthographic, XZ + YZ"][y]
+
+
+def test_perspective_scales_the_image_by_the_magnification(pvo):
+    _, s = pvo
+    assert s["persp_changed_px"] > 0
+    assert s["area_ratio_measured"] == pytest.approx(s["area_ratio_predicted"], rel=5e-3)
+    assert s["area_ratio_predicted"] < 1.0       # moving away from the source shrinks the image
+    assert s["persp_y_profile_range"] > 1e-2
+
+
+def test_perspective_y_error_grows_with_source_distance_and_pixel_size(pvo):
+    _, s = pvo
+    by_sod = s["y_error_vs_sod_mm"]
+    by_pixel = s["y_error_vs_pixel_mm"]
+    sods, pixels = sorted(by_sod, key=float), sorted(by_pixel, key=float)
+    assert by_sod[sods[-1]] > 2 * by_sod[sods[0]]
+    assert by_pixel[pixels[-1]] > 2 * by_pixel[pixels[0]]
+
+
+def test_magnification_correction_reduces_the_orthographic_model_bias(pvo):
+    _, s = pvo
+    mae, objective = s["ortho_model_mae"], s["ortho_model_objective"]
+    raw, corrected, persp = "orthographic, no correction", "orthographic, x SOD/SID", "perspective model"
+    x, z = 3, 5
+    in_plane = {label: mae[label][x] + mae[label][z] for label in (raw, corrected, persp)}
+    assert in_plane[raw] > in_plane[corrected] > 5 * in_plane[persp]
+    assert objective[raw] > 10 * objective[corrected]
+    assert objective[corrected] > objective[persp]
+    # What the correction leaves grows with the bone's tilt along the beam.
+    z_bias = s["corrected_z_bias_vs_tilt_mm"]
+    tilts = sorted(z_bias, key=float)
+    assert abs(z_bias[tilts[-1]]) > 3 * abs(z_bias[tilts[0]])
+
+
+def test_biplane_results_cover_every_angle(pvo):
+    _, s = pvo
+    assert set(s["angle_mae"]) >= {"30", "60", "90", "120"}
+    assert all(len(v) == 6 and all(math.isfinite(e) and e >= 0 for e in v) for v in s["angle_mae"].values())
