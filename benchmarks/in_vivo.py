@@ -113,7 +113,7 @@ def main(argv=None) -> int:
             ]
             for label, fluoros, tg, extra in cases:
                 t0 = time.perf_counter()
-                settings = RegistrationSettings(**SETTINGS, seed=seed, **extra)
+                settings = RegistrationSettings(**{**SETTINGS, "seed": seed, **extra})
                 result = register(model, fluoros, tg, start, pivot, settings, renderer)
                 row = {"case": label, "seed": seed, "segmentation_iou": min(iou[n] for n in tg),
                        **_errors(result.world_from_mesh, truth, pivot, views["A"] if len(tg) == 1 else None),
