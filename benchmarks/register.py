@@ -44,6 +44,7 @@ _state = {}
 
 def _setup(size: int, faces: int):
     from drrreg.fluoroscope import biplane
+    from drrreg.features import attenuation_image
     from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
     from drrreg.objectives import make_target
     from drrreg.pose import world_from_mesh
@@ -58,8 +59,9 @@ def _setup(size: int, faces: int):
     targets = {"mask": {}, "image": {}}
     for name, f in views.items():
         targets["mask"][name] = make_target(f.image_size_px, mask=renderer.render(f, full, truth, "silhouette"))
+        # Raw detector intensity, then its logarithm: the line integral the renders are linear in.
         image = beer_lambert(renderer.render(f, full, truth, "path_length"), 0.04, "dark")
-        targets["image"][name] = make_target(f.image_size_px, image=image, polarity="dark")
+        targets["image"][name] = make_target(f.image_size_px, image=attenuation_image(image), polarity="bright")
     _state.update(model=model, pivot=pivot, views=views, truth=truth, renderer=renderer, targets=targets)
 
 

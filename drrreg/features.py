@@ -39,6 +39,7 @@ __all__ = [
     "read_mask",
     "inertia",
     "segment_inertia",
+    "attenuation_image",
     "downsample_image",
     "downsample_points",
 ]
@@ -623,6 +624,23 @@ def segment_inertia(p0, p1, normalise: bool = True):
 # --------------------------------------------------------------------------
 # pyramids
 # --------------------------------------------------------------------------
+def attenuation_image(intensity, background=None) -> np.ndarray:
+    """Line-integral image ``-log(I / I0)`` of a raw (linear) X-ray intensity image, float32.
+
+    A DRR-like render is linear in the path length while detector intensity
+    falls as ``exp(-mu L)``: correlating the two directly biases the pose.
+    Taking the logarithm makes them linear again (bone bright: compare with
+    ``polarity="bright"``).  `background` is the unattenuated intensity I0
+    (default: the image's maximum).  Images already log-processed by a
+    fluoroscope's display chain need no such step.
+    """
+    img = np.asarray(intensity, dtype=np.float64)
+    i0 = float(np.nanmax(img)) if background is None else float(background)
+    if not i0 > 0:
+        raise ValueError("the intensity image must have positive values (raw detector intensity)")
+    return (-np.log(np.clip(img / i0, 1e-6, None))).astype(np.float32)
+
+
 def downsample_image(img, factor: int) -> np.ndarray:
     """Block mean over ``factor x factor`` pixels (one level of an image pyramid).
 

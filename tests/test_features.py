@@ -339,3 +339,13 @@ def test_downsampling_matches_fluoroscope():
         assert np.allclose(F.downsample_points(fl.project(pts), f), coarse.project(pts))
     # a coarse pixel centre is the mean of its fine pixel centres
     assert np.allclose(F.downsample_points([[0.5, 0.5]], 2), [[0, 0]])
+
+
+def test_attenuation_image_is_linear_in_path_length():
+    from drrreg.features import attenuation_image
+
+    path = np.linspace(0, 60, 50).reshape(5, 10)
+    np.testing.assert_allclose(attenuation_image(1000 * np.exp(-0.04 * path), background=1000), 0.04 * path,
+                               atol=1e-5)
+    with pytest.raises(ValueError, match="positive"):
+        attenuation_image(np.zeros((4, 4)))
