@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from . import objectives as obj
 from .contour import contour_model, projected_contour
+from .mesh import levels_of_detail, mesh_centroid
 from .optimize import GLOBAL_ALGORITHMS, LOCAL_ALGORITHMS, minimize
 from .pose import check_rigid, pose_parameters, rigid
 
@@ -404,8 +405,6 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
     -------
     RegistrationResult
     """
-    from .mesh import levels_of_detail, mesh_centroid
-
     settings = settings or RegistrationSettings()
     T0 = check_rigid(initial_world_from_mesh, "initial world_from_mesh")
     x0 = np.zeros(6) if start_x is None else np.asarray(start_x, dtype=float)
@@ -425,13 +424,13 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
 
         renderer = Renderer()
     try:
-        first = _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail, x0)
+        first = _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0)
         if settings.second_stage_range is None:
             return first
         deg, mm = settings.second_stage_range
         wider = replace(settings, rotation_range_deg=deg, translation_range_mm=mm, second_stage_range=None)
         second = _register(mesh, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer, progress,
-                           levels_of_detail, np.zeros(6))
+                           np.zeros(6))
         best = second if second.objective < first.objective else first
         return replace(best, evaluations=first.evaluations + second.evaluations,
                        seconds=first.seconds + second.seconds,
@@ -442,7 +441,7 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
             renderer.close()
 
 
-def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, levels_of_detail, x0):
+def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0):
     start = time.perf_counter()
     levels = _levels(fluoroscopes, settings.coarse_size_px)
     light = mesh
