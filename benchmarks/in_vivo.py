@@ -69,11 +69,10 @@ def _errors(found, truth, pivot, view=None):
     centre = lambda T: T[:3, :3] @ pivot + T[:3, 3]  # noqa: E731
     d = centre(found) - centre(truth)
     out = {"rotation_deg": geodesic_angle_deg(found, truth), "translation_mm": float(np.linalg.norm(d))}
-    if view is not None:  # split along the ray through the bone (out of plane) and across it (in plane)
+    if view is not None:  # as the thesis: along the central beam (out of plane) and across it (in plane)
         from scipy.spatial.transform import Rotation
 
-        beam = centre(truth) - view.source_position_mm
-        beam /= np.linalg.norm(beam)
+        beam = view.world_from_source[:3, 2]
         out["out_of_plane_mm"] = float(abs(d @ beam))
         out["in_plane_mm"] = float(np.linalg.norm(d - (d @ beam) * beam))
         error = Rotation.from_matrix(found[:3, :3] @ truth[:3, :3].T).as_rotvec(degrees=True)
