@@ -29,12 +29,16 @@ FACES = (1000, 10000, None)  # None: the full phantom
 KINDS = ("silhouette", "coverage", "depth", "path_length")
 
 
-def _time(fn, repeat: int) -> float:
+def _time(fn, repeat: int, blocks: int = 3) -> float:
+    """Seconds per call: the best of `blocks` blocks of `repeat` calls (as timeit), robust to other load."""
     fn()
-    start = time.perf_counter()
-    for _ in range(repeat):
-        fn()
-    return (time.perf_counter() - start) / repeat
+    best = float("inf")
+    for _ in range(blocks):
+        start = time.perf_counter()
+        for _ in range(repeat):
+            fn()
+        best = min(best, (time.perf_counter() - start) / repeat)
+    return best
 
 
 def _cases(quick: bool):
