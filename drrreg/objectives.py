@@ -255,8 +255,8 @@ def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, po
         intensity ``exp(-mu L)`` behind bone) compares the image with
         ``-path_length``, ``"bright"`` (inverted display) with ``+path_length``.
     open_sides : iterable of {"left", "right", "top", "bottom"}, optional
-        Image sides the bone may cross; by default those the target touches
-        (all four for a target with only a grey image).
+        Image sides the bone may cross; by default those the target or its
+        ROI touches (all four for a target with only a grey image).
 
     Returns
     -------
@@ -303,7 +303,8 @@ def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, po
             raise ValueError("image contains NaN or infinite values")
     roi_mask = _roi_mask(roi, size)
     if open_sides is None:
-        sides = _touched_sides(cov)
+        # A segmentation may stop short of the border its ROI reaches: the bone may go on there.
+        sides = _touched_sides(cov) | (_touched_sides(roi_mask) if roi_mask is not None else set())
     else:
         sides = {open_sides} if isinstance(open_sides, str) else set(open_sides)
         if not sides <= set(SIDES):

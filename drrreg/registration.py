@@ -320,7 +320,9 @@ class RegistrationResult:
         Per such view: the objective along its SID with the pose fixed
         (``sid_mm``, ``objective`` lists), the parabola's ``curvature``
         (objective units per mm^2) and ``uncertainty_mm``, the SID change that
-        raises the objective by 10% of its minimum: how well it is determined.
+        raises the objective by 10% of its minimum: a measure of how flat the
+        objective is along the SID (it scales with the objective's floor), not
+        a standard error.
     """
 
     world_from_mesh: np.ndarray

@@ -54,7 +54,7 @@ def _normalised(image, roi) -> np.ndarray:
 
 
 def segment_bone(image, roi, method: str = "chan_vese", polarity: str = "dark", seed_uv=None,
-                 iterations: int = 60, smoothing: int = 2) -> np.ndarray:
+                 iterations: int = 150, smoothing: int = 2) -> np.ndarray:
     """Mask of the bone inside `roi`.
 
     Parameters

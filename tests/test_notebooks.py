@@ -168,3 +168,47 @@ def test_biplane_results_cover_every_angle(pvo):
     _, s = pvo
     assert set(s["angle_mae"]) >= {"30", "60", "90", "120"}
     assert all(len(v) == 6 and all(math.isfinite(e) and e >= 0 for e in v) for v in s["angle_mae"].values())
+
+
+# --- notebooks/calibrated_in_vivo_fitting.ipynb ---------------------------------------------------
+CVF = NOTEBOOK_DIR / "calibrated_in_vivo_fitting.ipynb"
+
+
+@pytest.fixture(scope="module")
+def cvf():
+    assert CVF in NOTEBOOKS, f"{CVF} is missing"
+    nb = _execute(CVF)
+    if isinstance(nb, Exception):
+        pytest.fail(f"{CVF.name} failed to execute:\n{ANSI.sub('', str(nb))}", pytrace=False)
+    last = next(c for c in reversed(nb.cells) if c.cell_type == "code")
+    lines = [line for line in _stdout(last).splitlines() if line.startswith("SUMMARY ")]
+    assert len(lines) == 1, f"the last cell of {CVF.name} must print one 'SUMMARY {{json}}' line:\n{_stdout(last)}"
+    return nb, json.loads(lines[0][len("SUMMARY "):])
+
+
+def test_calibrated_in_vivo_fitting_calibrates_and_segments(cvf):
+    nb, s = cvf
+    first = next(c for c in nb.cells if c.cell_type == "code")
+    assert f"GL platform {PLATFORM}" in _stdout(first), _stdout(first)
+    assert _figures(nb) >= 7, f"expected at least 7 figures, got {_figures(nb)}"
+    for view, c in s["calibration"].items():
+        assert c["undistortion_rms_px"] < 0.1, view          # the bead plate recovers the intensifier
+        assert c["dlt_rms_px"] < 0.6, view                   # about the 0.2 px marker noise
+        assert c["raw_dlt_rms_px"] > c["dlt_rms_px"], view   # a pinhole cannot absorb the distortion
+        assert abs(c["sid_error_percent"]) < 1.0, view
+    assert all(iou > 0.6 for run in s["segmentation_iou"] for iou in run.values()), s["segmentation_iou"]
+
+
+def test_calibration_beats_a_wrong_magnification_and_estimation_recovers_the_sid(cvf):
+    _, s = cvf
+    mean = s["mean_errors"]
+    calibrated, wrong, estimated = mean["calibrated"], mean["magnification 20% wrong"], mean["SID estimated"]
+    for key in ("rotation_deg", "translation_mm"):
+        assert wrong[key] > 3 * calibrated[key], (key, mean)
+        assert wrong[key] > 2 * estimated[key], (key, mean)
+    assert calibrated["rotation_deg"] < 3.0 and calibrated["translation_mm"] < 1.5, calibrated
+    for view, fitted in s["sid_estimated_mm"].items():
+        true, nominal = s["sid_true_mm"][view], s["sid_nominal_mm"][view]
+        for sid in fitted:
+            assert abs(sid / true - 1) < 0.02, (view, sid)                # within 2% (started 4-5% off)
+            assert abs(sid - true) < 0.5 * abs(nominal - true), (view, sid, nominal)

@@ -388,3 +388,21 @@ def test_bad_inputs_raise_clear_errors(truth, drr):
         O.make_target(SIZE, image=drr, roi=(500, 500, 600, 600))
     with pytest.raises(ValueError, match="open_sides"):
         O.make_target(SIZE, mask=truth, open_sides=["up"])
+
+
+def test_sides_the_roi_reaches_are_open():
+    # A segmentation that stops 3 px short of the border its ROI reaches: the bone goes on there.
+    bone = np.zeros((64, 64), bool)
+    bone[20:, 25:40] = True
+    seg = bone.copy()
+    seg[-3:] = False
+    roi = np.zeros((64, 64), bool)
+    roi[10:, 15:50] = True
+    image = np.where(bone, 0.3, 1.0).astype(np.float32)
+    path = np.where(bone, 20.0, 0.0).astype(np.float32)
+    closed = O.make_target((64, 64), mask=seg, image=image)
+    assert O.distance(closed, bone.astype(np.float32)) > 1000  # a penalty: the render leaves the view
+    t = O.make_target((64, 64), mask=seg, image=image, roi=roi)
+    assert "bottom" in t.open_sides
+    assert O.distance(t, bone.astype(np.float32)) < 1.0
+    assert O.gradient_correlation(t, path) < 0.1
