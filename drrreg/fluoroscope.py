@@ -549,7 +549,7 @@ def fluoroscope_from_dict(d: dict, where: str = "fluoroscope") -> Fluoroscope:
             return OrthographicFluoroscope(
                 _get(d, "pixel_spacing_mm", where), _get(d, "image_size_px", where),
                 d.get("world_from_detector", np.eye(4)), d.get("principal_point_px"))
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         msg = str(exc)
         raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from None
     raise ValueError(f"{where}: unknown projection {kind!r}: use 'perspective' or 'orthographic'")

@@ -78,7 +78,7 @@ def _scale_factor(scale) -> float:
         return UNITS_MM[key]
     try:
         factor = float(scale)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"scale must be a positive number or a unit name {sorted(UNITS_MM)}, got {scale!r}") from None
     if not np.isfinite(factor) or factor <= 0:
         raise ValueError(

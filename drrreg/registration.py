@@ -159,8 +159,14 @@ class RegistrationSettings:
         if not (np.isfinite(self.sid_range_mm) and self.sid_range_mm > 0):
             raise ValueError(f"sid_range_mm must be positive, got {self.sid_range_mm!r}")
         for name in ("global_max_evals", "local_max_evals", "coarse_size_px"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be a positive integer")
+            value = getattr(self, name)
+            try:
+                whole = int(value) == value and int(value) >= 1
+            except (TypeError, ValueError, OverflowError):
+                whole = False
+            if not whole:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            setattr(self, name, int(value))
 
     @property
     def bounds(self) -> np.ndarray:
@@ -203,7 +209,7 @@ def settings_from_scene(settings: dict, where: str = "scene", **overrides) -> Re
     kwargs.update({k: v for k, v in overrides.items() if v is not None})
     try:
         return RegistrationSettings(**kwargs)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ValueError(f"{where}: {exc}") from None
 
 

@@ -128,7 +128,10 @@ def _pivot(spec, mesh, where: str) -> np.ndarray:
         return mesh_centroid(mesh)
     if spec == "origin":
         return np.zeros(3)
-    arr = np.asarray(spec, dtype=float) if isinstance(spec, (list, tuple)) else None
+    try:
+        arr = np.asarray(spec, dtype=float) if isinstance(spec, (list, tuple)) else None
+    except (TypeError, ValueError, OverflowError):
+        arr = None
     if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr)):
         raise SceneError(f"{where}: pivot must be 'centroid', 'origin' or three numbers (mm, mesh frame)")
     return arr
@@ -143,7 +146,7 @@ def _initial_pose(spec, pivot, where: str) -> np.ndarray:
         if "rotation_deg" in spec or "translation_mm" in spec:
             return world_from_mesh(spec.get("rotation_deg", [0, 0, 0]), spec.get("translation_mm", [0, 0, 0]),
                                    spec.get("convention", "thesis"), pivot)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise SceneError(f"{where}: {exc}") from None
     raise SceneError(f"{where}: give 'world_from_mesh' (4x4) or 'rotation_deg' and 'translation_mm'")
 
