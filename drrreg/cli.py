@@ -260,6 +260,58 @@ def cmd_study(args) -> int:
     return 0
 
 
+def cmd_track(args) -> int:
+    from .track import FLAGS, load_sequence, smooth_poses, track, write_overlays, write_poses
+
+    if args.smooth is not None and (args.smooth < 3 or args.smooth % 2 == 0):
+        raise UsageError(f"--smooth must be an odd number of frames >= 3, got {args.smooth}")
+    sequence = load_sequence(args.sequence)
+    out = Path(args.out)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(unit="frame", file=sys.stderr, leave=False)
+
+    def progress(done, total):
+        bar.total = total
+        bar.update(done - bar.n)
+
+    with _renderer(args.platform) as renderer:
+        try:
+            result = track(sequence, out, renderer, progress if bar is not None else None)
+        finally:
+            if bar is not None:
+                bar.close()
+        sheet = write_overlays(sequence, result.rows, Path(args.overlay), renderer) if args.overlay else None
+    counts = ", ".join(f"{len(result.frames_with(flag))} {flag}" for flag in FLAGS)
+    rate = result.computed / result.seconds if result.seconds > 0 else 0.0
+    print(f"tracked {result.computed} frame(s) of {len(sequence.bones)} bone(s) in {result.seconds:.1f} s "
+          f"({rate:.2f} frames/s; {result.resumed} already in {out}): {counts} -> {out}")
+    for flag in FLAGS[1:]:
+        if result.frames_with(flag):
+            print(f"{flag}: frames {' '.join(map(str, result.frames_with(flag)))}")
+    if args.smooth:
+        smoothed = out.with_name(f"{out.stem}_smoothed{out.suffix}")
+        write_poses(smoothed, smooth_poses(result.rows, {b.name: b.pivot_mm for b in sequence.bones}, args.smooth))
+        print(f"smoothed over {args.smooth} frames -> {smoothed}")
+    if sheet is not None:
+        print(f"overlays and contact sheet -> {sheet}")
+    return 0
+
+
+def cmd_batch(args) -> int:
+    from .batch import run_batch
+
+    summary = run_batch(args.manifest, args.out, args.scheduler, args.jobs, args.platform,
+                        progress=None if args.quiet else lambda e: print(f"{e['status']}: {e['path']}",
+                                                                       file=sys.stderr))
+    failed = [e for e in summary["entries"] if e["status"] == "error"]
+    print(f"{len(summary['entries']) - len(failed)} of {len(summary['entries'])} entries done, {len(failed)} failed, "
+          f"in {summary['seconds']:.1f} s ({args.scheduler}) -> {Path(args.out) / 'batch.json'}")
+    return 1 if failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drrreg",
@@ -370,6 +422,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("track", help="track bones through a fluoroscopy sequence, frame by frame",
+                       description="Track every frame of SEQUENCE (a JSON file: bones with meshes and the first "
+                                   "frame's pose, views with fluoroscopes and frame files; see drrreg.track): a "
+                                   "narrow local search from a constant-velocity prediction, the global search "
+                                   "where the fit is poor. Appends one CSV row per frame and bone (4x4 pose, 6-DOF "
+                                   "thesis pose about the centroid, objective, evaluations, seconds, flag ok / "
+                                   "global_fallback / poor / missing_frame) as each frame finishes; rerun to "
+                                   "resume an interrupted run.")
+    p.add_argument("sequence", help="sequence file (JSON)")
+    p.add_argument("--out", required=True, help="poses CSV (resumed if it exists)")
+    p.add_argument("--overlay", metavar="DIR", help="write per-frame overlays and contact_sheet.png into DIR")
+    p.add_argument("--smooth", type=int, metavar="N",
+                   help="also write OUT_smoothed.csv: a quadratic Savitzky-Golay fit over N frames (odd)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    platform_option(p)
+    p.set_defaults(func=cmd_track)
+
+    p = sub.add_parser("batch", help="register or track every file of a manifest, locally or on a Dask cluster",
+                       description="Run every scene (registration) and sequence (tracking) file of MANIFEST (a "
+                                   "JSON list of paths) in worker processes that each keep one renderer; write "
+                                   "OUT/NAME.json or OUT/NAME.csv per entry and OUT/batch.json. Rerun to resume.")
+    p.add_argument("manifest", help="JSON list of scene or sequence files, relative to the manifest")
+    p.add_argument("--scheduler", default="local",
+                   help="'local' (a process pool, default) or a Dask scheduler address such as tcp://host:8786 "
+                        "(workers need drrreg and the same file paths)")
+    p.add_argument("--jobs", type=int, help="local worker processes (default: the CPU count)")
+    p.add_argument("--out", required=True, help="output folder (created)")
+    p.add_argument("--quiet", action="store_true", help="no line per finished entry")
+    platform_option(p)
+    p.set_defaults(func=cmd_batch)
     return parser
 
 

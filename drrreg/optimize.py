@@ -55,6 +55,10 @@ class StageResult:
     history: np.ndarray = field(repr=False)
 
 
+def _released(x, grad) -> float:
+    return 0.0
+
+
 def _algorithm(name: str) -> int:
     known = GLOBAL_ALGORITHMS + LOCAL_ALGORITHMS
     if name not in known:
@@ -174,6 +178,11 @@ def minimize(
         status = "roundoff limited"
     except (nlopt.ForcedStop, SystemError):
         status = "stopped"
+    finally:
+        # The callback refers to `opt` (force_stop) and nlopt's C++ side to the callback: a
+        # cycle the garbage collector cannot see.  Replacing the callback breaks it, so that
+        # the objective (renders, targets, meshes) is freed.
+        opt.set_min_objective(_released)
     seconds = time.perf_counter() - start
     if failure:
         raise failure[0]

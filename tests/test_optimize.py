@@ -66,3 +66,19 @@ def test_unknown_algorithm_and_budget():
         minimize(quadratic, [-1] * 3, [1] * 3, [0] * 3, "GA_MATLAB", 10)
     with pytest.raises(ValueError, match="max_evals"):
         minimize(quadratic, [-1] * 3, [1] * 3, [0] * 3, "LN_BOBYQA", 0)
+
+
+def test_the_objective_is_released_after_the_run():
+    import gc
+    import weakref
+
+    class Objective:
+        def __call__(self, x):
+            return quadratic(x)
+
+    fun = Objective()
+    alive = weakref.ref(fun)
+    minimize(fun, [-1] * 3, [1] * 3, [0] * 3, "LN_BOBYQA", 20)
+    del fun
+    gc.collect()
+    assert alive() is None

@@ -1,0 +1,927 @@
+"""Tracking a bone (or several) through a whole fluoroscopy sequence.
+
+Every frame k starts from a constant-velocity prediction of the pose, on
+SE(3), from the last two tracked frames a < b::
+
+    T_pred = T_b (T_a^-1 T_b)^s,    s = (k - b) / (b - a)
+
+which is ``T_k-1 (T_k-2^-1 T_k-1)`` without gaps (a fractional power,
+through the matrix logarithm, across missing frames), and runs a narrow local search around it (`TrackingSettings`:
++/-5 deg / mm, the local algorithm only, at full or half resolution).  When
+the fit is poor (objective above ``fallback_threshold``) the frame is
+registered again with the global search of the file's "search", "objective"
+and "optimizer" sections, centred on the prediction.  The first frame is
+predicted by the initial pose, the second by the first frame's pose.  Poses
+flagged ``poor`` or missing do not feed the prediction.
+
+Sequence file (JSON)::
+
+    {
+      "bones": [                                  # one entry per bone: its own mesh and pose
+        {"name": "humerus", "mesh": "humerus.stl", "mesh_scale": 1.0,
+         "initial_pose": {"world_from_mesh": 4x4}}      # of the first frame; or rotation_deg +
+      ],                                                # translation_mm (+ convention), about the centroid
+      "views": [
+        {"name": "A", "fluoroscope": {...},       # as in scene files (drrreg.scene)
+         "frames": "A/mask_*.png",                # glob (sorted; frame number = last number in the
+                                                  # file name), or a list of paths (frame = index);
+                                                  # with several bones: {"humerus": ..., "scapula": ...}
+         "roi": "A_roi.png"}                      # optional fixed region of interest
+      ],
+      "frame_type": "mask",                       # the frame files: mask, contour (CSV) or image (grey)
+      "polarity": "dark",                         # of grey images
+      "tracking": {"rotation_deg": 5, "translation_mm": 5, "downsample": 1, "max_evals": 200,
+                   "xtol_deg": 0.001, "xtol_mm": 0.001, "fallback_threshold": null,
+                   "mask_others": false, "mask_margin_px": 5},
+      "search": {...}, "objective": {...}, "optimizer": {...},   # the global fallback, as in scenes
+      "truth": {...}                              # optional, ignored (synthetic sequences' true poses)
+    }
+
+Paths are relative to the sequence file.  A frame number missing from one
+view's files, or a file that cannot be read, makes a ``missing_frame`` row.
+
+Output CSV, one row per frame and bone (`COLUMNS`): ``frame, bone``, the
+4x4 ``world_from_mesh`` row by row (``T00 .. T33``), the 6-DOF pose in the
+thesis convention about the mesh centroid (``alpha_deg, beta_deg, gamma_deg``
+about X, Y, Z; ``x_mm, y_mm, z_mm``: the centroid's displacement), the final
+``objective`` of the search that gave the pose (px^2 of ``contour_distance``
+at that search's resolution, summed over the views), the ``evaluations`` and
+``seconds`` of all searches of the frame, and ``flag``: ``ok`` (the narrow
+search fits), ``global_fallback`` (the global search was needed and fits),
+``poor`` (neither fits; the global search's pose is written) or
+``missing_frame`` (no pose).  Each frame's rows are appended in one write,
+flushed and fsync'ed: an interrupted run loses at most the frame in
+progress, and a rerun skips the frames already in the file (their poses feed
+the prediction), so it writes the same poses as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import math
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .scene import SceneError, _initial_pose, _resolve, _views, write_json
+
+__all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "FLAGS", "TrackingSettings", "Bone", "Sequence", "TrackResult",
+           "load_sequence", "predict_pose", "track", "read_poses", "write_poses", "smooth_poses",
+           "write_overlays", "write_synthetic_sequence"]
+
+FLAGS = ("ok", "global_fallback", "poor", "missing_frame")
+GOOD_FLAGS = ("ok", "global_fallback")  # frames whose poses feed the prediction and the smoothing
+POSE_COLUMNS = [f"T{i}{j}" for i in range(4) for j in range(4)]
+DOF_COLUMNS = ["alpha_deg", "beta_deg", "gamma_deg", "x_mm", "y_mm", "z_mm"]
+COLUMNS = ["frame", "bone", *POSE_COLUMNS, *DOF_COLUMNS, "objective", "evaluations", "seconds", "flag"]
+FRAME_TYPES = ("mask", "contour", "image")
+
+#: Default fallback threshold per view, px^2 of contour_distance (a converged fit of whole-pixel masks gives ~0.1).
+THRESHOLD_PER_VIEW = 0.25
+
+_SEQUENCE_KEYS = {"bones", "views", "frame_type", "polarity", "tracking", "search", "objective", "optimizer", "truth"}
+_BONE_KEYS = {"name", "mesh", "mesh_scale", "repair_mesh", "initial_pose"}
+_VIEW_KEYS = {"name", "fluoroscope", "frames", "roi"}
+
+
+@dataclass
+class TrackingSettings:
+    """The narrow local search of each frame; the sequence file's "tracking" section.
+
+    Attributes
+    ----------
+    rotation_range_deg, translation_range_mm : float
+        Half-widths of the search box around the predicted pose.
+    downsample : int
+        1: search at full resolution; 2: at half resolution (faster, coarser).
+    max_evals : int
+        Evaluation budget of each local stage.
+    xtol_deg, xtol_mm : float
+        The local search stops when its steps are below these.
+    fallback_threshold : float or None
+        Objective above which the global search runs (px^2 of the tracking
+        resolution for ``contour_distance``); None: 0.25 px^2 per view.
+    mask_others : bool
+        With several bones: leave out of each bone's comparison the pixels
+        that the other bones' renders cover (their poses of this frame, or
+        predicted), grown by `mask_margin_px`.
+    mask_margin_px : int
+    """
+
+    rotation_range_deg: float = 5.0
+    translation_range_mm: float = 5.0
+    downsample: int = 1
+    max_evals: int = 200
+    xtol_deg: float = 1e-3
+    xtol_mm: float = 1e-3
+    fallback_threshold: float | None = None
+    mask_others: bool = False
+    mask_margin_px: int = 5
+
+    def __post_init__(self):
+        for name in ("rotation_range_deg", "translation_range_mm", "xtol_deg", "xtol_mm"):
+            value = getattr(self, name)
+            if not _positive_number(value):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        for name, low in (("downsample", 1), ("max_evals", 1), ("mask_margin_px", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be a whole number >= {low}, got {value!r}")
+        if self.fallback_threshold is not None and not _positive_number(self.fallback_threshold):
+            raise ValueError(f"fallback_threshold must be a positive number or null, got {self.fallback_threshold!r}")
+        if not isinstance(self.mask_others, bool):
+            raise ValueError(f"mask_others must be true or false, got {self.mask_others!r}")
+
+
+def _positive_number(value) -> bool:
+    """Whether `value` is a finite number > 0 (not a bool, not an integer beyond float range)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value) and value > 0
+    except OverflowError:
+        return False
+
+
+_TRACKING_KEYS = {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm",
+                  "downsample": "downsample", "max_evals": "max_evals", "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm",
+                  "fallback_threshold": "fallback_threshold", "mask_others": "mask_others",
+                  "mask_margin_px": "mask_margin_px"}
+
+
+@dataclass
+class Bone:
+    """One tracked bone of a sequence.
+
+    Attributes
+    ----------
+    name : str
+    mesh_path : Path
+    mesh : trimesh.Trimesh
+        Loaded, validated, scaled to mm.
+    pivot_mm : ndarray (3,)
+        The mesh centroid: centre of the search's rotations and of the CSV's 6-DOF pose.
+    initial_world_from_mesh : ndarray (4, 4)
+        Pose of the first frame.
+    frames : dict[str, dict[int, Path]]
+        Per view, frame number -> file.
+    """
+
+    name: str
+    mesh_path: Path
+    mesh: object
+    pivot_mm: np.ndarray
+    initial_world_from_mesh: np.ndarray
+    frames: dict
+
+
+@dataclass
+class Sequence:
+    """A parsed sequence file.
+
+    Attributes
+    ----------
+    path : Path
+    fluoroscopes : dict[str, fluoroscope]
+    rois : dict[str, ndarray or None]
+        Fixed region of interest per view.
+    bones : list[Bone]
+    frames : list[int]
+        Frame numbers, sorted: every number any view has a file for.
+    frame_type : {"mask", "contour", "image"}
+    polarity : str
+    tracking : TrackingSettings
+    settings : drrreg.registration.RegistrationSettings
+        The global fallback search.
+    """
+
+    path: Path
+    fluoroscopes: dict
+    rois: dict
+    bones: list
+    frames: list
+    frame_type: str
+    polarity: str
+    tracking: TrackingSettings
+    settings: object
+
+    @property
+    def threshold(self) -> float:
+        """Objective above which a frame falls back to the global search."""
+        t = self.tracking.fallback_threshold
+        return THRESHOLD_PER_VIEW * len(self.fluoroscopes) if t is None else float(t)
+
+
+@dataclass
+class TrackResult:
+    """Outcome of `track`.
+
+    Attributes
+    ----------
+    rows : list[dict]
+        Every row of the CSV (earlier runs' too), by frame then bone; values
+        parsed (pose columns NaN for missing frames).
+    computed, resumed : int
+        Frames tracked by this call, and frames found already in the CSV.
+    seconds : float
+        Wall time of this call.
+    """
+
+    rows: list
+    computed: int
+    resumed: int
+    seconds: float
+
+    def frames_with(self, flag: str) -> list[int]:
+        """Sorted frame numbers with at least one bone flagged `flag`."""
+        return sorted({r["frame"] for r in self.rows if r["flag"] == flag})
+
+
+class FrameError(ValueError):
+    """A frame file that is missing or cannot be read."""
+
+
+# --------------------------------------------------------------------------
+# sequence files
+# --------------------------------------------------------------------------
+def _read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise SceneError(f"{path}: sequence file not found")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise SceneError(f"{path}: a sequence file must be an object with keys 'bones' and 'views'")
+    return doc
+
+
+def _frame_number(path: str, where: str) -> int:
+    numbers = re.findall(r"\d+", Path(path).stem)
+    if not numbers:
+        raise SceneError(f"{where}: {path} has no frame number in its name (e.g. mask_012.png); "
+                         "name the files with numbers or list them in order")
+    return int(numbers[-1])
+
+
+def _frame_files(spec, base: Path, where: str) -> dict[int, Path]:
+    """Frame number -> path, from a glob pattern or a list of paths."""
+    if isinstance(spec, str) and spec:
+        pattern = spec if Path(spec).is_absolute() else os.path.join(glob.escape(str(base)), spec)
+        matches = sorted(glob.glob(pattern))
+        if not matches:
+            raise SceneError(f"{where}: no file matches {spec!r} (relative to {base})")
+        files = {}
+        for m in matches:
+            number = _frame_number(m, where)
+            if number in files:
+                raise SceneError(f"{where}: {files[number].name} and {Path(m).name} have the same frame number "
+                                 f"{number}")
+            files[number] = Path(m)
+        return files
+    if isinstance(spec, list) and spec:
+        return {i: _resolve(base, p, f"{where}[{i}]", must_exist=False) for i, p in enumerate(spec)}
+    raise SceneError(f"{where}: give a glob pattern such as 'A/mask_*.png' or a list of file paths")
+
+
+def _check_keys(spec, known: set, where: str) -> None:
+    if not isinstance(spec, dict):
+        raise SceneError(f"{where}: must be an object")
+    unknown = sorted(set(spec) - known)
+    if unknown:
+        raise SceneError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
+
+
+def _bone(spec, index: int, base: Path, where: str):
+    """(name, mesh path, mesh, centroid, initial pose) of a "bones" entry."""
+    from .mesh import load_mesh, mesh_centroid
+
+    at = f"{where}: bones[{index}]"
+    _check_keys(spec, _BONE_KEYS, at)
+    name = spec.get("name", f"bone{index}")
+    if not isinstance(name, str) or not name or "," in name:
+        raise SceneError(f"{at}.name: must be a non-empty string without commas")
+    if "mesh" not in spec:
+        raise SceneError(f"{at}: missing key 'mesh' (path of the bone mesh)")
+    mesh_path = _resolve(base, spec["mesh"], f"{at}.mesh")
+    try:
+        mesh = load_mesh(mesh_path, scale=spec.get("mesh_scale", 1.0), repair=bool(spec.get("repair_mesh", False)))
+    except (OSError, ValueError) as exc:
+        raise SceneError(f"{at}.mesh: {exc}") from None
+    pivot = mesh_centroid(mesh)
+    if "initial_pose" not in spec:
+        raise SceneError(f"{at}: missing key 'initial_pose' (the pose of the first frame)")
+    return name, mesh_path, mesh, pivot, _initial_pose(spec["initial_pose"], pivot, f"{at}.initial_pose")
+
+
+def _tracking(spec, where: str) -> TrackingSettings:
+    spec = {} if spec is None else spec
+    _check_keys(spec, set(_TRACKING_KEYS), f"{where}: tracking")
+    try:
+        return TrackingSettings(**{_TRACKING_KEYS[k]: v for k, v in spec.items()})
+    except ValueError as exc:
+        raise SceneError(f"{where}: tracking: {exc}") from None
+
+
+def load_sequence(path) -> Sequence:
+    """Read and validate a sequence file (see the module docstring).
+
+    Raises
+    ------
+    SceneError
+        On a missing key, a wrong value, a missing mesh or an empty frame
+        pattern, naming the file and the key.  Frame files themselves are
+        read while tracking (a bad one is a ``missing_frame``).
+    """
+    from . import objectives as obj
+    from .features import read_mask
+    from .registration import settings_from_scene
+
+    path = Path(path).expanduser().resolve()
+    doc = _read_json(path)
+    base, where = path.parent, str(path)
+    _check_keys(doc, _SEQUENCE_KEYS, where)
+    specs = doc.get("bones")
+    if not isinstance(specs, list) or not specs:
+        raise SceneError(f"{where}: 'bones' must be a non-empty list of {{'name', 'mesh', 'initial_pose'}} objects")
+    bones = [_bone(spec, i, base, where) for i, spec in enumerate(specs)]
+    names = [b[0] for b in bones]
+    if len(set(names)) != len(names):
+        raise SceneError(f"{where}: bones: duplicate bone names {names}")
+    view_specs = doc.get("views")
+    if not isinstance(view_specs, list) or not view_specs:
+        raise SceneError(f"{where}: 'views' must be a non-empty list of views")
+    for i, spec in enumerate(view_specs):
+        _check_keys(spec, _VIEW_KEYS, f"{where}: views[{i}]")
+        if "frames" not in spec:
+            raise SceneError(f"{where}: views[{i}]: missing key 'frames' (glob pattern or list of frame files)")
+    views = _views(view_specs, base, where)
+    frames = {name: {} for name in names}
+    for i, (view, spec) in enumerate(zip(views, view_specs)):
+        at = f"{where}: views[{i}].frames"
+        per_bone = spec["frames"]
+        if isinstance(per_bone, dict):
+            if set(per_bone) != set(names):
+                raise SceneError(f"{at}: give the frames of each bone {names}, got {sorted(per_bone)}")
+            for bone in names:
+                frames[bone][view] = _frame_files(per_bone[bone], base, f"{at}.{bone}")
+        else:
+            files = _frame_files(per_bone, base, at)
+            for bone in names:
+                frames[bone][view] = files
+    frame_type = doc.get("frame_type", "mask")
+    if frame_type not in FRAME_TYPES:
+        raise SceneError(f"{where}: frame_type must be one of {', '.join(FRAME_TYPES)}, got {frame_type!r}")
+    polarity = doc.get("polarity", "dark")
+    if polarity not in ("dark", "bright"):
+        raise SceneError(f"{where}: polarity must be 'dark' or 'bright', got {polarity!r}")
+    tracking = _tracking(doc.get("tracking"), where)
+    try:
+        settings = settings_from_scene(doc, where)
+    except ValueError as exc:
+        raise SceneError(str(exc)) from None
+    if settings.estimate_sid or settings.second_stage_range is not None:
+        raise SceneError(f"{where}: optimizer: estimate_sid and second_stage_range are not used for tracking; "
+                         "calibrate the SID first (drrreg register with estimate_sid) and remove them")
+    if settings.local_algorithm is None:
+        raise SceneError(f"{where}: optimizer.local: tracking needs a local algorithm (e.g. 'LN_BOBYQA')")
+    if tracking.fallback_threshold is None and set(settings.refine_objective) != {"contour_distance"}:
+        raise SceneError(f"{where}: tracking.fallback_threshold: give it for the objective "
+                         f"{settings.refine_objective} (the default {THRESHOLD_PER_VIEW} px^2 per view is for "
+                         "contour_distance)")
+    intensity = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
+    if frame_type == "image" and not intensity:
+        raise SceneError(f"{where}: frame_type 'image' (grey frames) needs the intensity objectives ('ncc', "
+                         "'gradient_correlation'); outline objectives need masks or contours")
+    for view in views.values():
+        size = view.fluoroscope.image_size_px
+        if tracking.downsample > 1 and min(size) // tracking.downsample < 16:
+            raise SceneError(f"{where}: tracking.downsample: view {view.name!r} of {size} px is too small to "
+                             f"downsample by {tracking.downsample}")
+    rois = {}
+    for name, view in views.items():
+        try:
+            rois[name] = None if view.roi is None else read_mask(view.roi)
+        except (OSError, ValueError) as exc:
+            raise SceneError(f"{where}: view {name!r}: roi: {exc}") from None
+    bone_objects = [Bone(name, mesh_path, mesh, pivot, initial, frames[name])
+                    for name, mesh_path, mesh, pivot, initial in bones]
+    numbers = sorted({n for b in bone_objects for files in b.frames.values() for n in files})
+    return Sequence(path, {n: v.fluoroscope for n, v in views.items()}, rois, bone_objects, numbers, frame_type,
+                    polarity, tracking, settings)
+
+
+# --------------------------------------------------------------------------
+# tracking
+# --------------------------------------------------------------------------
+def predict_pose(history, frame: int, initial) -> np.ndarray:
+    """Constant-velocity prediction of a pose on SE(3).
+
+    Parameters
+    ----------
+    history : sequence of (frame number, (4, 4) world_from_mesh)
+        Earlier tracked frames, in order.
+    frame : int
+        The frame to predict.
+    initial : (4, 4) array_like
+        The prediction without history.
+
+    Returns
+    -------
+    ndarray (4, 4)
+        ``T2 (T1^-1 T2)^s`` from the last two entries ``(f1, T1), (f2, T2)``
+        with ``s = (frame - f2) / (f2 - f1)``, its rotation re-orthonormalised
+        (rounding errors would otherwise grow from frame to frame); ``T2``
+        with one entry.
+    """
+    from scipy.linalg import expm, logm
+    from scipy.spatial.transform import Rotation
+
+    from .pose import invert_rigid, rigid
+
+    if not history:
+        return np.asarray(initial, dtype=float)
+    if len(history) == 1:
+        return np.asarray(history[-1][1], dtype=float)
+    (f1, T1), (f2, T2) = history[-2], history[-1]
+    step = invert_rigid(T1) @ np.asarray(T2, dtype=float)
+    s = (frame - f2) / (f2 - f1)
+    if s != 1:
+        step = expm(s * np.real(logm(step)))
+    T = np.asarray(T2, dtype=float) @ step
+    return rigid(Rotation.from_matrix(T[:3, :3]).as_matrix(), T[:3, 3])
+
+
+def _read_frame_file(frame_type: str, path: Path):
+    from .features import read_image, read_mask, read_outline_csv
+
+    if not path.is_file():
+        raise FrameError(f"{path}: file not found")
+    try:
+        return {"mask": read_mask, "contour": read_outline_csv, "image": read_image}[frame_type](path)
+    except (OSError, ValueError) as exc:
+        raise FrameError(str(exc)) from None
+
+
+def _target(sequence: Sequence, view: str, data, roi):
+    from .objectives import make_target
+
+    size = sequence.fluoroscopes[view].image_size_px
+    key = {"mask": "mask", "contour": "outline", "image": "image"}[sequence.frame_type]
+    return make_target(size, roi=roi, polarity=sequence.polarity, **{key: data})
+
+
+def _render_bones(renderer, fluoroscope, posed) -> np.ndarray:
+    """Silhouette of several (mesh, world_from_mesh) pairs together."""
+    meshes, poses = zip(*posed)
+    return renderer.render(fluoroscope, list(meshes), poses[0] if len(poses) == 1 else np.stack(poses), "silhouette")
+
+
+def _others_roi(sequence, bone, poses, view, renderer):
+    """The view's ROI without the pixels the other bones' renders cover (grown by the margin)."""
+    import cv2
+
+    others = [b for b in sequence.bones if b is not bone]
+    covered = _render_bones(renderer, sequence.fluoroscopes[view], [(b.mesh, poses[b.name]) for b in others])
+    margin = sequence.tracking.mask_margin_px
+    if margin:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1))
+        covered = cv2.dilate(covered.astype(np.uint8), kernel).astype(bool)
+    fixed = sequence.rois[view]
+    return ~covered if fixed is None else fixed & ~covered
+
+
+def _frame_targets(sequence, bone, frame, files_read, renderer, poses) -> dict:
+    """ViewTarget per view of one bone in one frame; FrameError if a file is missing or unreadable."""
+    targets = {}
+    for view in sequence.fluoroscopes:
+        path = bone.frames[view].get(frame)
+        if path is None:
+            raise FrameError(f"view {view!r} has no file for frame {frame}")
+        if path not in files_read:
+            files_read[path] = _read_frame_file(sequence.frame_type, path)
+        mask_others = sequence.tracking.mask_others and len(sequence.bones) > 1
+        roi = _others_roi(sequence, bone, poses, view, renderer) if mask_others else sequence.rois[view]
+        try:
+            targets[view] = _target(sequence, view, files_read[path], roi)
+        except ValueError as exc:
+            raise FrameError(f"{path}: {exc}") from None
+    return targets
+
+
+def _narrow_settings(sequence: Sequence):
+    """`RegistrationSettings` of the per-frame local search (one level, at the tracking resolution)."""
+    t = sequence.tracking
+    longest = max(max(f.image_size_px) for f in sequence.fluoroscopes.values()) // t.downsample
+    return replace(sequence.settings, rotation_range_deg=t.rotation_range_deg,
+                   translation_range_mm=t.translation_range_mm, global_algorithm=None, local_max_evals=t.max_evals,
+                   coarse_size_px=longest, restarts=0, restart_threshold=None, xtol_deg=t.xtol_deg, xtol_mm=t.xtol_mm)
+
+
+def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag) -> dict:
+    from .pose import pose_parameters
+
+    row = {"frame": int(frame), "bone": bone.name}
+    if pose is None:
+        row.update({c: math.nan for c in POSE_COLUMNS + DOF_COLUMNS})
+    else:
+        row.update(zip(POSE_COLUMNS, np.asarray(pose, dtype=float).ravel().tolist()))
+        rotation, translation = pose_parameters(pose, "thesis", bone.pivot_mm)
+        row.update(zip(DOF_COLUMNS, np.r_[rotation, translation].tolist()))
+    row.update(objective=float(objective), evaluations=int(evaluations), seconds=float(seconds), flag=flag)
+    return row
+
+
+def _track_frame(sequence, frame, history, renderer, narrow, views_narrow) -> list[dict]:
+    """Rows of one frame, bone by bone."""
+    from .registration import register
+
+    factor = sequence.tracking.downsample
+    predicted = {b.name: predict_pose(history[b.name], frame, b.initial_world_from_mesh) for b in sequence.bones}
+    files_read, rows = {}, []
+    for bone in sequence.bones:
+        start = time.perf_counter()
+        try:
+            targets = _frame_targets(sequence, bone, frame, files_read, renderer, predicted)
+        except FrameError as exc:
+            print(f"drrreg: warning: frame {frame}, bone {bone.name!r}: {exc}; skipped (missing_frame)",
+                  file=sys.stderr)
+            rows.append(_row(frame, bone, None, math.nan, 0, time.perf_counter() - start, "missing_frame"))
+            continue
+        guess = predicted[bone.name]
+        result = register(bone.mesh, views_narrow, {n: t.downsampled(factor) for n, t in targets.items()}, guess,
+                          bone.pivot_mm, narrow, renderer)
+        evaluations, flag = result.evaluations, "ok"
+        if result.objective > sequence.threshold:
+            result = register(bone.mesh, sequence.fluoroscopes, targets, guess, bone.pivot_mm, sequence.settings,
+                              renderer)
+            evaluations += result.evaluations
+            flag = "global_fallback" if result.objective <= sequence.threshold else "poor"
+        predicted[bone.name] = result.world_from_mesh  # the other bones' masks use this frame's pose
+        rows.append(_row(frame, bone, result.world_from_mesh, result.objective, evaluations,
+                         time.perf_counter() - start, flag))
+    return rows
+
+
+def track(sequence: Sequence, out_csv, renderer, progress=None) -> TrackResult:
+    """Track every frame of a sequence, appending rows to `out_csv` frame by frame.
+
+    Parameters
+    ----------
+    sequence : Sequence
+        From `load_sequence`.
+    out_csv : path
+        Created with its header, or resumed: frames already in it are
+        skipped and their poses feed the prediction (an incomplete last frame
+        left by an interrupted run is dropped and redone).
+    renderer : drrreg.render.Renderer
+    progress : callable, optional
+        Called as ``progress(frames_done, frames_to_do)`` after each frame.
+
+    Returns
+    -------
+    TrackResult
+
+    Raises
+    ------
+    ValueError
+        If `out_csv` is not a track CSV of this sequence (other columns,
+        bones or frames).
+    """
+    start = time.perf_counter()
+    out = Path(out_csv)
+    rows = sorted(_resume(out, sequence), key=lambda r: r["frame"])
+    history = {b.name: [] for b in sequence.bones}
+    for row in rows:
+        if row["flag"] in GOOD_FLAGS:
+            history[row["bone"]].append((row["frame"], _pose(row)))
+    done = {r["frame"] for r in rows}
+    pending = [f for f in sequence.frames if f not in done]
+    narrow = _narrow_settings(sequence)
+    views_narrow = {n: f.downsampled(sequence.tracking.downsample) for n, f in sequence.fluoroscopes.items()}
+    for i, frame in enumerate(pending, 1):
+        new = _track_frame(sequence, frame, history, renderer, narrow, views_narrow)
+        _append(out, "".join(_line(r) for r in new))
+        for row in new:
+            if row["flag"] in GOOD_FLAGS:
+                history[row["bone"]].append((frame, _pose(row)))
+        rows.extend(new)
+        if progress is not None:
+            progress(i, len(pending))
+    order = {b.name: i for i, b in enumerate(sequence.bones)}
+    rows.sort(key=lambda r: (r["frame"], order[r["bone"]]))
+    return TrackResult(rows, len(pending), len(done), time.perf_counter() - start)
+
+
+# --------------------------------------------------------------------------
+# the CSV
+# --------------------------------------------------------------------------
+def _pose(row) -> np.ndarray:
+    return np.array([row[c] for c in POSE_COLUMNS], dtype=float).reshape(4, 4)
+
+
+def _format(value) -> str:
+    if isinstance(value, float):
+        return "" if math.isnan(value) else repr(value)  # repr: the shortest text that reads back exactly
+    return str(value)
+
+
+def _line(row: dict) -> str:
+    return ",".join(_format(row[c]) for c in COLUMNS) + "\n"
+
+
+def _parse(fields: list[str], where: str) -> dict:
+    if len(fields) != len(COLUMNS):
+        raise ValueError(f"{where}: {len(fields)} values, expected {len(COLUMNS)}")
+    row = dict(zip(COLUMNS, fields))
+    try:
+        out = {"frame": int(row["frame"]), "bone": row["bone"], "evaluations": int(row["evaluations"]),
+               "flag": row["flag"]}
+        out.update({c: float(row[c]) if row[c] else math.nan
+                    for c in POSE_COLUMNS + DOF_COLUMNS + ["objective", "seconds"]})
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    if out["flag"] not in FLAGS:
+        raise ValueError(f"{where}: unknown flag {out['flag']!r}; flags are {', '.join(FLAGS)}")
+    return {c: out[c] for c in COLUMNS}
+
+
+def _read_lines(path: Path) -> tuple[list[str], bool]:
+    """Complete data lines of a track CSV, and whether an incomplete last line was left off."""
+    text = path.read_text()
+    lines = text.split("\n")
+    partial = lines.pop() != ""  # text after the last newline: a line cut by an interruption
+    header = next(csv.reader([lines[0]])) if lines else []
+    if header != COLUMNS:
+        raise ValueError(f"{path} is not a drrreg track CSV (its first line should be the header "
+                         f"{','.join(COLUMNS[:3])},...,flag): use another output file")
+    return [line for line in lines[1:] if line], partial
+
+
+def read_poses(path) -> list[dict]:
+    """Rows of a track CSV, values parsed (empty pose columns as NaN).
+
+    Raises
+    ------
+    ValueError
+        If the file is not a track CSV or a line is malformed (naming the line).
+    """
+    path = Path(path)
+    lines, _ = _read_lines(path)
+    return [_parse(fields, f"{path}, line {i}") for i, fields in enumerate(csv.reader(lines), 2)]
+
+
+def _resume(out: Path, sequence: Sequence) -> list[dict]:
+    """Complete frames already in `out`; writes the header to a new file, repairs a cut one."""
+    if not out.exists() or out.stat().st_size == 0:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _append(out, ",".join(COLUMNS) + "\n")
+        return []
+    lines, partial = _read_lines(out)
+    rows = [_parse(fields, f"{out}, line {i}") for i, fields in enumerate(csv.reader(lines), 2)]
+    names = {b.name for b in sequence.bones}
+    foreign = sorted({r["bone"] for r in rows} - names) + sorted({r["frame"] for r in rows} - set(sequence.frames))
+    if foreign:
+        raise ValueError(f"{out} holds bones or frames that {sequence.path} does not have ({foreign[:5]}): it "
+                         "belongs to another sequence; use another --out file, or delete it to start again")
+    by_frame = {}
+    for row, line in zip(rows, lines):
+        by_frame.setdefault(row["frame"], []).append((row, line))
+    complete = {f: entries for f, entries in by_frame.items() if {r["bone"] for r, _ in entries} == names}
+    if partial or len(complete) < len(by_frame):
+        kept = [line for entries in complete.values() for _, line in entries]
+        _rewrite(out, ",".join(COLUMNS) + "\n" + "".join(line + "\n" for line in kept))
+    return [row for entries in complete.values() for row, _ in entries]
+
+
+def _append(path: Path, text: str) -> None:
+    """Append whole lines durably: one write, flushed and fsync'ed."""
+    with path.open("a", newline="") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _rewrite(path: Path, text: str) -> None:
+    """Replace a file's contents atomically (temporary file, fsync, rename)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w", newline="") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    tmp.replace(path)
+
+
+def write_poses(path, rows) -> Path:
+    """Write rows (as `read_poses` gives them) as a track CSV, atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _rewrite(path, ",".join(COLUMNS) + "\n" + "".join(_line(r) for r in rows))
+    return path
+
+
+# --------------------------------------------------------------------------
+# smoothing
+# --------------------------------------------------------------------------
+def smooth_poses(rows, pivots: dict, window: int = 5, degree: int = 2) -> list[dict]:
+    """Temporal smoothing of each bone's poses: a local polynomial fit (Savitzky-Golay).
+
+    For every frame ``f`` of a bone flagged ``ok`` or ``global_fallback``,
+    the good frames ``f'`` with ``|f' - f| <= window // 2`` are fitted by
+    least squares with a polynomial of `degree` in ``f' - f`` (of lower degree
+    when there are too few of them), separately for
+
+    * the rotation, as the rotation vectors of ``R_f^T R_f'`` (small, no
+      wrap-around): the fit's value at ``f`` corrects ``R_f``;
+    * the translation, as the pivot's position in the world.
+
+    On evenly spaced frames this is the Savitzky-Golay filter; across missing
+    or poor frames it stays a least-squares fit at the true frame offsets.
+    Motion of polynomial `degree` (e.g. constant velocity and constant
+    acceleration for 2) passes unchanged.  Rows of other frames are copied;
+    ``objective``, ``evaluations`` and ``seconds`` keep the tracked values.
+
+    Parameters
+    ----------
+    rows : list of dict
+        As `track` or `read_poses` give them.
+    pivots : dict[str, (3,) array]
+        Centroid (mm, mesh frame) per bone, for the translations and the 6-DOF columns.
+    window : int
+        Odd number of frames, >= 3.
+    degree : int
+        Polynomial degree, 0 <= degree < window.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from .pose import pose_parameters, rigid
+
+    if isinstance(window, bool) or not isinstance(window, int) or window < 3 or window % 2 == 0:
+        raise ValueError(f"the smoothing window must be an odd number of frames >= 3, got {window!r}")
+    if isinstance(degree, bool) or not isinstance(degree, int) or not 0 <= degree < window:
+        raise ValueError(f"the smoothing degree must be a whole number from 0 to window - 1, got {degree!r}")
+    half = window // 2
+    good = {}
+    for row in rows:
+        if row["flag"] in GOOD_FLAGS:
+            good.setdefault(row["bone"], []).append((row["frame"], _pose(row)))
+    out = []
+    for row in rows:
+        if row["flag"] not in GOOD_FLAGS:
+            out.append(dict(row))
+            continue
+        frame, T = row["frame"], _pose(row)
+        c = np.asarray(pivots[row["bone"]], dtype=float)
+        near = [(f, P) for f, P in good[row["bone"]] if abs(f - frame) <= half]
+        offsets = np.array([f - frame for f, _ in near], dtype=float)
+        rotvecs = Rotation.from_matrix(np.stack([T[:3, :3].T @ P[:3, :3] for _, P in near])).as_rotvec()
+        centres = np.stack([P[:3, :3] @ c + P[:3, 3] for _, P in near])
+        deg = min(degree, len(near) - 1)
+        fit = np.polyfit(offsets, np.hstack([rotvecs, centres]), deg)[-1] if deg > 0 else np.hstack(
+            [rotvecs, centres]).mean(axis=0)
+        R = T[:3, :3] @ Rotation.from_rotvec(fit[:3]).as_matrix()
+        pose = rigid(R, fit[3:] - R @ c)
+        rotation, translation = pose_parameters(pose, "thesis", c)
+        out.append({**row, **dict(zip(POSE_COLUMNS, pose.ravel().tolist())),
+                    **dict(zip(DOF_COLUMNS, np.r_[rotation, translation].tolist()))})
+    return out
+
+
+# --------------------------------------------------------------------------
+# overlays
+# --------------------------------------------------------------------------
+FLAG_COLOURS = {"ok": (255, 255, 255), "global_fallback": (255, 200, 0), "poor": (255, 60, 60),
+                "missing_frame": (255, 60, 60)}  # RGB of the contact sheet's labels
+
+
+def _frame_overlay(sequence, frame, rows, view, renderer) -> np.ndarray:
+    """RGB overlay of one frame and view: the frame's targets and the tracked bones' renders."""
+    from .features import outline_contours
+    from .overlay import overlay_image
+
+    fluoro = sequence.fluoroscopes[view]
+    w, h = fluoro.image_size_px
+    target_mask, image, outlines = np.zeros((h, w), bool), None, []
+    for bone in sequence.bones:
+        path = bone.frames[view].get(frame)
+        try:
+            target = _target(sequence, view, _read_frame_file(sequence.frame_type, path), None) if path else None
+        except (FrameError, ValueError):
+            target = None
+        if target is not None:
+            image = target.image if target.image is not None else image
+            target_mask |= target.mask if target.mask is not None else False
+            outlines += list(target.contours)
+    posed = [(b.mesh, _pose(rows[b.name])) for b in sequence.bones
+             if b.name in rows and rows[b.name]["flag"] != "missing_frame"]
+    projection = _render_bones(renderer, fluoro, posed) if posed else None
+    return overlay_image(target_mask, projection, image, outlines,
+                         outline_contours(projection) if projection is not None else None)
+
+
+def write_overlays(sequence: Sequence, rows, out_dir, renderer, thumbnail_px: int = 192) -> Path:
+    """Overlay PNGs of every frame and view, and a contact sheet of them all.
+
+    Writes ``frame_NNNNN_VIEW.png`` (target blue, tracked render red,
+    overlap green, as `drrreg.overlay.overlay_image`) and
+    ``contact_sheet.png``: one cell per frame with its views side by side,
+    labelled with the frame number and the worst flag of its bones (white ok,
+    amber global_fallback, red poor / missing_frame).
+
+    Returns
+    -------
+    Path of the contact sheet.
+    """
+    import cv2
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    by_frame = {}
+    for row in rows:
+        by_frame.setdefault(row["frame"], {})[row["bone"]] = row
+    cells = []
+    for frame in sorted(by_frame):
+        thumbs = []
+        for view in sequence.fluoroscopes:
+            rgb = _frame_overlay(sequence, frame, by_frame[frame], view, renderer)
+            if not cv2.imwrite(str(out / f"frame_{frame:05d}_{view}.png"), rgb[..., ::-1]):
+                raise OSError(f"cannot write {out / f'frame_{frame:05d}_{view}.png'}")
+            scale = thumbnail_px / max(rgb.shape[:2])
+            thumbs.append(cv2.resize(rgb, (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)),
+                                     interpolation=cv2.INTER_AREA))
+        cell = np.ascontiguousarray(np.hstack(thumbs))
+        flag = max((r["flag"] for r in by_frame[frame].values()), key=FLAGS.index)
+        cv2.putText(cell, f"{frame} {flag}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, FLAG_COLOURS[flag], 1,
+                    cv2.LINE_AA)
+        cells.append(cell)
+    columns = max(1, math.ceil(math.sqrt(len(cells))))
+    ch, cw = cells[0].shape[:2]
+    sheet = np.zeros((math.ceil(len(cells) / columns) * ch, columns * cw, 3), np.uint8)
+    for i, cell in enumerate(cells):
+        r, c = divmod(i, columns)
+        sheet[r * ch:r * ch + cell.shape[0], c * cw:c * cw + cell.shape[1]] = cell
+    path = out / "contact_sheet.png"
+    if not cv2.imwrite(str(path), sheet[..., ::-1]):
+        raise OSError(f"cannot write {path}")
+    return path
+
+
+# --------------------------------------------------------------------------
+# synthetic sequences
+# --------------------------------------------------------------------------
+def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_poses: dict, renderer,
+                             initial_poses: dict | None = None, **sections) -> Path:
+    """Write per-frame masks and ``sequence.json`` of bones moving along known poses.
+
+    Parameters
+    ----------
+    out_dir : path
+        Created; masks go to ``VIEW/BONE_NNNNN.png``.
+    fluoroscopes : dict[str, fluoroscope]
+    meshes : dict[str, (path, trimesh.Trimesh)]
+        Per bone, the mesh file (referenced relative to `out_dir` when
+        possible) and the loaded mesh that renders the masks.
+    true_poses : dict[str, (F, 4, 4) array]
+        Per bone, the pose of every frame.
+    renderer : drrreg.render.Renderer
+    initial_poses : dict[str, (4, 4) array], optional
+        The sequence's initial pose per bone (default: the first true pose).
+    **sections
+        Further sections of the file (tracking, search, objective, optimizer).
+
+    Returns
+    -------
+    Path of the sequence file; its "truth" section holds the true poses.
+    """
+    import cv2
+
+    out = Path(out_dir)
+    initial_poses = initial_poses or {}
+    bones, frames = [], {view: {} for view in fluoroscopes}
+    for name, (mesh_path, mesh) in meshes.items():
+        poses = np.asarray(true_poses[name], dtype=float)
+        for view, fluoro in fluoroscopes.items():
+            (out / view).mkdir(parents=True, exist_ok=True)
+            for k, mask in enumerate(renderer.render(fluoro, mesh, poses, "silhouette")):
+                if not cv2.imwrite(str(out / view / f"{name}_{k:05d}.png"), mask.astype(np.uint8) * 255):
+                    raise OSError(f"cannot write {out / view / f'{name}_{k:05d}.png'}")
+            frames[view][name] = f"{view}/{name}_*.png"
+        mesh_path = Path(mesh_path).resolve()
+        try:
+            mesh_ref = mesh_path.relative_to(out.resolve())
+        except ValueError:
+            mesh_ref = mesh_path
+        initial = initial_poses.get(name, poses[0])
+        bones.append({"name": name, "mesh": str(mesh_ref), "initial_pose": {"world_from_mesh": initial}})
+    views = [{"name": view, "fluoroscope": f.to_dict(),
+              "frames": frames[view] if len(meshes) > 1 else next(iter(frames[view].values()))}
+             for view, f in fluoroscopes.items()]
+    truth = {name: np.asarray(poses, dtype=float) for name, poses in true_poses.items()}
+    return write_json(out / "sequence.json", {"bones": bones, "views": views, **sections, "truth": truth})

@@ -1,0 +1,141 @@
+"""Property tests of scene and sequence files: every malformed file ends in a ValueError with a message.
+
+Hypothesis writes broken JSON text, and valid files with one value replaced
+(wrong types and shapes, NaN, infinities, huge and zero numbers, missing
+paths) or deleted.  Loading must either succeed or raise `SceneError` /
+`ValueError` naming the problem: never another exception, never a hang (each
+example has a deadline).
+"""
+
+import json
+from datetime import timedelta
+
+import pytest
+import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from drrreg.fluoroscope import biplane
+from drrreg.pose import world_from_mesh
+from drrreg.registration import settings_from_scene
+from drrreg.scene import load_scene, scene_dict
+from drrreg.track import load_sequence
+
+FUZZ = settings(max_examples=60, deadline=timedelta(seconds=5),
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
+DELETE = object()
+
+EDGE_NUMBERS = st.sampled_from([0, -1, 0.0, -0.0, 1e-320, 1e308, -1e308, 10 ** 400, float("nan"), float("inf"),
+                                float("-inf"), 16385, 2 ** 31])  # 10 ** 400: valid JSON, beyond float range
+SCALARS = st.none() | st.booleans() | st.integers(-10 ** 6, 10 ** 6) | st.floats() | st.text(max_size=8) | EDGE_NUMBERS
+VALUES = st.recursive(SCALARS, lambda inner: st.lists(inner, max_size=5) | st.dictionaries(
+    st.text(max_size=6), inner, max_size=3), max_leaves=12) | st.just(DELETE)
+
+SCENE_PATHS = [
+    ("mesh",), ("mesh_scale",), ("repair_mesh",), ("views",), ("views", 0), ("views", 0, "name"),
+    ("views", 0, "mask"), ("views", 0, "roi"), ("views", 0, "fluoroscope"), ("views", 0, "fluoroscope", "projection"),
+    ("views", 0, "fluoroscope", "source_to_image_mm"), ("views", 0, "fluoroscope", "pixel_spacing_mm"),
+    ("views", 0, "fluoroscope", "image_size_px"), ("views", 0, "fluoroscope", "principal_point_px"),
+    ("views", 0, "fluoroscope", "world_from_source"), ("views", 0, "fluoroscope", "world_from_source", 1),
+    ("views", 1, "fluoroscope", "world_from_source", 2, 3), ("initial_pose",), ("initial_pose", "world_from_mesh"),
+    ("initial_pose", "world_from_mesh", 0), ("initial_pose", "world_from_mesh", 3, 3), ("search",),
+    ("search", "rotation_deg"), ("search", "translation_mm"), ("search", "pivot"), ("objective",),
+    ("objective", "distance"), ("optimizer",), ("optimizer", "max_evals"), ("optimizer", "local_max_evals"),
+    ("optimizer", "coarse_size_px"), ("optimizer", "global"),
+    ("optimizer", "restart_threshold"), ("optimizer", "second_stage_range"), ("optimizer", "population"),
+]
+SEQUENCE_PATHS = [
+    ("bones",), ("bones", 0), ("bones", 0, "name"), ("bones", 0, "mesh"), ("bones", 0, "mesh_scale"),
+    ("bones", 0, "initial_pose"), ("bones", 0, "initial_pose", "world_from_mesh", 1), ("views",), ("views", 0),
+    ("views", 0, "frames"), ("views", 1, "frames"), ("views", 0, "fluoroscope", "image_size_px"),
+    ("frame_type",), ("polarity",), ("tracking",), ("tracking", "rotation_deg"), ("tracking", "downsample"),
+    ("tracking", "max_evals"), ("tracking", "fallback_threshold"), ("tracking", "mask_others"),
+    ("tracking", "mask_margin_px"), ("optimizer", "local"), ("optimizer", "max_evals"), ("search", "translation_mm"),
+]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A valid scene and a valid sequence around a small sphere mesh, and their documents."""
+    folder = tmp_path_factory.mktemp("fuzz")
+    trimesh.creation.icosphere(2, radius=30.0).export(folder / "ball.stl")
+    (folder / "A").mkdir()
+    (folder / "B").mkdir()
+    for view in ("A", "B"):
+        for k in range(2):
+            (folder / view / f"m_{k}.png").write_bytes(b"")  # never read: loading checks names only
+    (folder / "a_mask.png").write_bytes(b"")
+    views = biplane(1000, 700, 2.0, (64, 64))
+    pose = world_from_mesh([5, -10, 20], [1, 2, 3])
+    scene = scene_dict("ball.stl", views, pose, {"A": {"mask": "a_mask.png"}},
+                       search={"rotation_deg": 10, "translation_mm": 10}, objective={"distance": 1.0},
+                       optimizer={"max_evals": 100})
+    sequence = {"bones": [{"name": "ball", "mesh": "ball.stl", "initial_pose": {"world_from_mesh": pose.tolist()}}],
+                "views": [{"name": n, "fluoroscope": f.to_dict(), "frames": f"{n}/m_*.png"} for n, f in views.items()],
+                "tracking": {"rotation_deg": 5}, "search": {"translation_mm": 10}, "optimizer": {"local": "LN_BOBYQA"}}
+    return folder, scene, sequence
+
+
+def mutate(doc, path, value):
+    """A copy of `doc` with the value at `path` replaced (or deleted); None if the path does not exist."""
+    doc = json.loads(json.dumps(doc))
+    node = doc
+    for key in path[:-1]:
+        try:
+            node = node[key]
+        except (KeyError, IndexError, TypeError):
+            return None
+    key = path[-1]
+    if isinstance(node, dict) and (value is not DELETE or key in node) or (
+            isinstance(node, list) and isinstance(key, int) and key < len(node)):
+        if value is DELETE:
+            del node[key]
+        else:
+            node[key] = value
+        return doc
+    return None
+
+
+def expect_clean_failure(load, path):
+    """`load(path)` succeeds or raises ValueError with a message; anything else fails the test."""
+    try:
+        return load(path)
+    except ValueError as exc:
+        assert str(exc).strip(), "a ValueError without a message"
+        return None
+
+
+@FUZZ
+@given(text=st.text(max_size=200) | st.sampled_from(["", "{", "[]", "null", "1", '{"mesh": 1}', "NaN", "{}" * 3]))
+def test_malformed_json_scene(files, text):
+    folder = files[0]
+    path = folder / "broken.json"
+    path.write_text(text)
+    expect_clean_failure(load_scene, path)
+
+
+@FUZZ
+@given(path=st.sampled_from(SCENE_PATHS), value=VALUES)
+def test_scene_with_one_bad_value(files, path, value):
+    folder, scene, _ = files
+    doc = mutate(scene, path, value)
+    if doc is None:
+        return
+    file = folder / "mutated_scene.json"
+    file.write_text(json.dumps(doc))
+    loaded = expect_clean_failure(load_scene, file)
+    if loaded is not None:
+        expect_clean_failure(lambda s: settings_from_scene(s.settings, str(s.path)), loaded)
+
+
+@FUZZ
+@given(path=st.sampled_from(SEQUENCE_PATHS), value=VALUES)
+def test_sequence_with_one_bad_value(files, path, value):
+    folder, _, sequence = files
+    doc = mutate(sequence, path, value)
+    if doc is None:
+        return
+    file = folder / "mutated_sequence.json"
+    file.write_text(json.dumps(doc))
+    expect_clean_failure(load_sequence, file)
+

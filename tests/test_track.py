@@ -1,0 +1,225 @@
+"""Tracking sequences: accuracy on synthetic motion, missing frames, resuming, smoothing, the CLI."""
+
+import gc
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from drrreg.cli import main
+from drrreg.fluoroscope import biplane
+from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
+from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
+from drrreg.scene import SceneError
+from drrreg.track import (COLUMNS, DOF_COLUMNS, POSE_COLUMNS, load_sequence, predict_pose, read_poses,
+                          smooth_poses, track, write_synthetic_sequence)
+
+from conftest import DATA
+
+FRAMES = 6
+TOLERANCE = (0.2, 0.1)  # deg, mm at the centroid: 384 px images of 1.33 mm pixels (0.95 mm at the bone)
+
+
+def true_poses(pivot):
+    """About 1 deg and 1 mm per frame, with a little acceleration."""
+    base = world_from_mesh([10, -20, 5], [2, -3, 4], "thesis", pivot)
+    centre = base[:3, :3] @ pivot + base[:3, 3]
+    return np.stack([world_from_mesh([0.6 * k, -0.5 * k, 0.4 * k + 0.03 * k * k],
+                                     [0.6 * k, -0.5 * k + 0.04 * k * k, 0.5 * k], "rotvec", centre) @ base
+                     for k in range(FRAMES)])
+
+
+def errors(pose, truth, pivot):
+    d = (pose - truth)[:3, :3] @ pivot + (pose - truth)[:3, 3]
+    return geodesic_angle_deg(pose, truth), float(np.linalg.norm(d))
+
+
+def pose_of(row):
+    return np.array([row[c] for c in POSE_COLUMNS]).reshape(4, 4)
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory, renderer, humerus):
+    """A 6-frame biplane sequence of a 3000-face humerus, tracked once."""
+    folder = tmp_path_factory.mktemp("sequence")
+    mesh_path = folder / "humerus_3k.stl"
+    levels_of_detail(humerus, [3000])[0].export(mesh_path)
+    mesh = load_mesh(mesh_path)
+    pivot = mesh_centroid(mesh)
+    truth = true_poses(pivot)
+    centre = truth[0, :3, :3] @ pivot + truth[0, :3, 3]
+    start = world_from_mesh([1.0, -0.5, 0.5], [1.0, 0.5, -1.0], "rotvec", centre) @ truth[0]
+    path = write_synthetic_sequence(folder / "case", biplane(1000, 700, 512 / 384, (384, 384)),
+                                    {"humerus": (mesh_path, mesh)}, {"humerus": truth}, renderer, {"humerus": start},
+                                    optimizer={"max_evals": 300, "local_max_evals": 100})
+    result = track(load_sequence(path), folder / "poses.csv", renderer)
+    return {"path": path, "truth": truth, "pivot": pivot, "result": result, "csv": folder / "poses.csv"}
+
+
+def test_tracking_recovers_every_frame(case):
+    result = case["result"]
+    assert result.computed == FRAMES and result.resumed == 0
+    assert [r["frame"] for r in result.rows] == list(range(FRAMES))
+    for row in result.rows:
+        assert row["flag"] == "ok", row
+        rotation, translation = errors(pose_of(row), case["truth"][row["frame"]], case["pivot"])
+        assert rotation < TOLERANCE[0] and translation < TOLERANCE[1], (row["frame"], rotation, translation)
+        dofs = np.r_[pose_parameters(pose_of(row), "thesis", case["pivot"])]
+        np.testing.assert_allclose([row[c] for c in DOF_COLUMNS], dofs, atol=1e-9)
+    assert read_poses(case["csv"]) == result.rows
+    assert case["csv"].read_text().splitlines()[0] == ",".join(COLUMNS)
+
+
+def test_a_jump_beyond_the_narrow_search_falls_back_to_the_global_search(case, renderer, tmp_path):
+    doc = json.loads(case["path"].read_text())
+    mesh_path = case["path"].parent / doc["bones"][0]["mesh"]
+    mesh = load_mesh(mesh_path)
+    truth = case["truth"][:4].copy()
+    truth[3, :3, 3] += [9.0, -4.0, 0.0]  # 10 mm off the constant-velocity prediction
+    path = write_synthetic_sequence(tmp_path / "jump", biplane(1000, 700, 512 / 384, (384, 384)),
+                                    {"humerus": (mesh_path, mesh)}, {"humerus": truth}, renderer,
+                                    search={"rotation_deg": 10, "translation_mm": 15},
+                                    optimizer={"max_evals": 300, "local_max_evals": 100, "seed": 0})
+    result = track(load_sequence(path), tmp_path / "poses.csv", renderer)
+    assert [r["flag"] for r in result.rows] == ["ok", "ok", "ok", "global_fallback"]
+    assert result.frames_with("global_fallback") == [3]
+    rotation, translation = errors(pose_of(result.rows[3]), truth[3], case["pivot"])
+    assert rotation < TOLERANCE[0] and translation < TOLERANCE[1], (rotation, translation)
+
+
+def test_two_bones_each_with_its_own_mesh_pose_and_masks(tmp_path, renderer, humerus):
+    meshes, truth = {}, {}
+    for name, mesh in (("humerus", humerus), ("scapula", load_mesh(DATA / "scapula_phantom.stl"))):
+        levels_of_detail(mesh, [3000])[0].export(tmp_path / f"{name}.stl")
+        meshes[name] = (tmp_path / f"{name}.stl", load_mesh(tmp_path / f"{name}.stl"))
+        pivot = mesh_centroid(meshes[name][1])
+        truth[name] = true_poses(pivot)[:3] if name == "humerus" else np.stack(
+            [world_from_mesh([0.3 * k, 0.2 * k, -0.4 * k], [-0.5 * k, 0.3 * k, 0.2 * k], "rotvec", pivot)
+             for k in range(3)])
+    path = write_synthetic_sequence(tmp_path / "case", biplane(1000, 700, 512 / 384, (384, 384)), meshes, truth,
+                                    renderer, tracking={"mask_others": True})
+    assert set(json.loads(path.read_text())["views"][0]["frames"]) == {"humerus", "scapula"}
+    result = track(load_sequence(path), tmp_path / "poses.csv", renderer)
+    assert [(r["frame"], r["bone"]) for r in result.rows] == [(k, b) for k in range(3) for b in ("humerus", "scapula")]
+    for row in result.rows:
+        assert row["flag"] == "ok", row
+        rotation, translation = errors(pose_of(row), truth[row["bone"]][row["frame"]],
+                                       mesh_centroid(meshes[row["bone"]][1]))
+        assert rotation < 0.3 and translation < TOLERANCE[1], (row["bone"], row["frame"], rotation, translation)
+
+
+def _without_seconds(text):
+    i = COLUMNS.index("seconds")
+    return [line.split(",")[:i] + line.split(",")[i + 1:] for line in text.splitlines()]
+
+
+def test_resume_after_interruption_gives_the_same_csv(case, renderer, tmp_path):
+    lines = case["csv"].read_text().splitlines(keepends=True)
+    cut = tmp_path / "poses.csv"
+    cut.write_text("".join(lines[:4]) + lines[4][: len(lines[4]) // 2])  # frames 0-2, then half of frame 3's line
+    result = track(load_sequence(case["path"]), cut, renderer)
+    assert (result.resumed, result.computed) == (3, FRAMES - 3)
+    assert _without_seconds(cut.read_text()) == _without_seconds(case["csv"].read_text())
+
+
+def test_missing_and_corrupt_frames_are_flagged_and_skipped(case, renderer, tmp_path, capsys):
+    folder = shutil.copytree(case["path"].parent, tmp_path / "case")
+    (folder / "A" / "humerus_00002.png").unlink()
+    (folder / "B" / "humerus_00004.png").write_bytes(b"not a PNG")
+    result = track(load_sequence(folder / "sequence.json"), tmp_path / "poses.csv", renderer)
+    err = capsys.readouterr().err
+    assert "frame 2" in err and "frame 4" in err and "missing_frame" in err
+    flags = {r["frame"]: r["flag"] for r in result.rows}
+    assert flags == {0: "ok", 1: "ok", 2: "missing_frame", 3: "ok", 4: "missing_frame", 5: "ok"}
+    for row in result.rows:
+        if row["flag"] == "missing_frame":
+            assert np.isnan(pose_of(row)).all()
+        else:
+            rotation, translation = errors(pose_of(row), case["truth"][row["frame"]], case["pivot"])
+            assert rotation < TOLERANCE[0] and translation < TOLERANCE[1], (row["frame"], rotation, translation)
+    assert len(read_poses(tmp_path / "poses.csv")) == FRAMES
+
+
+def test_cli_resumes_a_finished_run_and_writes_overlays_and_smoothing(case, tmp_path, gl_platform, capsys):
+    out = tmp_path / "poses.csv"
+    shutil.copy(case["csv"], out)
+    assert main(["track", str(case["path"]), "--out", str(out), "--overlay", str(tmp_path / "ov"), "--smooth", "3",
+                 "--quiet", "--platform", gl_platform]) == 0
+    stdout = capsys.readouterr().out
+    assert "tracked 0 frame(s)" in stdout and f"{FRAMES} already in" in stdout and f"{FRAMES} ok" in stdout
+    sheet = cv2.imread(str(tmp_path / "ov" / "contact_sheet.png"))
+    assert sheet.shape == (2 * 192, 3 * 2 * 192, 3)  # 6 frames in 3 columns, 2 views of 192 px each
+    assert (tmp_path / "ov" / "frame_00005_B.png").is_file()
+    smoothed = read_poses(tmp_path / "poses_smoothed.csv")
+    assert [r["frame"] for r in smoothed] == list(range(FRAMES))
+
+
+def test_tracking_keeps_no_frame_alive(case):
+    # nlopt's callbacks once formed a cycle through C++ that kept every registration's Problem alive.
+    from drrreg.registration import Problem
+
+    gc.collect()
+    assert not [o for o in gc.get_objects() if isinstance(o, Problem)]
+
+
+def test_predict_pose_extrapolates_constant_velocity_across_gaps():
+    step = world_from_mesh([1.0, -2.0, 0.5], [0.3, 0.2, -1.0], "rotvec", [10, 20, 30])
+    first = world_from_mesh([10, 20, 30], [5, 6, 7])
+    poses = [first @ np.linalg.matrix_power(step, k) for k in range(6)]
+    initial = np.eye(4)
+    np.testing.assert_array_equal(predict_pose([], 0, initial), initial)
+    np.testing.assert_array_equal(predict_pose([(0, poses[0])], 1, initial), poses[0])
+    np.testing.assert_allclose(predict_pose([(0, poses[0]), (1, poses[1])], 2, initial), poses[2], atol=1e-12)
+    np.testing.assert_allclose(predict_pose([(1, poses[1]), (3, poses[3])], 4, initial), poses[4], atol=1e-9)
+    np.testing.assert_allclose(predict_pose([(2, poses[2]), (3, poses[3])], 5, initial), poses[5], atol=1e-9)
+
+
+def _rows(poses, pivot, flags=None):
+    rows = []
+    for k, T in enumerate(poses):
+        rotation, translation = pose_parameters(T, "thesis", pivot)
+        rows.append({"frame": k, "bone": "b", **dict(zip(POSE_COLUMNS, T.ravel().tolist())),
+                     **dict(zip(DOF_COLUMNS, np.r_[rotation, translation].tolist())), "objective": 0.1,
+                     "evaluations": 10, "seconds": 0.1, "flag": (flags or {}).get(k, "ok")})
+    return rows
+
+
+def test_smoothing_keeps_quadratic_motion_and_reduces_noise():
+    pivot = np.array([1.0, 2.0, 3.0])
+    truth = [world_from_mesh([0.8 * k, -0.3 * k, 0.5 * k], [k + 0.1 * k * k, -0.5 * k, 0.02 * k * k], "rotvec",
+                             pivot) for k in range(15)]
+    flags = {7: "poor"}  # left out of the fits, and copied as it is
+    exact = smooth_poses(_rows(truth, pivot, flags), {"b": pivot}, window=7)
+    for row, T in zip(exact, truth):
+        np.testing.assert_allclose(pose_of(row), T, atol=1e-9)
+    rng = np.random.default_rng(0)
+    noisy = [world_from_mesh(rng.normal(0, 0.1, 3), rng.normal(0, 0.1, 3), "rotvec", pivot) @ T for T in truth]
+    smoothed = smooth_poses(_rows(noisy, pivot), {"b": pivot}, window=7)
+
+    def mean_error(rows):
+        return np.mean([np.linalg.norm(pose_of(r)[:3, 3] - T[:3, 3]) for r, T in zip(rows, truth)])
+
+    assert mean_error(smoothed) < 0.7 * mean_error(_rows(noisy, pivot))
+    with pytest.raises(ValueError, match="odd number"):
+        smooth_poses(exact, {"b": pivot}, window=4)
+
+
+@pytest.mark.parametrize("change, fragment", [
+    (lambda d: d.pop("bones"), "'bones' must be a non-empty list"),
+    (lambda d: d["views"][0].update(frames="A/nothing_*.png"), "no file matches"),
+    (lambda d: d["views"][1].update(frames={"femur": "B/*.png"}), "give the frames of each bone"),
+    (lambda d: d.update(tracking={"rotation": 5}), "unknown key(s) ['rotation']"),
+    (lambda d: d.update(tracking={"downsample": 0}), "downsample must be a whole number >= 1"),
+    (lambda d: d.update(frame_type="image"), "needs the intensity objectives"),
+    (lambda d: d["bones"][0].update(initial_pose={"world_from_mesh": np.eye(3).tolist()}), "4x4"),
+])
+def test_bad_sequence_files_name_the_key(case, tmp_path, change, fragment):
+    doc = json.loads(case["path"].read_text())
+    change(doc)
+    path = case["path"].parent / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(SceneError, match="bad.json") as info:
+        load_sequence(path)
+    assert fragment in str(info.value)
