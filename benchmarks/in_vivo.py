@@ -22,13 +22,15 @@ out-of-plane translation), fitted SIDs, and times; writes a CSV.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import write_csv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SETTINGS = dict(objective={"distance": 1.0}, refine_objective={"gradient_correlation": 1.0},
@@ -134,13 +136,7 @@ def main(argv=None) -> int:
                  ("rotation_deg", "translation_mm", "in_plane_deg", "in_plane_mm", "sid_error_percent")}
         print(f"{label:42} {worst['rotation_deg']:7.3f} {worst['translation_mm']:7.3f} {worst['in_plane_deg']:12.3f} "
               f"{worst['in_plane_mm']:11.3f} {worst['sid_error_percent']:6.2f}")
-    out = Path(args.csv)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"wrote {out}")
+    write_csv(args.csv, rows)
     return 0
 
 

@@ -16,7 +16,6 @@ ratios to drrreg's default.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import write_csv  # noqa: E402
 import register as case  # noqa: E402  (the synthetic case of benchmarks/register.py)
 
 GA_POPULATION, GA_GENERATIONS, GA_TOLERANCE = 400, 200, 1e-4
@@ -97,13 +97,7 @@ def main(argv=None) -> int:
         print(f"{name:22} {sum(r['success'] for r in part):>4}/{len(part):<3} "
               f"{np.mean([r['geodesic_deg'] for r in part]):9.4f} {max(r['geodesic_deg'] for r in part):8.4f} "
               f"{evals:7.0f} {secs:7.1f} {evals / base_evals:10.1f} {secs / base_secs:9.1f}")
-    out = Path(args.csv)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"wrote {out}")
+    write_csv(args.csv, rows)
     return 0
 
 

@@ -18,7 +18,6 @@ per registration; writes every run to CSV.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
@@ -27,6 +26,9 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import write_csv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 OBJECTIVES = {  # name -> (target kind, search objective)
@@ -127,13 +129,7 @@ def main(argv=None) -> int:
             print(f"{objective:22} {stat:5} " + " ".join(f"{fn([r[d] for r in part]):9.4f}" for d in dofs)
                   + f" {fn([r['geodesic_deg'] for r in part]):9.4f}"
                   + (f" {ok:>4}/{len(part):<3} {evals:6.0f} {secs:6.2f} {THESIS_GA_EVALS / evals:8.1f}" if stat == "mean" else ""))
-    out = Path(args.csv)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"wrote {out}")
+    write_csv(args.csv, rows)
     return 0
 
 

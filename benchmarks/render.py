@@ -14,7 +14,6 @@ binds one platform per process).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import subprocess
 import sys
@@ -22,6 +21,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import write_csv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SIZES = (128, 256, 512, 1024)
@@ -132,14 +134,8 @@ def main(argv=None) -> int:
         r["gain_single"] = r["pyrender_ms"] / r["ms_single"]
         print(f"{r['platform']:8} {r['faces']:6d} {r['size_px']:5d} {r['kind']:12} {r['ms_single']:9.2f} "
               f"{r['ms_batched16']:9.2f} {1e3 / best:8.0f} {r['pyrender_ms']:11.2f} {r['gain_single']:6.1f}")
-    out = Path(args.csv)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fields = ["platform", "renderer", "faces", "size_px", "kind", "ms_single", "ms_batched16", "pyrender_ms", "gain_single"]
-    with out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"wrote {out}")
+    write_csv(args.csv, rows, ["platform", "renderer", "faces", "size_px", "kind", "ms_single", "ms_batched16",
+                               "pyrender_ms", "gain_single"])
     return 0
 
 
