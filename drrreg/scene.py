@@ -38,7 +38,8 @@ from .fluoroscope import fluoroscope_from_dict
 from .mesh import load_mesh, mesh_centroid
 from .pose import check_rigid, world_from_mesh
 
-__all__ = ["SceneError", "View", "Scene", "load_scene", "scene_dict", "write_json"]
+__all__ = ["SceneError", "View", "Scene", "load_scene", "scene_dict", "write_json", "resolve_path", "parse_views",
+           "parse_initial_pose"]
 
 TARGET_KEYS = ("image", "mask", "contour")
 
@@ -113,7 +114,8 @@ def _read_document(path: Path) -> dict:
     return doc
 
 
-def _resolve(base: Path, value, where: str, must_exist: bool = True) -> Path:
+def resolve_path(base: Path, value, where: str, must_exist: bool = True) -> Path:
+    """A scene file's path `value`, relative to `base`; `where` names the key in errors."""
     if not isinstance(value, str) or not value:
         raise SceneError(f"{where}: must be a file path (string)")
     p = Path(value).expanduser()
@@ -137,7 +139,8 @@ def _pivot(spec, mesh, where: str) -> np.ndarray:
     return arr
 
 
-def _initial_pose(spec, pivot, where: str) -> np.ndarray:
+def parse_initial_pose(spec, pivot, where: str) -> np.ndarray:
+    """``world_from_mesh`` of an ``initial_pose`` object (a 4x4, or 6-DOF about `pivot`)."""
     if not isinstance(spec, dict):
         raise SceneError(f"{where}: must be an object with 'world_from_mesh' or 'rotation_deg' + 'translation_mm'")
     try:
@@ -155,7 +158,7 @@ def _fluoroscope(spec, base: Path, where: str):
     if isinstance(spec, dict) and "dicom" in spec:
         from .dicom import read_dicom_fluoroscopy
 
-        path = _resolve(base, spec["dicom"], f"{where}.dicom")
+        path = resolve_path(base, spec["dicom"], f"{where}.dicom")
         dicom = read_dicom_fluoroscopy(path)
         if dicom.fluoroscope is None:
             raise SceneError(f"{where}.dicom: {path} lacks the geometry tags {', '.join(dicom.missing)}; "
@@ -164,7 +167,8 @@ def _fluoroscope(spec, base: Path, where: str):
     return fluoroscope_from_dict(spec, "fluoroscope")
 
 
-def _views(specs, base: Path, where: str) -> dict[str, View]:
+def parse_views(specs, base: Path, where: str) -> dict[str, View]:
+    """The ``views`` list of a scene (or sequence) file: fluoroscopes and target paths."""
     if not isinstance(specs, list) or not specs:
         raise SceneError(f"{where}: 'views' must be a non-empty list of views")
     views = {}
@@ -181,7 +185,7 @@ def _views(specs, base: Path, where: str) -> dict[str, View]:
             fluoro = _fluoroscope(spec["fluoroscope"], base, f"{at}.fluoroscope")
         except ValueError as exc:
             raise SceneError(f"{at}.{exc}" if not str(exc).startswith(at) else str(exc)) from None
-        paths = {key: _resolve(base, spec[key], f"{at}.{key}") for key in TARGET_KEYS + ("roi",) if spec.get(key) is not None}
+        paths = {key: resolve_path(base, spec[key], f"{at}.{key}") for key in TARGET_KEYS + ("roi",) if spec.get(key) is not None}
         if sum(key in paths for key in TARGET_KEYS) > 1:
             raise SceneError(f"{at}: give one of 'image', 'mask' or 'contour', not several")
         views[name] = View(name, fluoro, **paths)
@@ -209,18 +213,18 @@ def load_scene(path, mesh_scale=None) -> Scene:
     where = str(path)
     if "mesh" not in doc:
         raise SceneError(f"{where}: missing key 'mesh' (path of the bone mesh)")
-    mesh_path = _resolve(base, doc["mesh"], f"{where}: mesh")
+    mesh_path = resolve_path(base, doc["mesh"], f"{where}: mesh")
     try:
         scale = doc.get("mesh_scale", 1.0) if mesh_scale is None else mesh_scale
         mesh = load_mesh(mesh_path, scale=scale, repair=bool(doc.get("repair_mesh", False)))
     except (OSError, ValueError) as exc:
         raise SceneError(f"{where}: mesh: {exc}") from None
-    views = _views(doc.get("views"), base, where)
+    views = parse_views(doc.get("views"), base, where)
     search = doc.get("search") or {}
     pivot = _pivot(search.get("pivot") if isinstance(search, dict) else None, mesh, f"{where}: search.pivot")
     if "initial_pose" not in doc:
         raise SceneError(f"{where}: missing key 'initial_pose'")
-    initial = _initial_pose(doc["initial_pose"], pivot, f"{where}: initial_pose")
+    initial = parse_initial_pose(doc["initial_pose"], pivot, f"{where}: initial_pose")
     settings = {k: v for k, v in doc.items() if k not in ("mesh", "mesh_scale", "repair_mesh", "views", "initial_pose")}
     return Scene(path, mesh_path, mesh, views, initial, pivot, settings)
 

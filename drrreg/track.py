@@ -70,7 +70,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import SceneError, _initial_pose, _resolve, _views, write_json
+from .scene import SceneError, parse_initial_pose, parse_views, resolve_path, write_json
 
 __all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "FLAGS", "TrackingSettings", "Bone", "Sequence", "TrackResult",
            "load_sequence", "predict_pose", "track", "read_poses", "write_poses", "smooth_poses",
@@ -287,7 +287,7 @@ def _frame_files(spec, base: Path, where: str) -> dict[int, Path]:
             files[number] = Path(m)
         return files
     if isinstance(spec, list) and spec:
-        return {i: _resolve(base, p, f"{where}[{i}]", must_exist=False) for i, p in enumerate(spec)}
+        return {i: resolve_path(base, p, f"{where}[{i}]", must_exist=False) for i, p in enumerate(spec)}
     raise SceneError(f"{where}: give a glob pattern such as 'A/mask_*.png' or a list of file paths")
 
 
@@ -310,7 +310,7 @@ def _bone(spec, index: int, base: Path, where: str):
         raise SceneError(f"{at}.name: must be a non-empty string without commas")
     if "mesh" not in spec:
         raise SceneError(f"{at}: missing key 'mesh' (path of the bone mesh)")
-    mesh_path = _resolve(base, spec["mesh"], f"{at}.mesh")
+    mesh_path = resolve_path(base, spec["mesh"], f"{at}.mesh")
     try:
         mesh = load_mesh(mesh_path, scale=spec.get("mesh_scale", 1.0), repair=bool(spec.get("repair_mesh", False)))
     except (OSError, ValueError) as exc:
@@ -318,7 +318,7 @@ def _bone(spec, index: int, base: Path, where: str):
     pivot = mesh_centroid(mesh)
     if "initial_pose" not in spec:
         raise SceneError(f"{at}: missing key 'initial_pose' (the pose of the first frame)")
-    return name, mesh_path, mesh, pivot, _initial_pose(spec["initial_pose"], pivot, f"{at}.initial_pose")
+    return name, mesh_path, mesh, pivot, parse_initial_pose(spec["initial_pose"], pivot, f"{at}.initial_pose")
 
 
 def _tracking(spec, where: str) -> TrackingSettings:
@@ -362,7 +362,7 @@ def load_sequence(path) -> Sequence:
         _check_keys(spec, _VIEW_KEYS, f"{where}: views[{i}]")
         if "frames" not in spec:
             raise SceneError(f"{where}: views[{i}]: missing key 'frames' (glob pattern or list of frame files)")
-    views = _views(view_specs, base, where)
+    views = parse_views(view_specs, base, where)
     frames = {name: {} for name in names}
     for i, (view, spec) in enumerate(zip(views, view_specs)):
         at = f"{where}: views[{i}].frames"
