@@ -34,12 +34,12 @@ def _ga_then_refine(start, span, seed):
     from scipy.optimize import differential_evolution
 
     from drrreg.mesh import levels_of_detail
-    from drrreg.registration import Problem, RegistrationSettings, _levels, pose_from_x, register
+    from drrreg.registration import Problem, RegistrationSettings, pyramid_levels, pose_from_x, register
 
     s = case._state
     targets = s["targets"]["mask"]
     settings = RegistrationSettings(rotation_range_deg=span, translation_range_mm=span, seed=seed)
-    level = _levels(s["views"], settings.coarse_size_px)[0]
+    level = pyramid_levels(s["views"], settings.coarse_size_px)[0]
     light = levels_of_detail(s["model"], [settings.global_faces])[0]
     coarse = Problem(s["renderer"], light, {n: v.downsampled(level) for n, v in s["views"].items()},
                      {n: t.downsampled(level) for n, t in targets.items()}, settings.objective, start, s["pivot"])

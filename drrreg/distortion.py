@@ -56,7 +56,7 @@ import numpy.polynomial.polynomial as npoly
 from scipy.spatial import cKDTree
 from skimage.filters import threshold_otsu
 
-from .fluoroscope import _pixel_grid, _positive_pair
+from .fluoroscope import pixel_grid, positive_pair
 
 __all__ = [
     "CalibrationReport",
@@ -217,7 +217,7 @@ class RadialDistortion:
         k1, k2, s : float
             As in the class.
         """
-        w, h = _positive_pair(image_size_px, "image_size_px", integer=True)
+        w, h = positive_pair(image_size_px, "image_size_px", integer=True)
         return cls(((w - 1) / 2.0, (h - 1) / 2.0), math.hypot(w, h) / 2.0, k1, k2, s)
 
     @property
@@ -315,7 +315,7 @@ class PolynomialDistortion:
         set_ = object.__setattr__
         set_(self, "degree", degree)
         set_(self, "centre_px", _finite_pair(self.centre_px, "centre_px"))
-        set_(self, "half_size_px", _positive_pair(self.half_size_px, "half_size_px"))
+        set_(self, "half_size_px", positive_pair(self.half_size_px, "half_size_px"))
         coef = np.array(self.coefficients, dtype=float)
         n = degree + 1
         if coef.shape != (2, n, n) or not np.all(np.isfinite(coef)) or np.any(coef[:, ~_total_degree(degree)]):
@@ -526,7 +526,7 @@ def detect_beads(image, min_diameter_px: float = 3.0, max_diameter_px: float = 2
     keep[0] = False  # label 0 is the background
     weight = np.clip(signal - level, 0.0, None).astype(float).ravel()
     lab = labels.ravel()
-    grid = _pixel_grid((img.shape[1], img.shape[0]))
+    grid = pixel_grid((img.shape[1], img.shape[0]))
     total = np.bincount(lab, weight, n)
     centres = np.column_stack([np.bincount(lab, weight * grid[:, 0], n), np.bincount(lab, weight * grid[:, 1], n)])
     return centres[keep] / total[keep, None]
@@ -794,7 +794,7 @@ def _remap(image, source_uv, order: int, fill) -> np.ndarray:
     if not floating and not np.isfinite(fill):
         raise ValueError(f"fill must be a finite number for a {img.dtype} image, got {fill!r}")
     h, w = img.shape
-    src = source_uv(_pixel_grid((w, h)))
+    src = source_uv(pixel_grid((w, h)))
     with np.errstate(invalid="ignore"):
         outside = ~((src[:, 0] >= -0.5) & (src[:, 0] <= w - 0.5) & (src[:, 1] >= -0.5) & (src[:, 1] <= h - 0.5))
     src[outside] = 0.0
@@ -847,8 +847,8 @@ def _render(image_size_px, pattern, distortion, supersample: int = 4) -> np.ndar
     pixel): a linearisation good to about 1e-4 px for intensifier distortion,
     for three undistortions instead of ``supersample^2``.
     """
-    w, h = _positive_pair(image_size_px, "image_size_px", integer=True)
-    grid = _pixel_grid((w, h))
+    w, h = positive_pair(image_size_px, "image_size_px", integer=True)
+    grid = pixel_grid((w, h))
     if distortion is None:
         centre, along_u, along_v = grid, np.array([1.0, 0.0]), np.array([0.0, 1.0])
     else:
@@ -909,7 +909,7 @@ def bead_plate_image(image_size_px=(1024, 1024), pitch_px: float = 40.0, bead_di
         Ideal centres of the beads whose observed centres lie at least a bead
         diameter inside the image (the detectable ones), row by row.
     """
-    size = _positive_pair(image_size_px, "image_size_px", integer=True)
+    size = positive_pair(image_size_px, "image_size_px", integer=True)
     if not (0 < bead_diameter_px < pitch_px):
         raise ValueError(f"need 0 < bead_diameter_px < pitch_px, got {bead_diameter_px!r} and {pitch_px!r}")
     radius = bead_diameter_px / (2.0 * pitch_px)  # in pitches
@@ -952,7 +952,7 @@ def line_grid_image(image_size_px=(1024, 1024), pitch_px: float = 40.0, line_wid
     -------
     (h, w) float32 ndarray
     """
-    size = _positive_pair(image_size_px, "image_size_px", integer=True)
+    size = positive_pair(image_size_px, "image_size_px", integer=True)
     if not (0 < line_width_px < pitch_px):
         raise ValueError(f"need 0 < line_width_px < pitch_px, got {line_width_px!r} and {pitch_px!r}")
     half_width = line_width_px / (2.0 * pitch_px)  # in pitches

@@ -51,6 +51,8 @@ __all__ = [
     "biplane",
     "orthographic_views",
     "fluoroscope_from_dict",
+    "pixel_grid",
+    "positive_pair",
 ]
 
 _MAX_IMAGE_SIZE = 16384
@@ -61,7 +63,8 @@ def _read_only(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _positive_pair(values, name: str, integer: bool = False) -> tuple:
+def positive_pair(values, name: str, integer: bool = False) -> tuple:
+    """Validate a (u, v) pair of positive finite numbers (whole pixels with `integer`); a scalar is used twice."""
     arr = np.broadcast_to(np.asarray(values, dtype=float), (2,)) if np.ndim(values) == 0 else np.asarray(values, dtype=float)
     if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
         raise ValueError(f"{name} must be two positive finite numbers, got {values!r}")
@@ -92,7 +95,7 @@ def _transform(T, pts) -> np.ndarray:
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
-def _pixel_grid(image_size_px) -> np.ndarray:
+def pixel_grid(image_size_px) -> np.ndarray:
     """(u, v) of every pixel centre, row-major, shape (height * width, 2)."""
     w, h = image_size_px
     v, u = np.mgrid[0:h, 0:w]
@@ -155,10 +158,10 @@ class PerspectiveFluoroscope:
         sid = float(self.source_to_image_mm)
         if not np.isfinite(sid) or sid <= 0:
             raise ValueError(f"source_to_image_mm must be a positive finite distance, got {self.source_to_image_mm!r}")
-        size = _positive_pair(self.image_size_px, "image_size_px", integer=True)
+        size = positive_pair(self.image_size_px, "image_size_px", integer=True)
         set_ = object.__setattr__
         set_(self, "source_to_image_mm", sid)
-        set_(self, "pixel_spacing_mm", _positive_pair(self.pixel_spacing_mm, "pixel_spacing_mm"))
+        set_(self, "pixel_spacing_mm", positive_pair(self.pixel_spacing_mm, "pixel_spacing_mm"))
         set_(self, "image_size_px", size)
         set_(self, "principal_point_px", _principal_point(self.principal_point_px, size))
         set_(self, "world_from_source", _read_only(check_rigid(self.world_from_source, "world_from_source").copy()))
@@ -240,7 +243,7 @@ class PerspectiveFluoroscope:
         origins, directions : ndarray, shape (N, 3)
             Ray origins (the source) and unit directions, world coordinates.
         """
-        uv = _pixel_grid(self.image_size_px) if uv is None else np.asarray(uv, dtype=float).reshape(-1, 2)
+        uv = pixel_grid(self.image_size_px) if uv is None else np.asarray(uv, dtype=float).reshape(-1, 2)
         homog = np.column_stack([uv, np.ones(len(uv))])
         d_cam = homog @ np.linalg.inv(self.pixel_from_camera).T
         d = d_cam @ self.world_from_source[:3, :3].T
@@ -346,9 +349,9 @@ class OrthographicFluoroscope:
     projection = "orthographic"
 
     def __post_init__(self):
-        size = _positive_pair(self.image_size_px, "image_size_px", integer=True)
+        size = positive_pair(self.image_size_px, "image_size_px", integer=True)
         set_ = object.__setattr__
-        set_(self, "pixel_spacing_mm", _positive_pair(self.pixel_spacing_mm, "pixel_spacing_mm"))
+        set_(self, "pixel_spacing_mm", positive_pair(self.pixel_spacing_mm, "pixel_spacing_mm"))
         set_(self, "image_size_px", size)
         set_(self, "principal_point_px", _principal_point(self.principal_point_px, size))
         set_(self, "world_from_detector", _read_only(check_rigid(self.world_from_detector, "world_from_detector").copy()))
@@ -390,7 +393,7 @@ class OrthographicFluoroscope:
 
     def rays(self, uv=None) -> tuple[np.ndarray, np.ndarray]:
         """World-space rays (origins on the z = 0 plane, unit directions), shape (N, 3) each."""
-        uv = _pixel_grid(self.image_size_px) if uv is None else np.asarray(uv, dtype=float).reshape(-1, 2)
+        uv = pixel_grid(self.image_size_px) if uv is None else np.asarray(uv, dtype=float).reshape(-1, 2)
         su, sv = self.pixel_spacing_mm
         cx, cy = self.principal_point_px
         local = np.column_stack([(uv[:, 0] - cx) * su, (uv[:, 1] - cy) * sv, np.zeros(len(uv))])

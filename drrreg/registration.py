@@ -35,7 +35,7 @@ from .mesh import levels_of_detail, mesh_centroid
 from .optimize import GLOBAL_ALGORITHMS, LOCAL_ALGORITHMS, minimize
 from .pose import check_rigid, pose_parameters, rigid
 
-__all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
+__all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x", "pyramid_levels",
            "settings_from_scene", "targets_from_scene"]
 
 
@@ -363,7 +363,7 @@ class RegistrationResult:
         }
 
 
-def _levels(fluoroscopes, coarse_size_px: int) -> list[int]:
+def pyramid_levels(fluoroscopes, coarse_size_px: int) -> list[int]:
     """Downsampling factors of the pyramid, coarse to 1: powers of two, 4x apart.
 
     The coarsest keeps the longest image side at or above `coarse_size_px`
@@ -451,7 +451,7 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
 
 def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0):
     start = time.perf_counter()
-    levels = _levels(fluoroscopes, settings.coarse_size_px)
+    levels = pyramid_levels(fluoroscopes, settings.coarse_size_px)
     light = mesh
     if settings.global_faces and len(mesh.faces) > 1.5 * settings.global_faces and len(levels) > 1:
         light = levels_of_detail(mesh, [settings.global_faces])[0]
