@@ -184,7 +184,8 @@ def cmd_demo(args) -> int:
         scene = load_scene(scene_path)
         result = _register_and_report(scene, renderer, out / "result.json", out / "overlays", args.quiet)
     error_deg = geodesic_angle_deg(result.world_from_mesh, truth)
-    error_mm = np.linalg.norm((result.world_from_mesh - truth)[:3, :3] @ pivot + (result.world_from_mesh - truth)[:3, 3])
+    offset = result.world_from_mesh - truth
+    error_mm = np.linalg.norm(offset[:3, :3] @ pivot + offset[:3, 3])  # at the centroid
     print(f"rendered the bundled humerus phantom ({len(mesh.faces)} faces) through a biplane fluoroscope on "
           f"{renderer.platform} ({len(written)} images in {out / 'renders'}); registered it from a start "
           f"{geodesic_angle_deg(start, truth):.1f} deg / {np.linalg.norm(start[:3, 3] - truth[:3, 3]):.1f} mm away: "

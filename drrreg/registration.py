@@ -35,8 +35,8 @@ from .mesh import levels_of_detail, mesh_centroid
 from .optimize import GLOBAL_ALGORITHMS, LOCAL_ALGORITHMS, minimize
 from .pose import check_rigid, pose_parameters, rigid
 
-__all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x", "pyramid_levels",
-           "settings_from_scene", "targets_from_scene"]
+__all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
+           "pyramid_levels", "settings_from_scene", "targets_from_scene"]
 
 
 @dataclass
