@@ -98,20 +98,25 @@ def test_notebook_executes_without_error(path):
         f"{path.name}: some code cells did not run"
 
 
+def _executed_with_summary(path):
+    """The executed notebook and the JSON its last code cell prints after 'SUMMARY '."""
+    assert path in NOTEBOOKS, f"{path} is missing"
+    nb = _execute(path)
+    if isinstance(nb, Exception):
+        pytest.fail(f"{path.name} failed to execute:\n{ANSI.sub('', str(nb))}", pytrace=False)
+    last = next(c for c in reversed(nb.cells) if c.cell_type == "code")
+    lines = [line for line in _stdout(last).splitlines() if line.startswith("SUMMARY ")]
+    assert len(lines) == 1, f"the last cell of {path.name} must print one 'SUMMARY {{json}}' line:\n{_stdout(last)}"
+    return nb, json.loads(lines[0][len("SUMMARY "):])
+
+
 # --- notebooks/perspective_vs_orthographic.ipynb --------------------------------------------------
 PVO = NOTEBOOK_DIR / "perspective_vs_orthographic.ipynb"
 
 
 @pytest.fixture(scope="module")
 def pvo():
-    assert PVO in NOTEBOOKS, f"{PVO} is missing"
-    nb = _execute(PVO)
-    if isinstance(nb, Exception):
-        pytest.fail(f"{PVO.name} failed to execute:\n{ANSI.sub('', str(nb))}", pytrace=False)
-    last = next(c for c in reversed(nb.cells) if c.cell_type == "code")
-    lines = [line for line in _stdout(last).splitlines() if line.startswith("SUMMARY ")]
-    assert len(lines) == 1, f"the last cell of {PVO.name} must print one 'SUMMARY {{json}}' line:\n{_stdout(last)}"
-    return nb, json.loads(lines[0][len("SUMMARY "):])
+    return _executed_with_summary(PVO)
 
 
 def test_perspective_vs_orthographic_draws_its_figures_on_the_test_platform(pvo):
@@ -176,14 +181,7 @@ CVF = NOTEBOOK_DIR / "calibrated_in_vivo_fitting.ipynb"
 
 @pytest.fixture(scope="module")
 def cvf():
-    assert CVF in NOTEBOOKS, f"{CVF} is missing"
-    nb = _execute(CVF)
-    if isinstance(nb, Exception):
-        pytest.fail(f"{CVF.name} failed to execute:\n{ANSI.sub('', str(nb))}", pytrace=False)
-    last = next(c for c in reversed(nb.cells) if c.cell_type == "code")
-    lines = [line for line in _stdout(last).splitlines() if line.startswith("SUMMARY ")]
-    assert len(lines) == 1, f"the last cell of {CVF.name} must print one 'SUMMARY {{json}}' line:\n{_stdout(last)}"
-    return nb, json.loads(lines[0][len("SUMMARY "):])
+    return _executed_with_summary(CVF)
 
 
 def test_calibrated_in_vivo_fitting_calibrates_and_segments(cvf):
