@@ -47,6 +47,8 @@ __all__ = [
     "PerspectiveFluoroscope",
     "OrthographicFluoroscope",
     "world_from_source_looking_at",
+    "pixel_jacobian",
+    "pixel_sid_derivative",
     "single_plane",
     "biplane",
     "orthographic_views",
@@ -422,6 +424,43 @@ class OrthographicFluoroscope:
 
 
 Fluoroscope = PerspectiveFluoroscope | OrthographicFluoroscope
+
+
+def pixel_jacobian(fluoroscope, points_world) -> np.ndarray:
+    """Derivatives of the pixel coordinates of world points, ``d(u, v) / d(x, y, z)``, px/mm.
+
+    Parameters
+    ----------
+    fluoroscope : PerspectiveFluoroscope or OrthographicFluoroscope
+    points_world : (N, 3) array_like
+        In front of the source.
+
+    Returns
+    -------
+    (N, 2, 3) float64
+        With ``h = P [X; 1]`` and ``(u, v) = h[:2] / h[2]``:
+        ``(P[:2, :3] - (u, v)^T P[2, :3]) / h[2]`` (for an orthographic view
+        ``P[2, :3] = 0`` and the rows are constant).
+    """
+    P = fluoroscope.projection_matrix
+    h = _points(points_world) @ P[:, :3].T + P[:, 3]
+    uv = h[:, :2] / h[:, 2:3]
+    return (P[None, :2, :3] - uv[:, :, None] * P[None, 2:3, :3]) / h[:, 2, None, None]
+
+
+def pixel_sid_derivative(fluoroscope, uv) -> np.ndarray:
+    """``d(u, v) / d(SID)`` of image points whose world points stay fixed, px/mm: (N, 2).
+
+    The focal lengths are ``SID / spacing``; the principal point and skew
+    stay: ``du = (u - cx - skew (v - cy) / fy) / SID``, ``dv = (v - cy) / SID``.
+    """
+    if fluoroscope.projection != "perspective":
+        raise ValueError("an orthographic fluoroscope has no source-to-image distance")
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    cx, cy = fluoroscope.principal_point_px
+    dv = uv[:, 1] - cy
+    du = uv[:, 0] - cx - fluoroscope.skew_px * dv / fluoroscope.focal_length_px[1]
+    return np.column_stack([du, dv]) / fluoroscope.source_to_image_mm
 
 
 def world_from_source_looking_at(source_mm, target_mm, up=(0.0, 0.0, 1.0)) -> np.ndarray:

@@ -79,6 +79,7 @@ __all__ = [
     "distance",
     "symmetric_distance",
     "contour_distance",
+    "contour_residuals",
     "area",
     "iou_loss",
     "dice_loss",
@@ -580,11 +581,17 @@ def symmetric_distance(target: ViewTarget, coverage) -> float:
     return _finite(np.mean(d * d) + np.mean(back * back), target, cov, bound)
 
 
-def _nearest_segment_distance2(points, segments, piece_px: float = 2.0, k: int = 3) -> np.ndarray:
-    """Squared distance (px^2) from each point to the nearest of `segments` (K, 2, 2).
+def _nearest_segments(points, segments, piece_px: float = 2.0, k: int = 3):
+    """The nearest of `segments` (K, 2, 2) to each point: squared distance (px^2), index and parameter.
 
     Segments are cut into pieces of at most `piece_px`; the nearest piece is
     among the `k` whose midpoints are nearest, so the distance is exact.
+
+    Returns
+    -------
+    d2 : (M,) squared distances
+    index : (M,) int, the nearest segment
+    t : (M,) in [0, 1], the nearest point ``a + t (b - a)`` on it
     """
     a, b = segments[:, 0], segments[:, 1]
     pieces = np.maximum(1, np.ceil(np.sqrt(((b - a) ** 2).sum(axis=1)) / piece_px)).astype(int)
@@ -598,7 +605,25 @@ def _nearest_segment_distance2(points, segments, piece_px: float = 2.0, k: int =
     e, w = d[nearest], points[:, None, :] - s0[nearest]
     t = np.clip((w * e).sum(axis=2) / np.maximum((e * e).sum(axis=2), 1e-300), 0.0, 1.0)
     r = w - t[..., None] * e
-    return (r * r).sum(axis=2).min(axis=1)
+    d2 = (r * r).sum(axis=2)
+    best = np.argmin(d2, axis=1)
+    rows = np.arange(len(points))
+    piece = nearest[rows, best]
+    index = owner[piece]
+    t_segment = (step[piece] + t[rows, best]) / pieces[index]
+    return d2[rows, best], index, t_segment
+
+
+def _contour_points(target: ViewTarget) -> np.ndarray:
+    """The target outline points that `contour_distance` compares: every 2 px, inside the ROI."""
+    return _in_roi(target, target.outline_1px[::2])
+
+
+def _contour_segments(contour) -> np.ndarray:
+    segments = np.asarray(contour, dtype=float)
+    if segments.ndim != 3 or segments.shape[1:] != (2, 2):
+        raise ValueError(f"the contour render must have shape (K, 2, 2), got {segments.shape}")
+    return segments
 
 
 def contour_distance(target: ViewTarget, contour, loss: str = "squared", scale_px: float = 3.0) -> float:
@@ -620,15 +645,84 @@ def contour_distance(target: ViewTarget, contour, loss: str = "squared", scale_p
     contour gives the penalty ``3 (w^2 + h^2)``.
     """
     _need_silhouette(target, "contour_distance")
-    segments = np.asarray(contour, dtype=float)
-    if segments.ndim != 3 or segments.shape[1:] != (2, 2):
-        raise ValueError(f"the contour render must have shape (K, 2, 2), got {segments.shape}")
+    segments = _contour_segments(contour)
     bound = _distance_bound(target)
-    points = _in_roi(target, target.outline_1px[::2])
+    points = _contour_points(target)
     if len(segments) == 0 or len(points) == 0:
         return float(bound * (PENALTY_OFFSET + 1.0))
-    value = float(_robust(_nearest_segment_distance2(points, segments), loss, scale_px).mean())
+    value = float(_robust(_nearest_segments(points, segments)[0], loss, scale_px).mean())
     return value if math.isfinite(value) else float(bound * (PENALTY_OFFSET + 1.0))
+
+
+def _robust_residual(d: np.ndarray, loss: str, scale_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """``psi(d) = sign(d) sqrt(rho(d^2))`` (so ``psi^2`` is the `_robust` loss) and its derivative."""
+    psi = np.sign(d) * np.sqrt(_robust(d * d, loss, scale_px))
+    a = np.abs(d)
+    if loss == "squared":
+        return psi, np.ones_like(d)
+    far = a > scale_px
+    if loss == "truncated":
+        return psi, np.where(far, 0.0, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return psi, np.where(far, scale_px / np.abs(psi), 1.0)
+
+
+def contour_residuals(target: ViewTarget, contour, loss: str = "squared", scale_px: float = 3.0):
+    """`contour_distance` as a sum of squares, with the derivatives of its terms.
+
+    ::
+
+        contour_distance = sum_j f_j^2,    f_j = psi(d_j) / sqrt(r)
+
+    where ``d_j`` is the *signed* distance (px) from target outline point
+    ``g_j`` to the nearest contour edge ``[a_k, b_k]`` (the sign of the cross
+    product ``(b_k - a_k) x (g_j - a_k)``: the projected contour is oriented,
+    see `drrreg.contour`), so that ``f_j`` changes smoothly as the contour
+    crosses ``g_j``, and ``psi(d) = sign(d) sqrt(rho(d^2))`` with ``rho`` the
+    robust `loss` (see `contour_distance`).  The nearest point is
+    ``c_j = (1 - t_j) a_k + t_j b_k``, and ``df_j/dc_j`` is its derivative,
+    so that for contour edges whose ends move at ``da``, ``db``:
+    ``df_j = df_dc_j . ((1 - t_j) da + t_j db)`` (to first order; the nearest
+    point's sliding along the edge does not change the distance).
+
+    Returns
+    -------
+    f : (r,) float64
+        Residuals; none (shape (0,)) when no outline point is compared.
+    index : (r,) int
+        Nearest contour edge of each point.
+    t : (r,) float64
+        Parameter of the nearest point on it, in [0, 1].
+    df_dc : (r, 2) float64
+        Derivative of ``f_j`` with respect to ``c_j`` (u, v), 1/sqrt(r) scaled.
+
+    Raises
+    ------
+    ValueError
+        As `contour_distance`; also when the contour is empty (nothing of
+        the bone projects in front of the source).
+    """
+    _need_silhouette(target, "contour_distance")
+    segments = _contour_segments(contour)
+    points = _contour_points(target)
+    if len(segments) == 0:
+        raise ValueError("the contour render is empty: no residuals")
+    if len(points) == 0:
+        return np.zeros(0), np.zeros(0, int), np.zeros(0), np.zeros((0, 2))
+    d2, index, t = _nearest_segments(points, segments)
+    a, b = segments[index, 0], segments[index, 1]
+    e = b - a
+    offset = points - (a + t[:, None] * e)
+    side = np.where(e[:, 0] * (points[:, 1] - a[:, 1]) - e[:, 1] * (points[:, 0] - a[:, 0]) < 0, -1.0, 1.0)
+    d = side * np.sqrt(d2)
+    # d(d)/dc = -side * offset / |offset|; on the edge itself, minus its unit normal on the positive side
+    length = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-300)
+    normal = np.column_stack([-e[:, 1], e[:, 0]]) / length[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        away = np.where((d2 > 1e-18)[:, None], side[:, None] * offset / np.sqrt(d2)[:, None], normal)
+    psi, dpsi = _robust_residual(d, loss, scale_px)
+    scale = 1.0 / math.sqrt(len(points))
+    return psi * scale, index, t, -(dpsi * scale)[:, None] * away
 
 
 # --------------------------------------------------------------------------

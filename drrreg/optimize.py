@@ -1,10 +1,15 @@
-"""Bounded derivative-free minimisation with nlopt, seeded and traced.
+"""Bounded minimisation, seeded and traced: nlopt, and least squares for sums of squares.
 
 `minimize` runs one nlopt algorithm on a scalar function inside box bounds
 and returns a `StageResult` with the best point, the number of evaluations,
 the wall time and the convergence history (best value after each
 evaluation).  Global algorithms (``GN_*``) search the whole box; local ones
 (``LN_*``) refine from a start point.  The same seed gives the same result.
+
+`least_squares` refines a sum of squares whose residuals come with their
+Jacobian (scipy's bounded trust-region Gauss-Newton, ``"trf"``): where it
+applies it needs tens of evaluations where the derivative-free local
+algorithms need hundreds.
 """
 
 from __future__ import annotations
@@ -14,11 +19,14 @@ from dataclasses import dataclass, field
 
 import nlopt
 import numpy as np
+import scipy.optimize
 
-__all__ = ["GLOBAL_ALGORITHMS", "LOCAL_ALGORITHMS", "StageResult", "minimize"]
+__all__ = ["GLOBAL_ALGORITHMS", "LEAST_SQUARES", "LOCAL_ALGORITHMS", "StageResult", "least_squares", "minimize"]
 
 GLOBAL_ALGORITHMS = ("GN_CRS2_LM", "GN_ISRES", "GN_ESCH", "GN_DIRECT_L", "GN_DIRECT_L_RAND", "GN_MLSL_LDS")
-LOCAL_ALGORITHMS = ("LN_BOBYQA", "LN_SBPLX", "LN_NELDERMEAD", "LN_COBYLA", "LN_NEWUOA_BOUND", "LN_PRAXIS")
+LEAST_SQUARES = "least_squares"
+LOCAL_ALGORITHMS = ("LN_BOBYQA", "LN_SBPLX", "LN_NELDERMEAD", "LN_COBYLA", "LN_NEWUOA_BOUND", "LN_PRAXIS",
+                    LEAST_SQUARES)
 
 _RESULTS = {
     nlopt.SUCCESS: "success", nlopt.STOPVAL_REACHED: "stopval reached", nlopt.FTOL_REACHED: "ftol reached",
@@ -61,9 +69,28 @@ def _released(x, grad) -> float:
 
 def _algorithm(name: str) -> int:
     known = GLOBAL_ALGORITHMS + LOCAL_ALGORITHMS
+    if name == LEAST_SQUARES:
+        raise ValueError(f"{LEAST_SQUARES!r} minimises residuals, not a scalar function: use optimize.least_squares")
     if name not in known:
         raise ValueError(f"unknown optimisation algorithm {name!r}: use one of {', '.join(known)}")
     return getattr(nlopt, name)
+
+
+def _checked(lower, upper, x0, max_evals):
+    lower, upper, x0 = (np.asarray(a, dtype=float).ravel() for a in (lower, upper, x0))
+    n = len(x0)
+    if lower.shape != (n,) or upper.shape != (n,):
+        raise ValueError(f"bounds must have {n} values each, like x0")
+    if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) and np.all(np.isfinite(x0))):
+        raise ValueError("bounds and start must be finite")
+    if np.any(upper <= lower):
+        raise ValueError(f"every upper bound must exceed its lower bound (search ranges must be > 0): "
+                         f"lower {lower.tolist()}, upper {upper.tolist()}")
+    if np.any(x0 < lower) or np.any(x0 > upper):
+        raise ValueError("the start point lies outside the bounds")
+    if int(max_evals) < 1:
+        raise ValueError("max_evals must be at least 1")
+    return lower, upper, x0
 
 
 def minimize(
@@ -115,20 +142,8 @@ def minimize(
     Exception
         Whatever `fun` raised, re-raised after nlopt has stopped cleanly.
     """
-    lower, upper, x0 = (np.asarray(a, dtype=float).ravel() for a in (lower, upper, x0))
+    lower, upper, x0 = _checked(lower, upper, x0, max_evals)
     n = len(x0)
-    if lower.shape != (n,) or upper.shape != (n,):
-        raise ValueError(f"bounds must have {n} values each, like x0")
-    if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) and np.all(np.isfinite(x0))):
-        raise ValueError("bounds and start must be finite")
-    if np.any(upper <= lower):
-        raise ValueError(f"every upper bound must exceed its lower bound (search ranges must be > 0): "
-                         f"lower {lower.tolist()}, upper {upper.tolist()}")
-    if np.any(x0 < lower) or np.any(x0 > upper):
-        raise ValueError("the start point lies outside the bounds")
-    if int(max_evals) < 1:
-        raise ValueError("max_evals must be at least 1")
-
     opt = nlopt.opt(_algorithm(algorithm), n)
     nlopt.srand(int(seed))
     opt.set_lower_bounds(lower)
@@ -187,3 +202,66 @@ def minimize(
     if failure:
         raise failure[0]
     return StageResult(algorithm, best["x"], float(best["value"]), len(history), seconds, status, np.asarray(history))
+
+
+def least_squares(residuals, lower, upper, x0, max_evals: int = 100, xtol: float = 1e-10,
+                  ftol: float = 1e-10) -> StageResult:
+    """Minimise ``sum(f(x)^2)`` inside ``lower <= x <= upper`` by bounded Gauss-Newton.
+
+    scipy's trust-region reflective least squares (``method="trf"``) with
+    the Jacobian given by `residuals`.
+
+    Parameters
+    ----------
+    residuals : callable
+        ``residuals(x) -> (f, J)``: residual vector (m,) and its Jacobian
+        (m, n), with the same m everywhere in the box.
+    lower, upper, x0 : array_like, shape (n,)
+        Bounds and start.
+    max_evals : int
+        Budget of `residuals` calls.
+    xtol, ftol : float
+        Stop when a step is below ``xtol (xtol + |x|)``, or the sum of squares
+        changes by less than ``ftol`` times itself.
+
+    Returns
+    -------
+    StageResult
+        ``value`` is ``sum(f^2)``; ``history`` the best value after each call.
+
+    Raises
+    ------
+    ValueError
+        Bad bounds or start, no budget, or residuals that are not finite or
+        whose length changes.
+    """
+    lower, upper, x0 = _checked(lower, upper, x0, max_evals)
+    history: list[float] = []
+    best = {"value": np.inf, "x": x0.copy()}
+    cache: dict = {}
+
+    def evaluate(x):
+        key = np.asarray(x, dtype=float).tobytes()
+        if key not in cache:
+            f, jac = residuals(np.array(x, dtype=float))
+            f, jac = np.asarray(f, dtype=float), np.asarray(jac, dtype=float)
+            if not (np.all(np.isfinite(f)) and np.all(np.isfinite(jac))):
+                raise ValueError("least_squares: the residuals or their Jacobian are not finite")
+            value = float(np.dot(f, f))
+            if value < best["value"]:
+                best["value"], best["x"] = value, np.array(x, dtype=float)
+            history.append(best["value"])
+            cache.clear()  # scipy asks for the Jacobian of the point it just evaluated
+            cache[key] = (f, jac)
+        return cache[key]
+
+    start = time.perf_counter()
+    if len(evaluate(x0)[0]) == 0:
+        return StageResult(LEAST_SQUARES, x0, 0.0, 1, time.perf_counter() - start, "no residuals", np.asarray(history))
+    res = scipy.optimize.least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1],
+                                       bounds=(lower, upper), method="trf", tr_solver="lsmr", xtol=xtol, ftol=ftol, gtol=None,
+                                       max_nfev=max(int(max_evals) - 1, 1))
+    status = {0: "max evaluations reached", 2: "ftol reached", 3: "xtol reached", 4: "ftol reached"}.get(
+        res.status, res.message)
+    return StageResult(LEAST_SQUARES, best["x"], float(best["value"]), len(history), time.perf_counter() - start,
+                       status, np.asarray(history))

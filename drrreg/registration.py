@@ -11,11 +11,12 @@ so ``x = 0`` is the initial pose and the box ``|r_i| <= rotation range``,
 reported in any convention of `drrreg.pose`.
 
 Stages: a global nlopt search (GN_CRS2_LM by default) on a coarse level of
-the image pyramid (small renders, light mesh), then local refinement
-(LN_BOBYQA by default) on each finer level down to full resolution.  The
-refinement's objective defaults to ``contour_distance`` (the mesh's exact
-projected contour, smooth at sub-pixel scale) when the search objective is
-outline-based.  When the final objective is above ``restart_threshold`` the
+the image pyramid (small renders, light mesh), then local refinement on each
+finer level down to full resolution.  The refinement's objective defaults to
+``contour_distance`` (the mesh's exact projected contour, smooth at sub-pixel
+scale) when the search objective is outline-based, refined by Gauss-Newton
+least squares on its residuals with their analytic Jacobian (`Problem.residuals`);
+other objectives by LN_BOBYQA.  When the final objective is above ``restart_threshold`` the
 global stage restarts with the next seed, up to ``restarts`` times, and the
 best result is kept.
 """
@@ -31,8 +32,15 @@ from scipy.spatial.transform import Rotation
 
 from . import objectives as obj
 from .contour import contour_model, projected_contour
+from .fluoroscope import pixel_jacobian, pixel_sid_derivative
 from .mesh import levels_of_detail, mesh_centroid
-from .optimize import GLOBAL_ALGORITHMS, LOCAL_ALGORITHMS, minimize
+from .optimize import (
+    GLOBAL_ALGORITHMS,
+    LEAST_SQUARES,
+    LOCAL_ALGORITHMS,
+    least_squares,
+    minimize,
+)
 from .pose import check_rigid, pose_parameters, rigid
 
 __all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
@@ -59,7 +67,12 @@ class RegistrationSettings:
     objective_options : dict[str, dict]
         Keyword arguments per objective.
     global_algorithm, local_algorithm : str
-        nlopt algorithms; ``local_algorithm=None`` skips refinement.
+        nlopt algorithms, or for the refinement ``"least_squares"``
+        (`drrreg.optimize.least_squares`: Gauss-Newton on the residuals of
+        ``contour_distance`` with their analytic Jacobian, the only objective
+        it supports); ``local_algorithm=None`` skips refinement.  "auto"
+        (default): ``"least_squares"`` when the refinement objective is
+        ``contour_distance`` alone, else ``"LN_BOBYQA"``.
     global_max_evals, local_max_evals : int
         Budgets of the global stage and of each local stage.
     coarse_size_px : int
@@ -105,7 +118,7 @@ class RegistrationSettings:
     antialias: bool = False
     objective_options: dict = field(default_factory=dict)
     global_algorithm: str | None = "GN_CRS2_LM"
-    local_algorithm: str | None = "LN_BOBYQA"
+    local_algorithm: str | None = "auto"
     global_max_evals: int = 1000
     local_max_evals: int = 400
     coarse_size_px: int = 64
@@ -140,6 +153,12 @@ class RegistrationSettings:
             self.restart_threshold = 0.5 if set(self.refine_objective) == {"contour_distance"} else None
         if not isinstance(self.refine_objective, dict) or not self.refine_objective:
             raise ValueError("refine_objective must be 'auto' or map objective names to weights")
+        contour_only = {n for n, w in self.refine_objective.items() if w} == {"contour_distance"}
+        if self.local_algorithm == "auto":
+            self.local_algorithm = LEAST_SQUARES if contour_only else "LN_BOBYQA"
+        if self.local_algorithm == LEAST_SQUARES and not contour_only:
+            raise ValueError(f"local algorithm {LEAST_SQUARES!r} refines contour_distance alone; the refinement "
+                             f"objective is {self.refine_objective}: choose an LN_ algorithm")
         for name, weights in (("objective", self.objective), ("refine_objective", self.refine_objective)):
             unknown = sorted(set(weights) - set(obj.OBJECTIVES))
             if unknown:
@@ -223,6 +242,32 @@ def pose_from_x(x, initial_world_from_mesh, pivot_mm) -> np.ndarray:
     return rigid(R, pivot_world - R @ c)
 
 
+def _left_jacobian(rotvec_rad) -> np.ndarray:
+    """``J`` with ``exp([r + dr]) = exp([J dr]) exp([r])`` to first order (SO(3)'s left Jacobian)."""
+    r = np.asarray(rotvec_rad, dtype=float)
+    theta = float(np.linalg.norm(r))
+    K = np.cross(r, -np.eye(3))  # [r]x
+    if theta < 1e-6:
+        return np.eye(3) + 0.5 * K
+    return (np.eye(3) + (1 - math.cos(theta)) / theta ** 2 * K
+            + (theta - math.sin(theta)) / theta ** 3 * (K @ K))
+
+
+def points_jacobian(x, points_world, initial_world_from_mesh, pivot_mm) -> np.ndarray:
+    """``dX / dx`` of world points X that move with the bone, at search point x: (N, 3, 6).
+
+    Columns are per degree of rotation vector and per mm of translation (see `pose_from_x`).
+    """
+    x = np.asarray(x, dtype=float)
+    T0 = np.asarray(initial_world_from_mesh, dtype=float)
+    pivot_world = T0[:3, :3] @ np.asarray(pivot_mm, dtype=float) + T0[:3, 3] + x[3:6]
+    arm = np.asarray(points_world, dtype=float) - pivot_world
+    # a rotation omega moves X by omega x arm; omega = J dr (rad)
+    columns = np.radians(_left_jacobian(np.radians(x[:3]))).T  # row k: omega per degree of r_k
+    rotation = np.cross(columns[None, :, :], arm[:, None, :]).transpose(0, 2, 1)
+    return np.concatenate([rotation, np.broadcast_to(np.eye(3), rotation.shape)], axis=2)
+
+
 class Problem:
     """The objective of one pyramid level: x -> render -> weighted objectives.
 
@@ -283,6 +328,51 @@ class Problem:
                 for name, image in zip(group, images):
                     out[name][kind] = image
         return out
+
+    @property
+    def least_squares(self) -> bool:
+        """Whether the objective is a sum of squares with residuals (`residuals`): contour distances only."""
+        return {n for n, w in self.weights.items() if w} == {"contour_distance"}
+
+    def residuals(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals f with ``sum(f^2)`` the objective at x, and their Jacobian ``df/dx``.
+
+        For `least_squares` objectives (`drrreg.objectives.contour_residuals`),
+        analytically: the contour edges' ends move with the pose by
+        `points_jacobian`, projected by `drrreg.fluoroscope.pixel_jacobian`,
+        and with the SID by `drrreg.fluoroscope.pixel_sid_derivative`.  An
+        empty contour gives constant residuals of the penalty and a zero Jacobian.
+        """
+        self.evaluations += 1
+        weight = float(self.weights["contour_distance"])
+        kwargs = self.options.get("contour_distance", {})
+        pose = pose_from_x(x, self.initial, self.pivot)
+        views = self.views(x)
+        fs, jacobians = [], []
+        for name, fluoro in views.items():
+            target = self.targets[name]
+            segments, ends = projected_contour(self._contour, fluoro, pose, world_points=True)
+            count = len(obj._contour_points(target))
+            if len(segments) == 0:
+                penalty = obj.contour_distance(target, segments, **kwargs)
+                fs.append(np.full(count, math.sqrt(weight * penalty / max(count, 1))))
+                jacobians.append(np.zeros((count, len(x))))
+                continue
+            f, index, t, df_dc = obj.contour_residuals(target, segments, **kwargs)
+            moves = np.einsum("nij,njk->nik", pixel_jacobian(fluoro, ends.reshape(-1, 3)),
+                              points_jacobian(x, ends.reshape(-1, 3), self.initial, self.pivot))
+            columns = [moves]
+            if name in self.sid_views:
+                columns.append(pixel_sid_derivative(fluoro, segments.reshape(-1, 2))[:, :, None])
+            moves = np.concatenate(columns, axis=2).reshape(len(segments), 2, 2, -1)
+            dc = (1 - t)[:, None, None] * moves[index, 0] + t[:, None, None] * moves[index, 1]
+            jac = np.zeros((len(f), len(x)))
+            jac[:, :6] = np.einsum("ni,nik->nk", df_dc, dc[:, :, :6])
+            if name in self.sid_views:
+                jac[:, 6 + self.sid_views.index(name)] = np.einsum("ni,ni->n", df_dc, dc[:, :, 6])
+            fs.append(math.sqrt(weight) * f)
+            jacobians.append(math.sqrt(weight) * jac)
+        return np.concatenate(fs), np.concatenate(jacobians)
 
     def terms(self, world_from_mesh, fluoroscopes=None) -> tuple[float, dict]:
         return obj.evaluate(self.weights, self.targets, self.renders(world_from_mesh, fluoroscopes), self.options)
@@ -479,18 +569,23 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
     def run(problem, level, algorithm, x0, max_evals, seed, step=None):
         nonlocal done
 
-        def fun(x):
-            value = problem(x)
-            if progress is not None:
-                progress(f"{algorithm} @1/{level}", done + problem.evaluations - first, budget)
-            return value
+        def traced(evaluate):
+            def fun(x):
+                value = evaluate(x)
+                if progress is not None:
+                    progress(f"{algorithm} @1/{level}", done + problem.evaluations - first, budget)
+                return value
+            return fun
 
         first = problem.evaluations
         local = algorithm.startswith("LN_")
-        res = minimize(fun, lower, upper, x0, algorithm, max_evals, seed, xtol_abs=xtol if local else None,
-                       ftol_rel=settings.ftol_rel if local else None, ftol_abs=settings.ftol_abs if local else None,
-                       max_seconds=settings.max_seconds,
-                       initial_step=step, population=settings.population)
+        if algorithm == LEAST_SQUARES:
+            res = least_squares(traced(problem.residuals), lower, upper, x0, max_evals)
+        else:
+            res = minimize(traced(problem), lower, upper, x0, algorithm, max_evals, seed,
+                           xtol_abs=xtol if local else None, ftol_rel=settings.ftol_rel if local else None,
+                           ftol_abs=settings.ftol_abs if local else None, max_seconds=settings.max_seconds,
+                           initial_step=step, population=settings.population)
         done += res.evaluations
         stages.append({"algorithm": algorithm, "level": level, "evaluations": res.evaluations,
                        "seconds": res.seconds, "value": res.value, "status": res.status})
@@ -506,10 +601,10 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
                     settings.global_max_evals, settings.seed + attempt).x
         if settings.local_algorithm:
             # Steps of a few coarse pixels: the staircase of whole-pixel renders would
-            # stall a smaller first step.  The last level runs twice: a fresh trust region
-            # leaves the shallow local minima of the flattest direction (the rotation
-            # about a long bone's axis).
-            for level in levels + [1]:
+            # stall a smaller first step.  Derivative-free refinement runs the last level
+            # twice: a fresh trust region leaves the shallow local minima of the flattest
+            # direction (the rotation about a long bone's axis).
+            for level in levels + ([] if settings.local_algorithm == LEAST_SQUARES else [1]):
                 # SID moves the image 1/magnification as much as the bone: ten times the step.
                 step = np.minimum(upper / 4, np.r_[np.full(6, 0.5 * level), np.full(extra, 5.0 * level)])
                 x = run(refine[level], level, settings.local_algorithm, x, settings.local_max_evals,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from drrreg.optimize import minimize
+from drrreg.optimize import LEAST_SQUARES, least_squares, minimize
 
 
 def quadratic(x):
@@ -82,3 +82,33 @@ def test_the_objective_is_released_after_the_run():
     del fun
     gc.collect()
     assert alive() is None
+
+
+def rosenbrock_residuals(x):
+    """Rosenbrock as a sum of squares: minimum 0 at (1, 1)."""
+    f = np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+    return f, np.array([[-20.0 * x[0], 10.0], [-1.0, 0.0]])
+
+
+def test_least_squares_converges_in_few_evaluations_and_traces_history():
+    res = least_squares(rosenbrock_residuals, [-2, -2], [2, 2], [-1.2, 1.0], max_evals=100)
+    np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-8)
+    assert res.value < 1e-16 and res.algorithm == LEAST_SQUARES
+    assert res.evaluations == len(res.history) < 40  # BOBYQA needs hundreds here
+    assert np.all(np.diff(res.history) <= 0) and res.history[-1] == res.value
+
+
+def test_least_squares_respects_bounds_and_budget():
+    res = least_squares(rosenbrock_residuals, [-2, -2], [0.5, 2], [-1.2, 1.0], max_evals=100)
+    assert res.x[0] <= 0.5 and res.x[0] == pytest.approx(0.5, abs=1e-6)
+    short = least_squares(rosenbrock_residuals, [-2, -2], [2, 2], [-1.2, 1.0], max_evals=3)
+    assert short.evaluations <= 3 and short.status == "max evaluations reached"
+
+
+def test_least_squares_refuses_bad_input():
+    with pytest.raises(ValueError, match="upper bound must exceed"):
+        least_squares(rosenbrock_residuals, [1, 1], [0, 2], [0.5, 1.5])
+    with pytest.raises(ValueError, match="not finite"):
+        least_squares(lambda x: (np.array([np.nan]), np.zeros((1, 2))), [-1, -1], [1, 1], [0, 0])
+    with pytest.raises(ValueError, match="optimize.least_squares"):
+        minimize(quadratic, [-1] * 3, [1] * 3, [0, 0, 0], LEAST_SQUARES)

@@ -7,7 +7,8 @@ from drrreg.fluoroscope import biplane, orthographic_views
 from drrreg.mesh import levels_of_detail, mesh_centroid
 from drrreg.objectives import make_target
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
-from drrreg.registration import Problem, RegistrationSettings, pose_from_x, register, settings_from_scene
+from drrreg.registration import (Problem, RegistrationSettings, points_jacobian, pose_from_x, register,
+                                 settings_from_scene)
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,7 @@ def case(renderer, humerus):
 
 def _errors(result, truth, pivot):
     rotation = geodesic_angle_deg(result.world_from_mesh, truth)
-    centre = lambda T: T[:3, :3] @ pivot + T[:3, 3]  # noqa: E731
+    centre = lambda T: T[:3, :3] @ pivot + T[:3, 3]
     return rotation, np.linalg.norm(centre(result.world_from_mesh) - centre(truth))
 
 
@@ -118,6 +119,7 @@ def test_mismatched_targets_are_refused(renderer, case):
     ({"local_algorithm": "LN_FOO"}, "unknown local algorithm"),
     ({"global_algorithm": None, "local_algorithm": None}, "global or a local"),
     ({"global_max_evals": 0}, "positive integer"),
+    ({"objective": {"iou": 1}, "local_algorithm": "least_squares"}, "refines contour_distance alone"),
 ])
 def test_bad_settings(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -132,6 +134,8 @@ def test_settings_from_scene_sections():
     assert s.global_algorithm == "GN_ISRES" and s.local_algorithm == "LN_SBPLX" and s.global_max_evals == 99
     assert s.refine_objective == {"iou": 1.0}
     assert settings_from_scene({}).refine_objective == {"contour_distance": 1.0}
+    assert settings_from_scene({}).local_algorithm == "least_squares"  # "auto" for contour distances
+    assert settings_from_scene({"objective": {"iou": 1.0}}).local_algorithm == "LN_BOBYQA"
     with pytest.raises(ValueError, match="unknown key"):
         settings_from_scene({"optimizer": {"generations": 200}}, "s.json")
 
@@ -193,3 +197,46 @@ def test_two_stage_fit_searches_again_around_the_first_result(renderer, case):
     # The start is ~7 deg / 7 mm off: the first box (+/-3) cannot reach the truth, the second can.
     rotation, translation = _errors(result, truth, pivot)
     assert rotation < 0.1 and translation < 0.1
+
+
+def test_points_jacobian_matches_finite_differences():
+    T0 = world_from_mesh([30, 10, -20], [5, 6, 7], "thesis", [1, 2, 3])
+    x = np.array([12.0, -7.0, 15.0, 1.0, 2.0, 3.0])  # far from 0: exercises SO(3)'s left Jacobian
+    mesh_points = np.array([[10.0, 20.0, 30.0], [-5.0, 4.0, 2.0]])
+    world = lambda x: mesh_points @ pose_from_x(x, T0, [1, 2, 3])[:3, :3].T + pose_from_x(x, T0, [1, 2, 3])[:3, 3]
+    numeric = np.stack([(world(x + e) - world(x - e)) / 2e-5 for e in 1e-5 * np.eye(6)], -1)
+    np.testing.assert_allclose(points_jacobian(x, world(x), T0, [1, 2, 3]), numeric, atol=1e-8)
+
+
+@pytest.mark.parametrize("sid", [False, True])
+def test_contour_residuals_and_their_jacobian(renderer, case, sid):
+    model, pivot, views, truth, targets, _ = case
+    problem = Problem(renderer, model, views, targets, {"contour_distance": 2.0}, truth, pivot,
+                      {"contour_distance": {"loss": "huber", "scale_px": 1.0}}, sid_views=["A"] if sid else ())
+    x = np.r_[0.4, -0.3, 0.5, 0.3, -0.4, 0.2, [7.0] * sid]
+    f, jac = problem.residuals(x)
+    assert float(f @ f) == pytest.approx(problem(x), rel=1e-12)
+    assert jac.shape == (len(f), len(x))
+    h = np.r_[np.full(6, 1e-4), [0.05] * sid]
+    numeric = np.stack([(problem.residuals(x + e)[0] - problem.residuals(x - e)[0]) / (2 * e[i])
+                        for i, e in enumerate(np.diag(h))], -1)
+    # a few outline points change their nearest contour edge within the step: compare the others
+    close = np.all(np.abs(jac - numeric) <= 1e-3 * np.abs(numeric).max(axis=0) + 1e-4, axis=1)
+    assert close.mean() > 0.98
+
+
+def test_least_squares_refinement_needs_few_evaluations(renderer, case):
+    model, pivot, views, truth, targets, _ = case
+    near = world_from_mesh([1.0, -0.5, 0.5], [0.5, 0.5, -0.5], "rotvec", truth[:3, :3] @ pivot + truth[:3, 3]) @ truth
+    results = {}
+    for algorithm in ("least_squares", "LN_BOBYQA"):
+        settings = RegistrationSettings(rotation_range_deg=3, translation_range_mm=3, global_algorithm=None,
+                                        local_algorithm=algorithm, local_max_evals=300, coarse_size_px=512,
+                                        restarts=0, restart_threshold=None)
+        results[algorithm] = register(model, views, targets, near, pivot, settings, renderer)
+    lsq, bobyqa = results["least_squares"], results["LN_BOBYQA"]
+    assert lsq.stages[0]["algorithm"] == "least_squares" and len(lsq.stages) == 1  # no repeated last level
+    assert lsq.evaluations < 30 < bobyqa.evaluations
+    assert lsq.objective <= bobyqa.objective * 1.01  # the same floor (its kinks stop both a little apart)
+    rotation, translation = _errors(lsq, truth, pivot)
+    assert rotation < 0.05 and translation < 0.02
