@@ -3,6 +3,7 @@
 import doctest
 
 import numpy as np
+import numpy.polynomial.polynomial as npoly
 import pytest
 from scipy.signal import find_peaks
 from scipy.spatial import cKDTree
@@ -18,6 +19,7 @@ from drrreg.distortion import (
     fit_distortion,
     line_grid_image,
     match_grid,
+    remap_tables,
     undistort_image,
     undistort_points,
     undistortion_error_px,
@@ -293,3 +295,114 @@ def test_images_bad_input(intensifier):
         distort_image(image.astype(np.uint8), intensifier, fill=np.nan)
     with pytest.raises(ValueError, match="bead_diameter_px"):
         bead_plate_image((128, 128), 10.0, 12.0)
+
+
+# --- remap tables: caching ---------------------------------
+@pytest.fixture
+def fresh_cache():
+    remap_tables.cache_clear()
+    yield
+    remap_tables.cache_clear()
+
+
+class CountingRadial(RadialDistortion):
+    """A RadialDistortion that counts how many times its mappings run (a class attribute: instances are frozen)."""
+
+    calls = 0
+
+    def distort(self, uv_ideal):
+        type(self).calls += 1
+        return super().distort(uv_ideal)
+
+    def undistort(self, uv_observed):
+        type(self).calls += 1
+        return super().undistort(uv_observed)
+
+
+class DuckModel:
+    """A model that is no frozen dataclass: its tables cannot be cached."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+
+    def distort(self, uv):
+        self.calls += 1
+        return self.inner.distort(uv)
+
+
+def fitted_polynomial(intensifier):
+    _, ideal = lattice(13, 40.0, (511.5, 511.5))
+    return fit_distortion(intensifier.distort(ideal), ideal)[0]
+
+
+def test_remap_tables_are_cached_per_model_size_and_direction(fresh_cache):
+    CountingRadial.calls = 0
+    model = CountingRadial.centred((128, 96), k1=0.03, s=0.01)
+    image = np.random.default_rng(0).random((96, 128)).astype(np.float32)
+    first = undistort_image(image, model)
+    computed = CountingRadial.calls
+    assert computed > 0 and remap_tables.cache_info().misses == 1
+    # The same model, or an equal one, reuses the tables: the model is not evaluated again.
+    np.testing.assert_array_equal(undistort_image(image, model), first)
+    np.testing.assert_array_equal(undistort_image(image, CountingRadial.centred((128, 96), k1=0.03, s=0.01)), first)
+    maps = remap_tables(model, (128, 96))[0]
+    assert CountingRadial.calls == computed
+    assert remap_tables.cache_info().hits == 3 and remap_tables.cache_info().currsize == 1
+    assert remap_tables(model, (128, 96))[0] is maps
+    # Another size, direction or parameter value is another entry, with its own tables.
+    others = [remap_tables(model, (96, 128)), remap_tables(model, (128, 96), "distort"),
+              remap_tables(CountingRadial.centred((128, 96), k1=0.03 + 1e-9, s=0.01), (128, 96)),
+              remap_tables(RadialDistortion.centred((128, 96), k1=0.03, s=0.01), (128, 96))]  # another type
+    assert CountingRadial.calls > computed and remap_tables.cache_info().currsize == 5
+    assert others[0][0].shape == (128, 96, 2)
+    assert not np.array_equal(others[1][0], maps) and not np.array_equal(others[2][0], maps)
+    assert others[3][0] is not maps and np.array_equal(others[3][0], maps)  # the same maps, not the same entry
+    # At most 8 entries are kept.
+    for k in range(10):
+        remap_tables(RadialDistortion.centred((32, 32), k1=0.01 * k), (32, 32))
+    assert remap_tables.cache_info().currsize == 8
+
+
+def test_remap_tables_key_polynomials_by_their_coefficients(intensifier, fresh_cache):
+    model = fitted_polynomial(intensifier)
+    twin = PolynomialDistortion(model.degree, model.centre_px, model.half_size_px, model.coefficients.copy())
+    assert twin is not model and twin != model  # identity equality (eq=False): the key is built from the parameters
+    maps = remap_tables(model, (256, 256))[0]
+    assert remap_tables(twin, (256, 256))[0] is maps
+    coefficients = model.coefficients.copy()
+    coefficients[0, 0, 0] += 0.5
+    shifted = PolynomialDistortion(model.degree, model.centre_px, model.half_size_px, coefficients)
+    other = remap_tables(shifted, (256, 256))[0]
+    assert remap_tables.cache_info().currsize == 2
+    inner = ~remap_tables(shifted, (256, 256))[1] & ~remap_tables(model, (256, 256))[1]
+    assert np.abs(other - maps)[inner].max() > 0.1
+
+
+def test_remap_tables_of_uncacheable_models(intensifier, fresh_cache):
+    duck = DuckModel(intensifier)
+    image = np.random.default_rng(1).random((64, 80)).astype(np.float32)
+    first = undistort_image(image, duck)
+    calls = duck.calls
+    np.testing.assert_array_equal(undistort_image(image, duck), first)
+    assert duck.calls == 2 * calls and remap_tables.cache_info().currsize == 0  # recomputed, not cached
+    np.testing.assert_array_equal(first, undistort_image(image, intensifier))
+
+
+def test_remap_tables_bad_input(intensifier):
+    with pytest.raises(ValueError, match="direction"):
+        remap_tables(intensifier, (64, 64), "inverse")
+    with pytest.raises(ValueError, match="image_size_px"):
+        remap_tables(intensifier, (64.5, 64))
+    with pytest.raises(AttributeError):
+        remap_tables(DuckModel(intensifier), (64, 64), "distort")  # no undistort
+
+
+@pytest.mark.parametrize("degree", [1, 3, 5, 7])
+def test_polynomial_evaluation_matches_polyval2d(rng, degree):
+    i, j = np.indices((degree + 1, degree + 1))
+    coefficients = rng.normal(0.0, 10.0, (2, degree + 1, degree + 1)) * (i + j <= degree)
+    model = PolynomialDistortion(degree, (100.0, 50.0), (80.0, 40.0), coefficients)
+    pts = rng.uniform(-50.0, 250.0, (1000, 2))
+    xy = (pts - (100.0, 50.0)) / (80.0, 40.0)
+    expected = np.column_stack([npoly.polyval2d(xy[:, 0], xy[:, 1], c) for c in coefficients])
+    np.testing.assert_allclose(model.undistort(pts), expected, rtol=1e-12, atol=1e-9)
