@@ -17,7 +17,7 @@ import ctypes.util
 import os
 import sys
 
-__all__ = ["PLATFORMS", "GLUnavailableError", "select_platform", "create_context", "Context"]
+__all__ = ["PLATFORMS", "GLUnavailableError", "ContextLostError", "select_platform", "create_context", "Context"]
 
 PLATFORMS = ("egl", "osmesa")
 
@@ -29,6 +29,10 @@ _INSTALL_HINT = (
 
 class GLUnavailableError(RuntimeError):
     """No headless OpenGL context can be created; the message says what to install."""
+
+
+class ContextLostError(GLUnavailableError):
+    """A context that worked can no longer be used (destroyed, or lost by the driver)."""
 
 
 def _egl_can_open_display() -> bool:
@@ -128,9 +132,25 @@ class Context:
         self._handle = handle
 
     def make_current(self) -> None:
-        if Context._current is not self:
+        """Make this context current.
+
+        Raises
+        ------
+        ContextLostError
+            If the context was released, or the platform refuses to make it
+            current (pyrender asserts on eglMakeCurrent/OSMesaMakeCurrent).
+        """
+        if Context._current is self:
+            return
+        if self._handle is None:
+            raise ContextLostError(f"the {self.platform} GL context was released")
+        from OpenGL.error import GLError
+
+        try:
             self._handle.make_current()
-            Context._current = self
+        except (AssertionError, GLError) as exc:
+            raise ContextLostError(f"the {self.platform} GL context cannot be made current") from exc
+        Context._current = self
 
     def release(self) -> None:
         """Destroy the context (idempotent).

@@ -37,17 +37,21 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .gl import create_context
+from .gl import ContextLostError, GLUnavailableError, create_context
 
 __all__ = ["KINDS", "Renderer", "beer_lambert", "shader_dir"]
 
 KINDS = ("silhouette", "coverage", "depth", "path_length")
+
+_log = logging.getLogger(__name__)
 
 #: Multisamples per pixel for "coverage" (capped by the driver's GL_MAX_SAMPLES).
 COVERAGE_SAMPLES = 16
@@ -146,15 +150,36 @@ class Renderer:
     vertices in place.  Use the renderer as a context manager, or call
     `close`, to release the GL context.  A renderer belongs to the thread
     that made it; give each process of a pool its own.
+
+    If the GL context is lost during a render (it cannot be made current, a
+    GL or EGL call raises, or ``glGetError`` reports ``GL_CONTEXT_LOST``), the
+    renderer drops the GPU objects that died with it, creates a fresh context
+    on the same platform, logs one WARNING on the ``drrreg.render`` logger and
+    renders again: the result is the same image, and cached meshes re-upload
+    on their next use.  If that retry fails too, `render` raises
+    `drrreg.gl.GLUnavailableError` (chained to the first failure) and the
+    renderer is closed; it never retries more than once.
     """
 
     def __init__(self, platform: str | None = None, max_framebuffer_px: int = 4096):
+        self._meshes: dict[int, tuple[weakref.ref, _GPUMesh]] = {}
+        self._targets: dict[tuple, _Target] = {}
+        self._buffers: dict[tuple, np.ndarray] = {}
+        self._max_framebuffer_px = int(max_framebuffer_px)
+        self._closed = True  # until a context exists, close() has nothing to release
+        self._open(platform)
+
+    # --- resources --------------------------------------------------------
+    def _open(self, platform: str | None) -> None:
+        """Create the GL context with its programs and settings; meshes and framebuffers follow lazily."""
         self._context = create_context(platform)
         self.platform = self._context.platform
         from OpenGL import GL
+        from OpenGL.error import GLError  # EGLError is one too
 
         self._gl = GL
-        self._max_fb = int(min(max_framebuffer_px, GL.glGetIntegerv(GL.GL_MAX_RENDERBUFFER_SIZE)))
+        self._lost_errors = (ContextLostError, GLError)
+        self._max_fb = int(min(self._max_framebuffer_px, GL.glGetIntegerv(GL.GL_MAX_RENDERBUFFER_SIZE)))
         self.coverage_samples = int(min(COVERAGE_SAMPLES, GL.glGetIntegerv(GL.GL_MAX_SAMPLES)))
         self._programs = {kind: self._program("mesh.vert", f"{'silhouette' if kind == 'coverage' else kind}.frag")
                           for kind in KINDS}
@@ -163,14 +188,26 @@ class Renderer:
                    ("camera_from_mesh", "clip_from_camera", "perspective", "attenuation", "reference_mm")}
             for kind, prog in self._programs.items()
         }
-        self._meshes: dict[int, tuple[weakref.ref, _GPUMesh]] = {}
-        self._targets: dict[tuple, _Target] = {}
-        self._buffers: dict[tuple, np.ndarray] = {}
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
         GL.glFrontFace(GL.GL_CW)
         self._closed = False
 
-    # --- resources --------------------------------------------------------
+    def _reset_context(self, recreate: bool = True) -> None:
+        """Drop the GL objects of a lost context, destroy it and, if `recreate`, open a fresh one.
+
+        The programs, mesh buffers and framebuffers died with the context, so
+        they are forgotten without a GL call (on a dead context one may
+        crash); meshes re-upload on their next use.
+        """
+        self._meshes.clear()
+        self._targets.clear()
+        self._programs.clear()
+        self._closed = True  # until a new context works, close() must not touch the dead one
+        with contextlib.suppress(*self._lost_errors):  # a lost context may refuse to be destroyed: leak it
+            self._context.release()
+        if recreate:
+            self._open(self.platform)
+
     def _program(self, vert: str, frag: str) -> int:
         GL = self._gl
         program = GL.glCreateProgram()
@@ -323,17 +360,35 @@ class Renderer:
         mesh_list = [meshes] if hasattr(meshes, "vertices") else list(meshes)
         if not mesh_list:
             raise ValueError("no mesh to render")
-        self._context.make_current()
-        gpu = [self._gpu_mesh(m) for m in mesh_list]
-        poses, batched = _pose_batch(world_from_mesh, len(gpu))
-        weights = _attenuations(attenuation, len(gpu))
+        poses, batched = _pose_batch(world_from_mesh, len(mesh_list))
+        weights = _attenuations(attenuation, len(mesh_list))
 
         tiles = [(b, v) for b in range(len(poses)) for v in range(len(views))]
-        images = self._draw_tiles(views, gpu, poses, weights, tiles, kind, size)
+        try:
+            images = self._upload_and_draw(views, mesh_list, poses, weights, tiles, kind, size)
+        except self._lost_errors as lost:
+            # Retry once on a fresh context, never in a loop: a context that dies
+            # twice running points at the driver or the machine, not at this call.
+            try:
+                self._reset_context()
+                images = self._upload_and_draw(views, mesh_list, poses, weights, tiles, kind, size)
+            except (GLUnavailableError, *self._lost_errors) as again:
+                self._reset_context(recreate=False)
+                raise GLUnavailableError(
+                    f"the {self.platform} GL context died twice running (first {_describe(lost)}, then "
+                    f"{_describe(again)}); this Renderer is closed. Check the GL driver "
+                    "(`python -m drrreg.gl --check`) and that the machine has free (GPU) memory") from lost
+            _log.warning("drrreg: the GL context (%s) was lost (%s); recreated it, re-uploaded %d mesh(es) and "
+                         "rendered again: results are unaffected", self.platform, _describe(lost), len(self._meshes))
         images = images.reshape((len(poses), len(views)) + images.shape[1:])
         if single_view:
             images = images[:, 0]
         return images if batched else images[0]
+
+    def _upload_and_draw(self, views, mesh_list, poses, weights, tiles, kind, size) -> np.ndarray:
+        self._context.make_current()
+        gpu = [self._gpu_mesh(m) for m in mesh_list]
+        return self._draw_tiles(views, gpu, poses, weights, tiles, kind, size)
 
     def _draw_tiles(self, views, gpu, poses, weights, tiles, kind, size) -> np.ndarray:
         GL = self._gl
@@ -386,6 +441,8 @@ class Renderer:
             out[start:start + len(chunk)] = self._read_tiles(target, kind, len(chunk), cols, w, h)
         GL.glBindVertexArray(0)
         err = GL.glGetError()
+        if err == GL.GL_CONTEXT_LOST:
+            raise ContextLostError(f"{self.platform}: glGetError reports GL_CONTEXT_LOST while rendering {kind!r}")
         if err != GL.GL_NO_ERROR:
             raise RuntimeError(f"{self.platform}: OpenGL error 0x{int(err):x} while rendering {kind!r}")
         return out.view(bool) if kind == "silhouette" else out
@@ -443,6 +500,12 @@ class Renderer:
             self.close()
         except Exception:  # interpreter shutdown: GL may already be gone
             pass
+
+
+def _describe(exc: BaseException) -> str:
+    """An exception on one line (PyOpenGL's errors print over several)."""
+    name, text = type(exc).__name__, " ".join(str(exc).split())
+    return text if text.startswith(name) else f"{name}: {text}" if text else name
 
 
 def _pose_batch(world_from_mesh, mesh_count: int) -> tuple[np.ndarray, bool]:

@@ -265,3 +265,94 @@ def test_a_rig_renders_to_a_dict_of_views(renderer, humerus):
         np.testing.assert_array_equal(images[name], renderer.render(fluoro, humerus, pose, "silhouette"))
     batch = renderer.render(views, humerus, np.stack([pose, pose]), "silhouette")
     assert batch["B"].shape == (2, 128, 128)
+
+
+# --- a lost GL context ---------------------------------------------------
+def _lose_context(renderer, how, monkeypatch, times=1):
+    """Make the renderer's context fail the next `times` tries, the way `how` names; count the tries."""
+    from OpenGL import GL
+    from OpenGL.error import GLError
+
+    from drrreg.gl import Context, ContextLostError
+
+    calls = {"n": 0}
+    if how == "released":  # destroyed behind the renderer's back: make_current fails
+        renderer._context.release()
+        if times > 1:
+            def refuse(context):  # every context, the recreated one too, is lost at once
+                calls["n"] += 1
+                context.release()
+                raise ContextLostError("simulated: the context cannot be made current")
+
+            monkeypatch.setattr(Context, "make_current", refuse)
+        return calls
+    name = "glReadPixels" if how == "readback" else "glGetError"
+    real = getattr(GL, name)
+
+    def failing(*args):
+        calls["n"] += 1
+        if calls["n"] > times:
+            return real(*args)
+        if how == "readback":
+            raise GLError(err=GL.GL_CONTEXT_LOST, baseOperation=real)
+        return GL.GL_CONTEXT_LOST
+
+    monkeypatch.setattr(GL, name, failing)
+    return calls
+
+
+def _recovery_scene():
+    fluoro = PerspectiveFluoroscope(1000.0, 1.0, (64, 48))
+    meshes = [trimesh.creation.icosphere(2, radius=10.0), trimesh.creation.box((8, 30, 8))]
+    poses = np.stack([world_from_mesh([0, 0, 0], [-5.0, 0, 700.0]), world_from_mesh([0, 0, 30], [8.0, 2.0, 690.0])])
+    return fluoro, meshes, poses
+
+
+@pytest.mark.parametrize("how", ["released", "readback", "context_lost"])
+@pytest.mark.parametrize("kind", ["silhouette", "path_length"])
+def test_a_lost_context_is_recreated_once_with_one_warning(gl_platform, monkeypatch, caplog, kind, how):
+    import logging
+
+    fluoro, meshes, poses = _recovery_scene()
+    other = trimesh.creation.icosphere(1, radius=6.0)
+    with Renderer(gl_platform) as r:
+        before = r.render(fluoro, meshes, poses, kind)
+        other_before = r.render(fluoro, other, poses[0], kind)
+        old_context = r._context
+        _lose_context(r, how, monkeypatch)
+        with caplog.at_level(logging.WARNING, logger="drrreg.render"):
+            after = r.render(fluoro, meshes, poses, kind)
+            again = r.render(fluoro, meshes, poses, kind)
+            other_after = r.render(fluoro, other, poses[0], kind)  # cached before: re-uploads lazily
+        assert r._context is not old_context and r.platform == gl_platform
+        np.testing.assert_array_equal(after, before)
+        np.testing.assert_array_equal(again, before)
+        np.testing.assert_array_equal(other_after, other_before)
+    records = [rec for rec in caplog.records if rec.name == "drrreg.render"]
+    assert len(records) == 1 and records[0].levelno == logging.WARNING
+    message = records[0].getMessage()
+    assert "\n" not in message
+    assert message.startswith(f"drrreg: the GL context ({gl_platform}) was lost")
+    assert "re-uploaded 2 mesh(es)" in message and "results are unaffected" in message
+
+
+@pytest.mark.parametrize("how", ["released", "readback"])
+@pytest.mark.parametrize("kind", ["silhouette", "path_length"])
+def test_a_context_that_dies_twice_gives_one_clear_error(gl_platform, monkeypatch, caplog, kind, how):
+    from OpenGL.error import GLError
+
+    from drrreg.gl import ContextLostError, GLUnavailableError
+
+    fluoro, meshes, poses = _recovery_scene()
+    r = Renderer(gl_platform)
+    r.render(fluoro, meshes, poses, kind)
+    calls = _lose_context(r, how, monkeypatch, times=100)
+    with pytest.raises(GLUnavailableError, match="died twice") as info:
+        r.render(fluoro, meshes, poses, kind)
+    assert "GL driver" in str(info.value) and "memory" in str(info.value)
+    assert isinstance(info.value.__cause__, ContextLostError if how == "released" else GLError)
+    assert calls["n"] == 2  # the first try and one retry: no loop
+    assert not [rec for rec in caplog.records if rec.name == "drrreg.render"]
+    with pytest.raises(RuntimeError, match="closed"):
+        r.render(fluoro, meshes, poses, kind)
+    r.close()  # nothing left to release: no GL call on the dead context
