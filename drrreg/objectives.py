@@ -14,6 +14,9 @@ name                     render        value (0 at a perfect match)
 ``iou``                  coverage      ``1 - I / U`` (soft Jaccard)
 ``dice``                 coverage      ``1 - 2 I / (A + Ref)`` (soft Dice)
 ``inertia``              coverage      thesis eqs. 3-9 + centroid term
+``contour_area``         outline       ``area`` of the exact outline (smooth in the pose)
+``contour_iou``          outline       ``iou`` of the exact outline
+``contour_inertia``      outline       ``inertia`` of the exact outline
 ``ncc``                  path_length   ``1 - NCC`` with the grey image, in [0, 2]
 ``gradient_correlation`` path_length   ``1 - GC`` (Penney et al. 1998), in [0, 2]
 =======================  ============  =====================================================
@@ -29,6 +32,9 @@ Renders
 ``contour``
     (K, 2, 2) array of the projected contour edges of the mesh
     (`drrreg.contour.projected_contour`), exact to sub-pixel precision.
+``outline``
+    (P, 2, 2) array of the pieces of the contour that bound the silhouette,
+    oriented around it (`drrreg.contour.silhouette_outline`).
 
 Outlines of renders are the 0.5 iso-line of the coverage, by marching squares
 (`drrreg.features.level_crossings`), sub-pixel accurate for anti-aliased
@@ -72,6 +78,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import features as F
+from .contour import SegmentRows, cut_at_crossings, winding_number
 
 __all__ = [
     "ViewTarget",
@@ -85,6 +92,9 @@ __all__ = [
     "dice_loss",
     "inertia",
     "inertia_terms",
+    "contour_area",
+    "contour_iou",
+    "contour_inertia",
     "ncc",
     "gradient_correlation",
     "OBJECTIVES",
@@ -102,6 +112,7 @@ _LEVEL = 0.5
 _BORDER_EPS = 1e-3  # coverage above which a border pixel counts as touched
 _PATH_EPS_MM = 1e-6  # path length above which a pixel counts as bone
 _POLARITIES = {"dark": -1.0, "bright": 1.0}
+_SHIFT = np.array([1.234e-7, 2.718e-7])  # px, generic: off every line of the outlines' edges
 
 
 # --------------------------------------------------------------------------
@@ -172,6 +183,8 @@ class ViewTarget:
     open_sides: frozenset
     _support: tuple | None = field(default=None, repr=False)  # slices of the target's nonzero coverage
     _intensity: _Intensity | None = field(default=None, repr=False)
+    _polygon: np.ndarray | None = field(default=None, repr=False)  # outline edges (K, 2, 2), inside on the left
+    _polygon_rows: object = field(default=None, repr=False)  # drrreg.contour.SegmentRows of _polygon
 
     @property
     def has_silhouette(self) -> bool:
@@ -336,6 +349,7 @@ def _roi_mask(roi, size):
 def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides) -> ViewTarget:
     w, h = size
     contours, outline, tree, outline_1px, area_px, inert, support = (), np.zeros((0, 2)), None, np.zeros((0, 2)), 0.0, None, None
+    polygon = None
     if cov is not None:
         area_px = float(cov.sum(dtype=np.float64))
         if not area_px > 0:
@@ -360,11 +374,34 @@ def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides) -> ViewTarget
             inert = F.segment_inertia(p0[keep], p1[keep], normalise=True)
         r0, r1, c0, c1 = F._nonzero_bbox(cov > 0)
         support = (slice(r0, r1), slice(c0, c1))
+        polygon = _oriented_polygon(contours, cov)
     intensity = None if img is None else _intensity(img, roi)
     return ViewTarget(
         image_size_px=size, coverage=cov, mask=bin_mask, contours=contours, outline=outline, tree=tree,
         outline_1px=outline_1px, area_px=area_px, inertia=inert, image=img, roi=roi, polarity=polarity,
-        open_sides=frozenset(sides), _support=support, _intensity=intensity)
+        open_sides=frozenset(sides), _support=support, _intensity=intensity, _polygon=polygon,
+        _polygon_rows=None if polygon is None else SegmentRows(polygon))
+
+
+def _oriented_polygon(contours, cov) -> np.ndarray:
+    """The closed outline pieces as edges (K, 2, 2), each piece turned to have the silhouette on its left.
+
+    Pieces are resampled every pixel at most (chords of an outline whose
+    radius of curvature is 10 px or more stray by 0.01 px or less).
+    """
+    from scipy.ndimage import map_coordinates
+
+    edges = []
+    for c in contours:
+        c = F.resample_polyline(c, 1.0)
+        e = np.stack([c, np.roll(c, -1, axis=0)], axis=1)
+        d = e[:, 1] - e[:, 0]
+        k = int(np.argmax(np.hypot(*d.T)))
+        left = e[k].mean(axis=0) + 0.5 * np.array([-d[k, 1], d[k, 0]]) / np.hypot(*d[k])
+        right = 2 * e[k].mean(axis=0) - left
+        covered = map_coordinates(cov, [[left[1], right[1]], [left[0], right[0]]], order=1, mode="constant")
+        edges.append(e if covered[0] > covered[1] else e[::-1, ::-1])
+    return np.concatenate(edges)
 
 
 def _in_box(p, size):
@@ -788,6 +825,99 @@ def dice_loss(target: ViewTarget, coverage) -> float:
 
 
 # --------------------------------------------------------------------------
+# areas and moments of the exact outline (drrreg.contour.silhouette_outline)
+# --------------------------------------------------------------------------
+def _outline_render(target: ViewTarget, outline, name: str) -> np.ndarray:
+    _need_silhouette(target, name)
+    if target.open_sides:
+        raise ValueError(f"objective {name!r} compares whole silhouettes, but the target touches the image's "
+                         f"{', '.join(sorted(target.open_sides))} side(s): use {name.removeprefix('contour_')!r}")
+    segments = np.asarray(outline, dtype=float)
+    if segments.ndim != 3 or segments.shape[1:] != (2, 2):
+        raise ValueError(f"the outline render must have shape (K, 2, 2), got {segments.shape}")
+    if not np.all(np.isfinite(segments)):
+        raise ValueError("the outline render contains NaN or infinite values")
+    return segments
+
+
+def _cross_sum(segments) -> float:
+    """``sum cross(a, b) / 2``: the area enclosed by closed oriented edges (Green's theorem), px^2."""
+    a, b = segments[:, 0], segments[:, 1]
+    return 0.5 * float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+
+
+def _outline_overlap(target: ViewTarget, outline: np.ndarray) -> tuple[float, float, float]:
+    """``(I, A, Ref)``: exact areas of the overlap, the render and the target polygon, px^2.
+
+    The boundary of the overlap is the render's outline inside the target
+    polygon and the target's inside the render, both cut where they cross.
+    The render is moved by a tiny generic shift first (its area and the
+    overlap's change by 1e-7 px times their perimeters), so that where the
+    outlines share edges or vertices they cross properly.
+    """
+    poly = target._polygon
+    moved = outline + _SHIFT
+    render, own = cut_at_crossings(moved, poly)
+    inter = (_cross_sum(render[target._polygon_rows.winding(render.mean(axis=1)) != 0])
+             + _cross_sum(own[winding_number(own.mean(axis=1), moved) != 0]))
+    return inter, _cross_sum(outline), _cross_sum(poly)
+
+
+def _outline_view(target: ViewTarget, outline: np.ndarray) -> bool:
+    """Whether the outline is non-empty and inside the image (beyond the outermost pixel centres by < 0.5 px)."""
+    w, h = target.image_size_px
+    p = outline.reshape(-1, 2)
+    return len(p) > 0 and bool(np.all((p > -0.5) & (p < (w - 0.5, h - 0.5))))
+
+
+def _outline_penalty(target, outline, bound) -> float:
+    inter = _outline_overlap(target, outline)[0] if len(outline) else 0.0
+    u = 1.0 - inter / target.area_px
+    return float(bound * (PENALTY_OFFSET + min(max(u, 0.0), 1.0)))
+
+
+def contour_area(target: ViewTarget, outline, normalise: bool = True) -> float:
+    """`area` (thesis eq. 10) of the exact outline: smooth in the pose at sub-pixel scale.
+
+    ``I`` is the exact area of the overlap of the render's outline
+    (`drrreg.contour.silhouette_outline`) with the target's outline polygon
+    (whose area ``Ref`` it also uses), not a sum over pixels; penalties as
+    `area`.  The target must not touch the image border.
+    """
+    outline = _outline_render(target, outline, "contour_area")
+    ref = target.area_px
+    bound = 1.0 if normalise else ref * ref
+    if not _outline_view(target, outline):
+        return _outline_penalty(target, outline, bound)
+    inter, _, ref = _outline_overlap(target, outline)
+    diff = inter - ref
+    return float((diff / ref) ** 2 if normalise else diff * diff)
+
+
+def contour_iou(target: ViewTarget, outline) -> float:
+    """`iou_loss` of the exact outline, ``1 - I / (A + Ref - I)`` (see `contour_area`); in [0, 1]."""
+    outline = _outline_render(target, outline, "contour_iou")
+    if not _outline_view(target, outline):
+        return _outline_penalty(target, outline, 1.0)
+    inter, render, ref = _outline_overlap(target, outline)
+    return float(1.0 - inter / (render + ref - inter))
+
+
+def contour_inertia(target: ViewTarget, outline, centroid_weight: float = 1.0) -> float:
+    """`inertia` (thesis eqs. 3-9 and the centroid term) of the exact outline, as a line density.
+
+    The render's outline (`drrreg.contour.silhouette_outline`) replaces the
+    iso-line of rendered pixels, so the moments vary smoothly with the pose;
+    penalties and bound as `inertia`.  The target must not touch the image border.
+    """
+    outline = _outline_render(target, outline, "contour_inertia")
+    bound = _inertia_bound(target, centroid_weight)
+    if not _outline_view(target, outline):
+        return _outline_penalty(target, outline, bound)
+    return _inertia_value(target, F.segment_inertia(outline[:, 0], outline[:, 1], normalise=True), centroid_weight)
+
+
+# --------------------------------------------------------------------------
 # moments of inertia (thesis eqs. 3-9)
 # --------------------------------------------------------------------------
 def inertia_terms(reference, current) -> tuple[float, float]:
@@ -845,25 +975,33 @@ def inertia(target: ViewTarget, coverage, centroid_weight: float = 1.0) -> float
     the largest eigenvalue an outline inside the image can have.
     """
     _need_silhouette(target, "inertia")
-    if target.inertia is None or not target.inertia[0][1] > 0:
-        raise ValueError("the target outline is degenerate (no extent inside the image): inertia is undefined")
     cov = _render(target, coverage, "coverage")
     view = _view(target, cov)
-    ref_vals, _, ref_c = target.inertia
-    w, h = target.image_size_px
-    big = (w * w + h * h) / 4.0
-    bound = (max(1.0, (big / ref_vals[0] - 1) ** 2) + max(1.0, (big / ref_vals[1] - 1) ** 2) + 2.0
-             + abs(centroid_weight) * 4 * big / ref_vals[0])
+    bound = _inertia_bound(target, centroid_weight)
     if not view.ok:
         return _penalty(target, cov, bound)
     r0, r1, c0, c1 = view.bbox
     p0, p1 = F._segments(cov[r0:r1, c0:c1], view.above[r0:r1, c0:c1], _LEVEL, c0, r0)
     if len(p0) == 0:
         return _penalty(target, cov, bound)
-    cur = F.segment_inertia(p0, p1, normalise=True)
-    lam, nu = inertia_terms(target.inertia, cur)
-    cen = float(np.sum((cur[2] - ref_c) ** 2)) / ref_vals[0]
-    return _finite(lam + nu + centroid_weight * cen, target, cov, bound)
+    return _finite(_inertia_value(target, F.segment_inertia(p0, p1, normalise=True), centroid_weight),
+                   target, cov, bound)
+
+
+def _inertia_bound(target: ViewTarget, centroid_weight: float) -> float:
+    if target.inertia is None or not target.inertia[0][1] > 0:
+        raise ValueError("the target outline is degenerate (no extent inside the image): inertia is undefined")
+    ref_vals = target.inertia[0]
+    w, h = target.image_size_px
+    big = (w * w + h * h) / 4.0
+    return (max(1.0, (big / ref_vals[0] - 1) ** 2) + max(1.0, (big / ref_vals[1] - 1) ** 2) + 2.0
+            + abs(centroid_weight) * 4 * big / ref_vals[0])
+
+
+def _inertia_value(target: ViewTarget, current, centroid_weight: float) -> float:
+    lam, nu = inertia_terms(target.inertia, current)
+    ref_vals, _, ref_c = target.inertia
+    return lam + nu + centroid_weight * float(np.sum((current[2] - ref_c) ** 2)) / ref_vals[0]
 
 
 # --------------------------------------------------------------------------
@@ -961,14 +1099,18 @@ OBJECTIVES = {
     "iou": iou_loss,
     "dice": dice_loss,
     "inertia": inertia,
+    "contour_area": contour_area,
+    "contour_iou": contour_iou,
+    "contour_inertia": contour_inertia,
     "ncc": ncc,
     "gradient_correlation": gradient_correlation,
 }
 """Objective name -> function ``f(target, render) -> float``."""
 
-RENDER_KIND = {name: {"ncc": "path_length", "gradient_correlation": "path_length",
-                      "contour_distance": "contour"}.get(name, "coverage") for name in OBJECTIVES}
-"""Objective name -> the render it needs: ``"coverage"``, ``"path_length"`` or ``"contour"``."""
+RENDER_KIND = {name: {"ncc": "path_length", "gradient_correlation": "path_length", "contour_distance": "contour",
+                      "contour_area": "outline", "contour_iou": "outline", "contour_inertia": "outline"
+                      }.get(name, "coverage") for name in OBJECTIVES}
+"""Objective name -> the render it needs: ``"coverage"``, ``"path_length"``, ``"contour"`` or ``"outline"``."""
 
 for _name, _fn in OBJECTIVES.items():
     _fn.kind = RENDER_KIND[_name]

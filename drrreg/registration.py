@@ -31,7 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import objectives as obj
-from .contour import contour_model, projected_contour
+from .contour import contour_model, projected_contour, silhouette_outline
 from .fluoroscope import pixel_jacobian, pixel_sid_derivative
 from .mesh import levels_of_detail, mesh_centroid
 from .optimize import (
@@ -296,7 +296,7 @@ class Problem:
         self.initial, self.pivot = initial_world_from_mesh, pivot_mm
         self.kinds = sorted({obj.RENDER_KIND[name] for name, w in weights.items() if w})
         self._coverage_kind = "coverage" if antialias else "silhouette"
-        self._contour = contour_model(mesh) if "contour" in self.kinds else None
+        self._contour = contour_model(mesh) if {"contour", "outline"} & set(self.kinds) else None
         sizes = {f.image_size_px for f in fluoroscopes.values()}
         # Views of one size render in one call (tiles of one framebuffer).
         self._groups = [list(fluoroscopes)] if len(sizes) == 1 else [[n] for n in fluoroscopes]
@@ -317,9 +317,12 @@ class Problem:
         fluoroscopes = fluoroscopes or self.fluoroscopes
         out = {name: {} for name in fluoroscopes}
         for kind in self.kinds:
-            if kind == "contour":
+            if kind in ("contour", "outline"):
                 for name, fluoro in fluoroscopes.items():
-                    out[name][kind] = projected_contour(self._contour, fluoro, world_from_mesh)
+                    if "contour" not in out[name]:
+                        out[name]["contour"] = projected_contour(self._contour, fluoro, world_from_mesh)
+                    if kind == "outline":
+                        out[name]["outline"] = silhouette_outline(out[name]["contour"])
                 continue
             render_kind = self._coverage_kind if kind == "coverage" else kind
             for group in self._groups:

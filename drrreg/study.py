@@ -22,8 +22,10 @@ absolute mean), and the geodesic rotation angle, which stays well
 conditioned near a gimbal lock.
 
 Objectives (`OBJECTIVES`): thesis "distances" (eq. 11) is drrreg ``distance``
-refined with ``contour_distance``; "areas" (eq. 10) is ``iou``; "moments"
-(eqs. 3-9) is ``inertia`` with its centroid term; "intensity" (the thesis's
+refined with ``contour_distance``; "areas" (eq. 10) is ``iou`` refined with
+``contour_iou``; "moments" (eqs. 3-9) is ``inertia`` with its centroid term,
+refined with ``contour_inertia`` (the exact outline of the mesh: smooth where
+rendered pixels are a staircase); "intensity" (the thesis's
 suggested future term) is ``ncc`` on a DRR-like image (`drrreg.render.beer_lambert`,
 log-converted back to line integrals).
 
@@ -124,9 +126,12 @@ OBJECTIVES = {
     # truth leaves less in the idealised environment)
     "distance": Objective("distances", "mask", {"distance": 1.0}, {"contour_distance": 1.0},
                           {"local_max_evals": 150, "restarts": 1, "restart_threshold": 0.005}),
-    # the area loss is kinked (|area| changes linearly): a simplex refines it better than a quadratic model
-    "area": Objective("areas", "mask", {"iou": 1.0}, {"iou": 1.0}, {**_SMOOTH, "local_algorithm": "LN_NELDERMEAD"}),
-    "inertia": Objective("moments", "mask", {"inertia": 1.0}, {"inertia": 1.0}, _SMOOTH),
+    # searched on rendered pixels, refined on the exact outline (smooth at sub-pixel scale); one restart
+    # above twice the residual of a fit in the basin of the truth (1 - IoU ~ 0.002, moments ~ 1e-5)
+    "area": Objective("areas", "mask", {"iou": 1.0}, {"contour_iou": 1.0},
+                      {**_SMOOTH, "restarts": 1, "restart_threshold": 0.005, "local_max_evals": 150}),
+    "inertia": Objective("moments", "mask", {"inertia": 1.0}, {"contour_inertia": 1.0},
+                         {**_SMOOTH, "restarts": 2, "restart_threshold": 3e-5}),
     # 1 - NCC of line integrals is ~1e-7 at the truth: restart above 1e-5
     "ncc": Objective("intensity", "image", {"ncc": 1.0}, {"ncc": 1.0},
                      {"local_max_evals": 100, "restarts": 1, "restart_threshold": 1e-5}),
@@ -972,7 +977,8 @@ def _objective_table(runs) -> list[str]:
         if name in used:
             target = ("supersampled silhouette (mask)" if spec.target == "mask"
                       else "DRR-like image (Beer-Lambert, log-converted)")
-            options = {**asdict(RegistrationSettings()), **spec.options}
+            options = asdict(RegistrationSettings(objective=dict(spec.search), refine_objective=dict(spec.refine),
+                                                  **spec.options))
             renders = "multisampled" if options["antialias"] else "binary"
             lines.append(f"| {name} | {spec.thesis_name} | {target} | {_weights_text(spec.search)} "
                          f"| {_weights_text(spec.refine)} | {options['local_algorithm']} | {renders} "
@@ -1009,7 +1015,8 @@ def _preferred_case(runs, pose: str, projection: str):
 def _figures(out: Path, runs, summary, settings, mesh_path, renderer) -> list[str]:
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
-    written = [_error_figure(figures / "errors.png", summary), _convergence_figure(figures / "convergence.png", runs)]
+    written = [_error_figure(figures / "errors.png", summary), _convergence_figure(figures / "convergence.png", runs),
+               _ambiguity_figure(figures / "ambiguity.png", runs, settings, mesh_path, renderer)]
     written += _overlays(figures / "overlays", runs, settings, mesh_path, renderer)
     return [str(p.relative_to(out)) for p in written if p is not None]
 
@@ -1082,6 +1089,65 @@ def _convergence_figure(path: Path, runs):
         ax.tick_params(labelsize=6)
         ax.legend(fontsize=5)
     axes[0].set_ylabel("best objective so far (per stage)", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+AMBIGUOUS_DEG = 1.0  # runs this far from the truth (geodesic) are profiled in ambiguity.png
+
+
+def _ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: int = 41):
+    """The refinement objective along the straight path from the truth to the worst runs' poses.
+
+    Per study objective and pose, the run farthest from the truth (if more
+    than `AMBIGUOUS_DEG`): a second minimum at its end, as deep as the
+    truth's, shows an objective that cannot tell the two poses apart (the
+    pose is ambiguous for it), where a slope towards the truth would show a
+    search that stopped early.
+    """
+    from matplotlib.figure import Figure
+    from scipy.spatial.transform import Rotation
+
+    from .pose import world_from_mesh
+    from .registration import Problem
+
+    far = {}
+    for r in runs:
+        key = (r["objective"], r["pose"])
+        if r["geodesic_deg"] > AMBIGUOUS_DEG and r["geodesic_deg"] > far.get(key, {"geodesic_deg": 0})["geodesic_deg"]:
+            far[key] = r
+    if not far:
+        return None
+    worker = _Worker(mesh_path, settings, "", renderer=renderer)
+    names = [o for o in OBJECTIVES if any(k[0] == o for k in far)]
+    fig = Figure(figsize=(3.4 * len(names), 2.6), dpi=80)
+    axes = np.atleast_1d(fig.subplots(1, len(names), squeeze=False)[0])
+    t = np.linspace(-0.5, 1.5, samples)
+    for ax, objective in zip(axes, names):
+        for (name, pose), run in sorted(far.items()):
+            if name != objective:
+                continue
+            case = _case_of(run)
+            views, targets = worker.targets(case)
+            truth = worker.truth(pose)
+            found = world_from_mesh([run[c] for c in FOUND[:3]], [run[c] for c in FOUND[3:]], "thesis")
+            x_found = np.r_[Rotation.from_matrix(found[:3, :3] @ truth[:3, :3].T).as_rotvec(degrees=True),
+                            found[:3, 3] - truth[:3, 3]]  # search coordinates about the mesh centroid, the origin
+            reg = settings.registration(objective, case.range_deg_mm, 0)
+            problem = Problem(renderer, worker.mesh, views, targets, reg.refine_objective, truth, np.zeros(3),
+                              reg.objective_options, reg.antialias)
+            values = np.array([problem(k * x_found) for k in t])
+            ax.plot(t, values, lw=1, label=f"{pose} {case.projection[:5]} ±{case.range_deg_mm:g} "
+                                           f"({run['geodesic_deg']:.1f}°)")
+        ax.axvline(0, color="0.6", lw=0.5)
+        ax.axvline(1, color="0.6", lw=0.5)
+        ax.set_yscale("log")
+        ax.set_xlabel("0: truth, 1: the run's result", fontsize=7)
+        ax.set_title(f"{OBJECTIVES[objective].thesis_name}: {_weights_text(OBJECTIVES[objective].refine)} "
+                     "from the truth to the worst run", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.legend(fontsize=5)
     fig.tight_layout()
     fig.savefig(path)
     return path
@@ -1190,6 +1256,12 @@ def write_report(out: Path, runs, summary, settings: StudySettings, mesh_path, t
                       "thesis's (n/a where the thesis printed 0.00).", "", *section, ""]
     if figures:
         lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures if not f.startswith("figures/overlays")]
+        if "figures/ambiguity.png" in figures:
+            lines += ["", (f"ambiguity.png: the refinement objective along the straight path (in rotation vector "
+                           f"and translation) from the true pose (0) to the pose of the run farthest from it (1), for "
+                           f"each objective and pose with a run more than {AMBIGUOUS_DEG:g}° off. A second minimum at "
+                           "1 about as deep as the truth's is an ambiguity of the objective (it cannot tell the poses "
+                           "apart); a slope down towards 0 is a search that stopped early.")]
         overlays = [f for f in figures if f.startswith("figures/overlays")]
         if overlays:
             lines += ["", "Best run (lowest objective) per pose and projection, target blue, projection red, overlap "

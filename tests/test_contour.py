@@ -5,11 +5,20 @@ import pytest
 import trimesh
 
 from drrreg import objectives as O
-from drrreg.contour import contour_model, projected_contour
+from drrreg.contour import (
+    SegmentRows,
+    contour_model,
+    cut_at_crossings,
+    projected_contour,
+    silhouette_outline,
+    winding_number,
+)
 from drrreg.fluoroscope import biplane, orthographic_views, pixel_jacobian
 from drrreg.pose import rigid, world_from_mesh
 
 VIEWS = {**biplane(1000.0, 700.0, 0.5, (512, 512), 90.0), **orthographic_views(("XZ", "YZ"), 0.5, (512, 512))}
+# pixels large enough for the whole humerus to be in view
+WHOLE = {**biplane(1000.0, 700.0, 1.5, (512, 512), 90.0), **orthographic_views(("XZ", "YZ"), 1.5, (512, 512))}
 
 
 def shoelace(segments):
@@ -122,3 +131,63 @@ def test_contour_residuals_are_signed_and_their_derivative_is_the_motion_of_the_
 def test_contour_residuals_refuse_an_empty_contour():
     with pytest.raises(ValueError, match="empty"):
         O.contour_residuals(square_target(), np.zeros((0, 2, 2)))
+
+
+def square(lo=0.0, hi=10.0, ccw=True):
+    pts = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
+    if not ccw:
+        pts = pts[::-1]
+    return np.stack([pts, np.roll(pts, -1, axis=0)], axis=1)
+
+
+def test_winding_number_counts_loops_with_their_orientation():
+    pts = [[5, 5], [15, 5], [5, 10.0 - 1e-9], [-1, 5]]
+    np.testing.assert_array_equal(winding_number(pts, square()), [1, 0, 1, 0])
+    np.testing.assert_array_equal(winding_number(pts, square(ccw=False)), [-1, 0, -1, 0])
+    nested = np.concatenate([square(), square(2, 8)])  # two counterclockwise loops: two layers
+    np.testing.assert_array_equal(winding_number([[5, 5], [1, 1]], nested), [2, 1])
+    rows = SegmentRows(nested)  # built once, tested many times
+    np.testing.assert_array_equal(rows.winding([[5, 5], [1, 1], [5, -3]]), [2, 1, 0])
+
+
+def test_cut_at_crossings_splits_both_sets_where_they_cross():
+    a = np.array([[[0.0, 0.0], [4.0, 4.0]]])
+    b = np.array([[[0.0, 4.0], [4.0, 0.0]], [[4.0, 4.0], [6.0, 4.0]]])  # crosses at (2, 2); shares (4, 4)
+    cut_a, cut_b = cut_at_crossings(a, b, piece_px=10.0)
+    np.testing.assert_allclose(cut_a, [[[0, 0], [2, 2]], [[2, 2], [4, 4]]])
+    np.testing.assert_allclose(cut_b, [[[0, 4], [2, 2]], [[2, 2], [4, 0]], [[4, 4], [6, 4]]])
+    pieces = cut_at_crossings(a, b, piece_px=1.0)[0]  # also cut into pieces of at most 1 px
+    assert np.all(np.hypot(*(pieces[:, 1] - pieces[:, 0]).T) <= 1.0 + 1e-12)
+    assert np.isclose(np.hypot(*(pieces[:, 1] - pieces[:, 0]).T).sum(), np.hypot(4, 4))
+
+
+def test_silhouette_outline_drops_folds_and_hidden_edges_and_closes_around_the_silhouette(renderer, humerus):
+    pose = world_from_mesh([10, -20, 5], [2, -3, 4], "thesis", humerus.centroid)
+    model = contour_model(humerus)
+    for fluoro in WHOLE.values():
+        segments = projected_contour(model, fluoro, pose)
+        outline = silhouette_outline(segments)
+        coverage = renderer.render(fluoro, humerus, pose, "coverage")
+        # its area is the silhouette's (counterclockwise: positive), to within the multisampled pixels' noise
+        assert shoelace(outline) == pytest.approx(float(coverage.sum()), rel=2e-3)
+        # closed: every piece's end starts another piece
+        gaps = np.min(np.linalg.norm(outline[:, 1][:, None] - outline[None, :, 0], axis=2), axis=1)
+        assert gaps.max() < 1e-6
+        # it runs along the rendered silhouette's edge, and the contour's interior folds are gone
+        target = O.make_target(fluoro.image_size_px, mask=coverage)
+        assert O.contour_distance(target, outline) < 0.05
+        assert len(outline) < len(cut_at_crossings(segments)[0])
+        # the silhouette is on the left of every piece
+        d = outline[:, 1] - outline[:, 0]
+        left = outline.mean(axis=1) + 0.7 * np.column_stack([-d[:, 1], d[:, 0]]) / np.hypot(*d.T)[:, None]
+        rows, cols = np.clip(np.rint(left[:, 1]).astype(int), 0, 511), np.clip(np.rint(left[:, 0]).astype(int), 0, 511)
+        assert coverage[rows, cols].mean() > 0.9
+
+
+def test_silhouette_outline_area_is_smooth_in_the_pose(humerus):
+    model = contour_model(humerus)
+    areas = [shoelace(silhouette_outline(projected_contour(
+        model, WHOLE["XZ"], world_from_mesh([10, -20, 5 + a], [0, 0, 0], "thesis", humerus.centroid))))
+        for a in np.linspace(0, 0.05, 11)]
+    second = np.diff(areas, 2)  # a rendered silhouette's area jumps by whole pixels; this one is smooth
+    assert np.abs(second).max() < 1e-3 and np.ptp(areas) > 0.3

@@ -324,9 +324,11 @@ def test_downsampled_target_is_consistent(drr):
 # --------------------------------------------------------------------------
 def test_registry_kinds():
     assert set(O.OBJECTIVES) == {"distance", "symmetric_distance", "contour_distance", "area", "iou", "dice",
-                                 "inertia", "ncc", "gradient_correlation"}
+                                 "inertia", "contour_area", "contour_iou", "contour_inertia", "ncc",
+                                 "gradient_correlation"}
     for name, fn in O.OBJECTIVES.items():
-        assert fn.kind == O.RENDER_KIND[name] in ("coverage", "path_length", "contour")
+        assert fn.kind == O.RENDER_KIND[name] in ("coverage", "path_length", "contour", "outline")
+    assert O.RENDER_KIND["contour_iou"] == "outline"
     assert O.RENDER_KIND["ncc"] == "path_length" and O.RENDER_KIND["distance"] == "coverage"
     assert O.RENDER_KIND["contour_distance"] == "contour"
 
@@ -406,3 +408,56 @@ def test_sides_the_roi_reaches_are_open():
     assert "bottom" in t.open_sides
     assert O.distance(t, bone.astype(np.float32)) < 1.0
     assert O.gradient_correlation(t, path) < 0.1
+
+
+# --------------------------------------------------------------------------
+# exact-outline objectives
+# --------------------------------------------------------------------------
+def square_outline(lo_u, lo_v, side, pieces=8):
+    """A counterclockwise square (silhouette on the left) as edges of side / pieces px."""
+    corners = np.array([[lo_u, lo_v], [lo_u + side, lo_v], [lo_u + side, lo_v + side], [lo_u, lo_v + side]])
+    pts = np.concatenate([np.linspace(corners[i], corners[(i + 1) % 4], pieces + 1)[:-1] for i in range(4)])
+    return np.stack([pts, np.roll(pts, -1, axis=0)], axis=1)
+
+
+@pytest.fixture(scope="module")
+def square_target():
+    return O.make_target((64, 64), outline=square_outline(16.0, 16.0, 32.0)[:, 0])
+
+
+@pytest.mark.parametrize("du, dv", [(0.0, 0.0), (0.3, 0.0), (2.5, -1.25), (40.0, 0.0)])
+def test_contour_overlaps_are_exact(square_target, du, dv):
+    render = square_outline(16.0 + du, 16.0 + dv, 32.0)
+    inter = max(32.0 - abs(du), 0) * max(32.0 - abs(dv), 0)
+    if du < 40:  # to within the 1e-7 px generic shift of the overlap test (see _outline_overlap)
+        assert O.contour_iou(square_target, render) == pytest.approx(1 - inter / (2048 - inter), abs=1e-6)
+        assert O.contour_area(square_target, render) == pytest.approx(((inter - 1024) / 1024) ** 2, abs=1e-6)
+        assert O.contour_area(square_target, render, normalise=False) == pytest.approx((inter - 1024) ** 2, abs=0.1)
+    else:  # outside the image: the penalty, above every value in view
+        assert O.contour_iou(square_target, render) >= O.PENALTY_OFFSET
+
+
+def test_contour_inertia_is_zero_only_for_the_same_outline():
+    rectangle = np.concatenate([square_outline(16.0, 16.0, 16.0), square_outline(32.0, 16.0, 16.0)])
+    inner = np.all(np.isclose(rectangle[:, :, 0], 32.0), axis=1)  # the shared side, run both ways: drop it
+    rectangle = rectangle[~inner]
+    target = O.make_target((64, 64), outline=np.array([[16, 16], [48, 16], [48, 32], [16, 32]], float))
+    assert O.contour_inertia(target, rectangle) == pytest.approx(0.0, abs=1e-12)
+    shifted = rectangle + [0.5, 0.0]
+    assert O.contour_inertia(target, shifted) > 0
+    assert O.contour_inertia(target, shifted, centroid_weight=0.0) == pytest.approx(0.0, abs=1e-12)
+    assert O.contour_inertia(target, rectangle * 1.02) > 0  # larger
+
+
+def test_contour_objectives_refuse_open_targets_and_bad_renders(square_target):
+    mask = np.zeros((64, 64), bool)
+    mask[10:, 20:40] = True  # runs out of the bottom of the image
+    with pytest.raises(ValueError, match="touches the image's bottom side"):
+        O.contour_iou(O.make_target((64, 64), mask=mask), square_outline(20.0, 20.0, 10.0))
+    with pytest.raises(ValueError, match="shape"):
+        O.contour_iou(square_target, np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        O.contour_iou(square_target, np.full((4, 2, 2), np.nan))
+    empty = np.zeros((0, 2, 2))
+    assert O.contour_iou(square_target, empty) == pytest.approx(O.PENALTY_OFFSET + 1.0)
+    assert O.contour_inertia(square_target, empty) > O.contour_inertia(square_target, square_outline(20, 20, 20))

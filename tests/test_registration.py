@@ -81,7 +81,8 @@ def test_every_objective_is_minimal_near_the_truth(renderer, case):
     image_targets = {n: make_target(f.image_size_px, image=-renderer.render(f, model, truth, "path_length"))
                      for n, f in small.items()}
     for weights in ({"distance": 1}, {"symmetric_distance": 1}, {"contour_distance": 1}, {"iou": 1},
-                    {"area": 1}, {"inertia": 1}, {"ncc": 1}, {"gradient_correlation": 1}):
+                    {"area": 1}, {"inertia": 1}, {"contour_iou": 1}, {"contour_area": 1}, {"contour_inertia": 1},
+                    {"ncc": 1}, {"gradient_correlation": 1}):
         tg = image_targets if set(weights) & {"ncc", "gradient_correlation"} else coarse
         problem = Problem(renderer, model, small, tg, weights, truth, pivot)
         at_truth = problem(np.zeros(6))
