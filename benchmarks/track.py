@@ -7,13 +7,15 @@ smoothly (sums of sines on the three rotation-vector and three translation
 components, scaled so the largest step between frames is --step deg of
 geodesic rotation and --step mm of centroid motion), the model a lighter
 level of detail (10k faces by default) and the first frame's initial pose 1
-deg / 1 mm off the truth.  Tracks it with `drrreg.track.track` in this one
+deg / 1 mm off the truth; the masks binary, or with --soft-masks 8-bit soft
+masks (the 4x multisampled coverage, as an anti-aliased or probabilistic
+segmentation gives).  Tracks it with `drrreg.track.track` in this one
 process (one renderer) and prints the per-frame errors (geodesic rotation,
 centroid translation, per thesis DOF) against the truth, the frames within
 0.05 deg / 0.05 mm, the global fallbacks, the throughput (frames per second of
 wall time, and CPU seconds per frame), and a profile of one more frame.
 
-    .venv/bin/python benchmarks/track.py [--frames 100] [--size 1024] [--faces 10000] [--downsample 1]
+    .venv/bin/python benchmarks/track.py [--frames 100] [--size 1024] [--faces 10000] [--downsample 1] [--soft-masks]
 """
 
 from __future__ import annotations
@@ -83,6 +85,8 @@ def main(argv=None) -> int:
     parser.add_argument("--step", type=float, default=2.0, help="largest step per frame, deg and mm")
     parser.add_argument("--downsample", type=int, default=1, help="tracking resolution: 1 full, 2 half")
     parser.add_argument("--smooth", type=int, default=7, help="also score the poses smoothed over this many frames")
+    parser.add_argument("--soft-masks", action="store_true",
+                        help="frames as 8-bit soft masks of the multisampled coverage instead of binary masks")
     parser.add_argument("--out", help="folder for the sequence and poses.csv (default: a temporary one)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
@@ -107,7 +111,8 @@ def run(args, out: Path) -> int:
     start = world_from_mesh([1.0, -0.5, 0.5], [0.5, 0.5, -0.5], "rotvec", centre) @ truth[0]
     renderer = Renderer()
     write_synthetic_sequence(out / "case", views, {"humerus": (model_path, full)}, {"humerus": truth}, renderer,
-                             {"humerus": start}, tracking={"downsample": args.downsample})
+                             {"humerus": start}, frame_type="soft_mask" if args.soft_masks else "mask",
+                             tracking={"downsample": args.downsample})
     sequence = load_sequence(out / "case" / "sequence.json")
     profiled = sequence.frames.pop()  # tracked alone at the end, under the profiler
     csv = out / "poses.csv"
@@ -118,7 +123,8 @@ def run(args, out: Path) -> int:
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     rows = [r for r in result.rows if r["flag"] != "missing_frame"]
     step_mm = np.linalg.norm(np.diff(truth[:, :3, :3] @ pivot + truth[:, :3, 3], axis=0), axis=1).max()
-    print(f"biplane {args.size} px, model {args.faces} faces (masks from the full {len(full.faces)}), "
+    print(f"biplane {args.size} px, model {args.faces} faces ({'soft' if args.soft_masks else 'binary'} masks from the "
+          f"full {len(full.faces)}), "
           f"{args.frames} frames, largest step {args.step:g} deg / {step_mm:.2f} mm, tracking at 1/{args.downsample} "
           f"resolution, 1 process on {os.cpu_count()} cores (load average {load[0]:.1f} at start, "
           f"{os.getloadavg()[0]:.1f} at end)")

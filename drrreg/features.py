@@ -37,6 +37,7 @@ __all__ = [
     "write_outline_csv",
     "read_image",
     "read_mask",
+    "read_soft_mask",
     "inertia",
     "segment_inertia",
     "attenuation_image",
@@ -496,6 +497,11 @@ def read_image(path) -> np.ndarray:
         For an unsupported suffix, an unreadable file, or an array that is not
         a 2-D grey or colour image (e.g. a multi-page TIFF).
     """
+    return _read_grey(path)[0]
+
+
+def _read_grey(path) -> tuple[np.ndarray, float | None]:
+    """`read_image`, and the full scale of the file's integer type (None for floats)."""
     p = _existing(path)
     suffix = p.suffix.lower()
     if suffix not in _IMAGE_SUFFIXES:
@@ -522,6 +528,7 @@ def read_image(path) -> np.ndarray:
         arr = arr.astype(np.uint8)
     if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
         raise ValueError(f"{p}: image must hold real numbers, got dtype {arr.dtype}")
+    full_scale = float(np.iinfo(arr.dtype).max) if np.issubdtype(arr.dtype, np.integer) else None
     if arr.ndim == 3 and arr.shape[2] in (1, 2, 3, 4):
         if arr.shape[2] <= 2:
             arr = arr[..., 0]
@@ -532,7 +539,7 @@ def read_image(path) -> np.ndarray:
     out = arr.astype(np.float32)
     if not np.all(np.isfinite(out)):
         raise ValueError(f"{p}: image contains NaN or infinite values")
-    return out
+    return out, full_scale
 
 
 def read_mask(path) -> np.ndarray:
@@ -543,6 +550,33 @@ def read_mask(path) -> np.ndarray:
     ndarray of bool, shape (height, width)
     """
     return read_image(path) != 0
+
+
+def read_soft_mask(path) -> np.ndarray:
+    """Read a soft segmentation (any `read_image` format) as coverage in [0, 1].
+
+    The fraction of each pixel inside the bone, or a segmentation's
+    probability: integer images are divided by their type's full scale (255
+    for 8 bits, 65535 for 16), float images must already lie in [0, 1].  The
+    outline is the 0.5 iso-line, sub-pixel where the values are graded (an
+    anti-aliased mask, partial-volume edges).
+
+    Returns
+    -------
+    ndarray of float32, shape (height, width)
+
+    Raises
+    ------
+    ValueError
+        Float values outside [0, 1], or as `read_image`.
+    """
+    image, full_scale = _read_grey(path)
+    if full_scale is not None:
+        return image / np.float32(full_scale)
+    if image.size and (image.min() < 0 or image.max() > 1):
+        raise ValueError(f"{path}: a float soft mask must lie in [0, 1], got values in "
+                         f"[{image.min():g}, {image.max():g}]")
+    return image
 
 
 # --------------------------------------------------------------------------

@@ -28,7 +28,8 @@ Sequence file (JSON)::
                                                   # with several bones: {"humerus": ..., "scapula": ...}
          "roi": "A_roi.png"}                      # optional fixed region of interest
       ],
-      "frame_type": "mask",                       # the frame files: mask, contour (CSV) or image (grey)
+      "frame_type": "mask",                       # the frame files: mask, soft_mask (coverage or probability,
+                                                  # see drrreg.features.read_soft_mask), contour (CSV) or image
       "polarity": "dark",                         # of grey images
       "tracking": {"rotation_deg": 5, "translation_mm": 5, "downsample": 1, "max_evals": 200,
                    "xtol_deg": 0.001, "xtol_mm": 0.001, "fallback_threshold": null,
@@ -81,7 +82,7 @@ GOOD_FLAGS = ("ok", "global_fallback")  # frames whose poses feed the prediction
 POSE_COLUMNS = [f"T{i}{j}" for i in range(4) for j in range(4)]
 DOF_COLUMNS = ["alpha_deg", "beta_deg", "gamma_deg", "x_mm", "y_mm", "z_mm"]
 COLUMNS = ["frame", "bone", *POSE_COLUMNS, *DOF_COLUMNS, "objective", "evaluations", "seconds", "flag"]
-FRAME_TYPES = ("mask", "contour", "image")
+FRAME_TYPES = ("mask", "soft_mask", "contour", "image")
 
 #: Default fallback threshold per view, px^2 of contour_distance (a converged fit of whole-pixel masks gives ~0.1).
 THRESHOLD_PER_VIEW = 0.25
@@ -195,7 +196,7 @@ class Sequence:
     bones : list[Bone]
     frames : list[int]
         Frame numbers, sorted: every number any view has a file for.
-    frame_type : {"mask", "contour", "image"}
+    frame_type : {"mask", "soft_mask", "contour", "image"}
     polarity : str
     tracking : TrackingSettings
     settings : drrreg.registration.RegistrationSettings
@@ -460,12 +461,13 @@ def predict_pose(history, frame: int, initial) -> np.ndarray:
 
 
 def _read_frame_file(frame_type: str, path: Path):
-    from .features import read_image, read_mask, read_outline_csv
+    from .features import read_image, read_mask, read_outline_csv, read_soft_mask
 
     if not path.is_file():
         raise FrameError(f"{path}: file not found")
     try:
-        return {"mask": read_mask, "contour": read_outline_csv, "image": read_image}[frame_type](path)
+        readers = {"mask": read_mask, "soft_mask": read_soft_mask, "contour": read_outline_csv, "image": read_image}
+        return readers[frame_type](path)
     except (OSError, ValueError) as exc:
         raise FrameError(str(exc)) from None
 
@@ -474,7 +476,7 @@ def _target(sequence: Sequence, view: str, data, roi):
     from .objectives import make_target
 
     size = sequence.fluoroscopes[view].image_size_px
-    key = {"mask": "mask", "contour": "outline", "image": "image"}[sequence.frame_type]
+    key = {"mask": "mask", "soft_mask": "mask", "contour": "outline", "image": "image"}[sequence.frame_type]
     return make_target(size, roi=roi, polarity=sequence.polarity, **{key: data})
 
 
@@ -877,7 +879,7 @@ def write_overlays(sequence: Sequence, rows, out_dir, renderer, thumbnail_px: in
 # synthetic sequences
 # --------------------------------------------------------------------------
 def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_poses: dict, renderer,
-                             initial_poses: dict | None = None, **sections) -> Path:
+                             initial_poses: dict | None = None, frame_type: str = "mask", **sections) -> Path:
     """Write per-frame masks and ``sequence.json`` of bones moving along known poses.
 
     Parameters
@@ -893,6 +895,9 @@ def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_pos
     renderer : drrreg.render.Renderer
     initial_poses : dict[str, (4, 4) array], optional
         The sequence's initial pose per bone (default: the first true pose).
+    frame_type : {"mask", "soft_mask"}
+        Binary silhouettes, or the multisampled coverage as 8-bit soft masks
+        (the edges' partial pixels graded, as a probability map's).
     **sections
         Further sections of the file (tracking, search, objective, optimizer).
 
@@ -902,6 +907,10 @@ def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_pos
     """
     import cv2
 
+    kinds = {"mask": "silhouette", "soft_mask": "coverage"}
+    if frame_type not in kinds:
+        raise ValueError(f"frame_type must be 'mask' or 'soft_mask', got {frame_type!r}")
+    kind = kinds[frame_type]
     out = Path(out_dir)
     initial_poses = initial_poses or {}
     bones, frames = [], {view: {} for view in fluoroscopes}
@@ -909,8 +918,8 @@ def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_pos
         poses = np.asarray(true_poses[name], dtype=float)
         for view, fluoro in fluoroscopes.items():
             (out / view).mkdir(parents=True, exist_ok=True)
-            for k, mask in enumerate(renderer.render(fluoro, mesh, poses, "silhouette")):
-                if not cv2.imwrite(str(out / view / f"{name}_{k:05d}.png"), mask.astype(np.uint8) * 255):
+            for k, mask in enumerate(renderer.render(fluoro, mesh, poses, kind)):
+                if not cv2.imwrite(str(out / view / f"{name}_{k:05d}.png"), np.rint(mask * 255.0).astype(np.uint8)):
                     raise OSError(f"cannot write {out / view / f'{name}_{k:05d}.png'}")
             frames[view][name] = f"{view}/{name}_*.png"
         mesh_path = Path(mesh_path).resolve()
@@ -924,4 +933,5 @@ def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_pos
               "frames": frames[view] if len(meshes) > 1 else next(iter(frames[view].values()))}
              for view, f in fluoroscopes.items()]
     truth = {name: np.asarray(poses, dtype=float) for name, poses in true_poses.items()}
-    return write_json(out / "sequence.json", {"bones": bones, "views": views, **sections, "truth": truth})
+    return write_json(out / "sequence.json", {"bones": bones, "views": views, "frame_type": frame_type, **sections,
+                                               "truth": truth})

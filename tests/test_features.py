@@ -268,6 +268,21 @@ def test_read_mask(tmp_path):
     assert np.array_equal(F.read_mask(tmp_path / "m.npy"), m > 0)
 
 
+def test_read_soft_mask_scales_by_the_file_type(tmp_path):
+    import imageio.v3 as iio
+
+    m = np.array([[0, 64, 128, 255]], np.uint8)
+    iio.imwrite(tmp_path / "m8.png", m)
+    np.testing.assert_allclose(F.read_soft_mask(tmp_path / "m8.png"), m / 255.0, atol=1e-7)
+    iio.imwrite(tmp_path / "m16.png", (m.astype(np.uint16) * 257))  # 16 bits: the same fractions
+    np.testing.assert_allclose(F.read_soft_mask(tmp_path / "m16.png"), m / 255.0, atol=1e-7)
+    np.save(tmp_path / "p.npy", np.array([[0.0, 0.25, 1.0]]))
+    np.testing.assert_allclose(F.read_soft_mask(tmp_path / "p.npy"), [[0.0, 0.25, 1.0]])
+    np.save(tmp_path / "bad.npy", np.array([[0.0, 2.0]]))
+    with pytest.raises(ValueError, match=r"must lie in \[0, 1\]"):
+        F.read_soft_mask(tmp_path / "bad.npy")
+
+
 # --------------------------------------------------------------------------
 # inertia
 # --------------------------------------------------------------------------

@@ -72,6 +72,23 @@ def test_tracking_recovers_every_frame(case):
     assert case["csv"].read_text().splitlines()[0] == ",".join(COLUMNS)
 
 
+def test_soft_mask_frames(case, renderer, tmp_path):
+    doc = json.loads(case["path"].read_text())
+    mesh_path = case["path"].parent / doc["bones"][0]["mesh"]
+    path = write_synthetic_sequence(tmp_path / "soft", biplane(1000, 700, 512 / 384, (384, 384)),
+                                    {"humerus": (mesh_path, load_mesh(mesh_path))}, {"humerus": case["truth"]},
+                                    renderer, {"humerus": pose_of(case["result"].rows[0])}, frame_type="soft_mask")
+    frame = cv2.imread(str(next((tmp_path / "soft" / "A").glob("*.png"))), cv2.IMREAD_UNCHANGED)
+    assert len(np.unique(frame)) > 2  # graded edges
+    result = track(load_sequence(path), tmp_path / "poses.csv", renderer)
+    assert [r["flag"] for r in result.rows] == ["ok"] * FRAMES
+    for row in result.rows:
+        rotation, translation = errors(pose_of(row), case["truth"][row["frame"]], case["pivot"])
+        assert rotation < TOLERANCE[0] and translation < TOLERANCE[1], (row["frame"], rotation, translation)
+    with pytest.raises(ValueError, match="frame_type"):
+        write_synthetic_sequence(tmp_path / "x", {}, {}, {}, renderer, frame_type="probability")
+
+
 def test_a_jump_beyond_the_narrow_search_falls_back_to_the_global_search(case, renderer, tmp_path):
     doc = json.loads(case["path"].read_text())
     mesh_path = case["path"].parent / doc["bones"][0]["mesh"]
