@@ -25,7 +25,7 @@ import numpy as np
 
 from .pose import invert_rigid
 
-__all__ = ["ContourModel", "SegmentRows", "contour_model", "cut_at_crossings", "projected_contour",
+__all__ = ["ContourModel", "SegmentRows", "contour_model", "cut_at_crossings", "cut_into_pieces", "projected_contour",
            "silhouette_outline", "winding_number"]
 
 
@@ -250,18 +250,30 @@ def _cut(segments: np.ndarray, owner: np.ndarray, param: np.ndarray) -> np.ndarr
 
 
 def _pieces(segments, piece_px: float) -> np.ndarray:
-    """Segments (K, 2, 2) cut into equal pieces of at most `piece_px`."""
+    return cut_into_pieces(segments, piece_px)[0]
+
+
+def cut_into_pieces(segments, piece_px: float):
+    """Segments (K, 2, 2) cut into equal pieces of at most `piece_px`.
+
+    Returns
+    -------
+    pieces : (P, 2, 2) float64
+        In order along each segment; the segments' own ends are kept exactly.
+    owner : (P,) int
+        The segment of each piece.
+    t0, t1 : (P,) float64
+        The parameters along it where the piece starts and ends, in [0, 1].
+    """
     segments = np.asarray(segments, dtype=float).reshape(-1, 2, 2)
     a, e = segments[:, 0], segments[:, 1] - segments[:, 0]
     count = np.maximum(1, np.ceil(np.hypot(*e.T) / piece_px)).astype(int)
-    if np.all(count == 1):
-        return segments
     owner = np.repeat(np.arange(len(segments)), count)
     k = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
-    step = e[owner] / count[owner, None]
-    start = a[owner] + k[:, None] * step
-    end = np.where((k == count[owner] - 1)[:, None], segments[owner, 1], start + step)  # keep the exact ends
-    return np.stack([start, end], axis=1)
+    t0, t1 = k / count[owner], (k + 1) / count[owner]
+    start = a[owner] + t0[:, None] * e[owner]
+    end = np.where((k == count[owner] - 1)[:, None], segments[owner, 1], a[owner] + t1[:, None] * e[owner])
+    return np.stack([start, end], axis=1), owner, t0, t1
 
 
 def winding_number(points, segments) -> np.ndarray:

@@ -78,7 +78,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import features as F
-from .contour import SegmentRows, cut_at_crossings, winding_number
+from .contour import SegmentRows, cut_at_crossings, cut_into_pieces, winding_number
 
 __all__ = [
     "ViewTarget",
@@ -630,12 +630,8 @@ def _nearest_segments(points, segments, piece_px: float = 2.0, k: int = 3):
     index : (M,) int, the nearest segment
     t : (M,) in [0, 1], the nearest point ``a + t (b - a)`` on it
     """
-    a, b = segments[:, 0], segments[:, 1]
-    pieces = np.maximum(1, np.ceil(np.sqrt(((b - a) ** 2).sum(axis=1)) / piece_px)).astype(int)
-    owner = np.repeat(np.arange(len(segments)), pieces)
-    step = np.arange(len(owner)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
-    d = (b - a)[owner] / pieces[owner, None]
-    s0 = a[owner] + step[:, None] * d
+    pieces, owner, t0, t1 = cut_into_pieces(segments, piece_px)
+    s0, d = pieces[:, 0], pieces[:, 1] - pieces[:, 0]
     k = min(k, len(s0))
     _, nearest = cKDTree(s0 + 0.5 * d).query(points, k=k)
     nearest = nearest.reshape(len(points), k)
@@ -646,9 +642,7 @@ def _nearest_segments(points, segments, piece_px: float = 2.0, k: int = 3):
     best = np.argmin(d2, axis=1)
     rows = np.arange(len(points))
     piece = nearest[rows, best]
-    index = owner[piece]
-    t_segment = (step[piece] + t[rows, best]) / pieces[index]
-    return d2[rows, best], index, t_segment
+    return d2[rows, best], owner[piece], t0[piece] + t[rows, best] * (t1[piece] - t0[piece])
 
 
 def _contour_points(target: ViewTarget) -> np.ndarray:
