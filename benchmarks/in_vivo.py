@@ -7,7 +7,8 @@ the segmented outline (robust, truncated distance); the refinement compares
 DRR-like renders with the image itself inside the ROI (gradient correlation),
 since the segmentation is biased where the bone is thin and cut where the
 scapula overlaps (Nelder-Mead: the image noise makes that objective rough,
-where BOBYQA's quadratic models stop early).  Registered:
+where BOBYQA's quadratic models stop early; with a budget of 1200 evaluations
+per level, since a single plane's flat depth direction takes the simplex long).  Registered:
 
 - biplane and single plane, with the true (calibrated) geometry;
 - with the SID unknown (estimated with the pose);
@@ -35,7 +36,7 @@ from _results import write_csv  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 SETTINGS = dict(objective={"distance": 1.0}, refine_objective={"gradient_correlation": 1.0},
                 objective_options={"distance": {"loss": "truncated", "scale_px": 4.0}},
-                rotation_range_deg=10, translation_range_mm=10, local_algorithm="LN_NELDERMEAD", local_max_evals=400)
+                rotation_range_deg=10, translation_range_mm=10, local_algorithm="LN_NELDERMEAD", local_max_evals=1200)
 
 
 def _case(renderer, humerus, scapula, seed: int):
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
             cases = [
                 ("biplane, calibrated", views, targets, {}),
                 ("biplane, SID estimated (nominal +5%/-4%)", uncertain, targets,
-                 {"estimate_sid": True, "local_max_evals": 800}),
+                 {"estimate_sid": True, "local_max_evals": 2000}),
                 ("biplane, magnification 20% wrong", wrong, targets, {}),
                 ("single plane, calibrated", {"A": views["A"]}, {"A": targets["A"]}, {}),
                 ("single plane, magnification 20% wrong", {"A": wrong["A"]}, {"A": targets["A"]}, {}),

@@ -618,11 +618,14 @@ def symmetric_distance(target: ViewTarget, coverage) -> float:
     return _finite(np.mean(d * d) + np.mean(back * back), target, cov, bound)
 
 
-def _nearest_segments(points, segments, piece_px: float = 2.0, k: int = 3):
+def _nearest_segments(points, segments, piece_px: float = 2.0, k: int = 4):
     """The nearest of `segments` (K, 2, 2) to each point: squared distance (px^2), index and parameter.
 
-    Segments are cut into pieces of at most `piece_px`; the nearest piece is
-    among the `k` whose midpoints are nearest, so the distance is exact.
+    Segments are cut into pieces of at most `piece_px`, and each point
+    compared with the pieces whose middles are nearest: the `k` nearest,
+    twice as many for the points where a piece beyond them could still be
+    nearer (the farthest middle closer than the best distance plus half a
+    piece), and so on, so the distance is exact.
 
     Returns
     -------
@@ -632,17 +635,24 @@ def _nearest_segments(points, segments, piece_px: float = 2.0, k: int = 3):
     """
     pieces, owner, t0, t1 = cut_into_pieces(segments, piece_px)
     s0, d = pieces[:, 0], pieces[:, 1] - pieces[:, 0]
-    k = min(k, len(s0))
-    _, nearest = cKDTree(s0 + 0.5 * d).query(points, k=k)
-    nearest = nearest.reshape(len(points), k)
-    e, w = d[nearest], points[:, None, :] - s0[nearest]
-    t = np.clip((w * e).sum(axis=2) / np.maximum((e * e).sum(axis=2), 1e-300), 0.0, 1.0)
-    r = w - t[..., None] * e
-    d2 = (r * r).sum(axis=2)
-    best = np.argmin(d2, axis=1)
-    rows = np.arange(len(points))
-    piece = nearest[rows, best]
-    return d2[rows, best], owner[piece], t0[piece] + t[rows, best] * (t1[piece] - t0[piece])
+    tree = cKDTree(s0 + 0.5 * d)
+    half = 0.5 * float(np.hypot(*d.T).max())
+    d2, piece, t = np.empty(len(points)), np.empty(len(points), dtype=int), np.empty(len(points))
+    todo = np.arange(len(points))
+    while len(todo):
+        k = min(k, len(s0))
+        middle, nearest = tree.query(points[todo], k=k)
+        middle, nearest = middle.reshape(len(todo), k), nearest.reshape(len(todo), k)
+        e, w = d[nearest], points[todo, None, :] - s0[nearest]
+        along = np.clip((w * e).sum(axis=2) / np.maximum((e * e).sum(axis=2), 1e-300), 0.0, 1.0)
+        r = w - along[..., None] * e
+        dist2 = (r * r).sum(axis=2)
+        best = np.argmin(dist2, axis=1)
+        rows = np.arange(len(todo))
+        d2[todo], piece[todo], t[todo] = dist2[rows, best], nearest[rows, best], along[rows, best]
+        todo = todo[(middle[:, -1] < np.sqrt(d2[todo]) + half) & (k < len(s0))]
+        k *= 2
+    return d2, owner[piece], t0[piece] + t * (t1[piece] - t0[piece])
 
 
 def _contour_points(target: ViewTarget) -> np.ndarray:

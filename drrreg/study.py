@@ -1138,7 +1138,7 @@ def _ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: 
             problem = Problem(renderer, worker.mesh, views, targets, reg.refine_objective, truth, np.zeros(3),
                               reg.objective_options, reg.antialias)
             values = np.array([problem(k * x_found) for k in t])
-            ax.plot(t, values, lw=1, label=f"{pose} {case.projection[:5]} ±{case.range_deg_mm:g} "
+            ax.plot(t, values, lw=1, label=f"{pose} {case.planes} {case.projection[:5]} ±{case.range_deg_mm:g} "
                                            f"({run['geodesic_deg']:.1f}°)")
         ax.axvline(0, color="0.6", lw=0.5)
         ax.axvline(1, color="0.6", lw=0.5)

@@ -461,3 +461,15 @@ def test_contour_objectives_refuse_open_targets_and_bad_renders(square_target):
     empty = np.zeros((0, 2, 2))
     assert O.contour_iou(square_target, empty) == pytest.approx(O.PENALTY_OFFSET + 1.0)
     assert O.contour_inertia(square_target, empty) > O.contour_inertia(square_target, square_outline(20, 20, 20))
+
+
+def test_contour_distance_is_exact_beside_long_edges_and_crowded_pieces():
+    # A point 0.02 px from the middle of a 20 px edge, with short edges 0.4 px away: the short edges'
+    # middles are nearer than the long edge's nearest piece's middle, but the long edge is nearer.
+    target = O.make_target((64, 64), outline=np.array([[30.0, 20.0], [30.0, 40.0], [50.0, 40.0], [50.0, 20.0]]))
+    long_edge = np.array([[[30.02, 10.0], [30.02, 50.0]]])
+    crowd = np.array([[[29.6, 29.0 + k * 0.5], [29.6, 29.5 + k * 0.5]] for k in range(4)])
+    far = np.array([[[50.0, 10.0], [50.0, 50.0]], [[20.0, 20.0], [60.0, 20.0]], [[20.0, 40.0], [60.0, 40.0]]])
+    d2, index, t = O._nearest_segments(np.array([[30.0, 30.0]]), np.concatenate([crowd, long_edge, far]))
+    assert index[0] == 4 and d2[0] == pytest.approx(0.02 ** 2) and t[0] == pytest.approx(0.5)
+    assert O.contour_distance(target, np.concatenate([crowd, long_edge, far])) < 0.02 ** 2 + 1e-12
