@@ -15,6 +15,10 @@ Each edge is oriented as it runs in its source-facing face, so the projected
 contour is a set of consistently oriented curves around the silhouette: the
 sign of a point's cross product with the nearest edge tells its side, and
 signed distances to the contour vary smoothly as it moves across a point.
+Their winding number about a point counts the bone's source-facing layers
+there: `silhouette_outline` keeps the pieces with no layer on one side, the
+silhouette's exact outline, whose areas and moments (`drrreg.objectives`
+``contour_iou``, ``contour_inertia``) vary smoothly with the pose.
 """
 
 from __future__ import annotations
@@ -128,8 +132,6 @@ def projected_contour(model: ContourModel, fluoroscope, world_from_mesh, world_p
     return uv[seen], world[seen]
 
 
-
-
 def silhouette_outline(segments) -> np.ndarray:
     """The parts of a projected contour that bound the silhouette, oriented around it.
 
@@ -213,8 +215,8 @@ def cut_at_crossings(segments, cutters=None, piece_px: float = 2.0) -> tuple[np.
     from scipy.spatial import cKDTree
 
     own = cutters is None
-    segments = _pieces(segments, piece_px)
-    cutters = segments if own else _pieces(cutters, piece_px)
+    segments = cut_into_pieces(segments, piece_px)[0]
+    cutters = segments if own else cut_into_pieces(cutters, piece_px)[0]
     if len(segments) == 0 or len(cutters) == 0:
         return segments, cutters
     # two pieces of at most piece_px that cross have middles at most piece_px apart
@@ -247,10 +249,6 @@ def _cut(segments: np.ndarray, owner: np.ndarray, param: np.ndarray) -> np.ndarr
     a, e = segments[k, 0], segments[k, 1] - segments[k, 0]
     out = np.stack([a + t0[:, None] * e, a + t1[:, None] * e], axis=1)
     return out[np.any(out[:, 0] != out[:, 1], axis=1)]  # no empty pieces (repeated cuts, points seen edge-on)
-
-
-def _pieces(segments, piece_px: float) -> np.ndarray:
-    return cut_into_pieces(segments, piece_px)[0]
 
 
 def cut_into_pieces(segments, piece_px: float):
