@@ -239,6 +239,7 @@ def least_squares(residuals, lower, upper, x0, max_evals: int = 100, xtol: float
     history: list[float] = []
     best = {"value": np.inf, "x": x0.copy()}
     cache: dict = {}
+    size: dict = {}
 
     def evaluate(x):
         key = np.asarray(x, dtype=float).tobytes()
@@ -247,6 +248,10 @@ def least_squares(residuals, lower, upper, x0, max_evals: int = 100, xtol: float
             f, jac = np.asarray(f, dtype=float), np.asarray(jac, dtype=float)
             if not (np.all(np.isfinite(f)) and np.all(np.isfinite(jac))):
                 raise ValueError("least_squares: the residuals or their Jacobian are not finite")
+            if (history and len(f) != size["m"]) or jac.shape != (len(f), len(x0)):
+                raise ValueError(f"least_squares: residuals of length {len(f)} and a Jacobian of shape {jac.shape}; "
+                                 f"expected {size['m'] if history else len(f)} and ({len(f)}, {len(x0)})")
+            size["m"] = len(f)
             value = float(np.dot(f, f))
             if value < best["value"]:
                 best["value"], best["x"] = value, np.array(x, dtype=float)
@@ -258,9 +263,10 @@ def least_squares(residuals, lower, upper, x0, max_evals: int = 100, xtol: float
     start = time.perf_counter()
     if len(evaluate(x0)[0]) == 0:
         return StageResult(LEAST_SQUARES, x0, 0.0, 1, time.perf_counter() - start, "no residuals", np.asarray(history))
+    # lsmr: the exact solver's dense SVD of the tall Jacobian costs tens of ms on a busy machine (BLAS threads)
     res = scipy.optimize.least_squares(lambda x: evaluate(x)[0], x0, jac=lambda x: evaluate(x)[1],
-                                       bounds=(lower, upper), method="trf", tr_solver="lsmr", xtol=xtol, ftol=ftol, gtol=None,
-                                       max_nfev=max(int(max_evals) - 1, 1))
+                                       bounds=(lower, upper), method="trf", tr_solver="lsmr", xtol=xtol, ftol=ftol,
+                                       gtol=None, max_nfev=max(int(max_evals) - 1, 1))
     status = {0: "max evaluations reached", 2: "ftol reached", 3: "xtol reached", 4: "ftol reached"}.get(
         res.status, res.message)
     return StageResult(LEAST_SQUARES, best["x"], float(best["value"]), len(history), time.perf_counter() - start,

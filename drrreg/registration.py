@@ -15,10 +15,10 @@ the image pyramid (small renders, light mesh), then local refinement on each
 finer level down to full resolution.  The refinement's objective defaults to
 ``contour_distance`` (the mesh's exact projected contour, smooth at sub-pixel
 scale) when the search objective is outline-based, refined by Gauss-Newton
-least squares on its residuals with their analytic Jacobian (`Problem.residuals`);
-other objectives by LN_BOBYQA.  When the final objective is above ``restart_threshold`` the
-global stage restarts with the next seed, up to ``restarts`` times, and the
-best result is kept.
+least squares on its residuals with their analytic Jacobian
+(`Problem.residuals`); other objectives by LN_BOBYQA.  When the final
+objective is above ``restart_threshold`` the global stage restarts with the
+next seed, up to ``restarts`` times, and the best result is kept.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ from .optimize import (
 from .pose import check_rigid, pose_parameters, rigid
 
 __all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
+           "points_jacobian",
            "pyramid_levels", "settings_from_scene", "targets_from_scene"]
 
 
@@ -346,6 +347,8 @@ class Problem:
         and with the SID by `drrreg.fluoroscope.pixel_sid_derivative`.  An
         empty contour gives constant residuals of the penalty and a zero Jacobian.
         """
+        if not self.least_squares:
+            raise ValueError(f"residuals need contour_distance as the only objective, got {self.weights}")
         self.evaluations += 1
         weight = float(self.weights["contour_distance"])
         kwargs = self.options.get("contour_distance", {})

@@ -112,3 +112,14 @@ def test_least_squares_refuses_bad_input():
         least_squares(lambda x: (np.array([np.nan]), np.zeros((1, 2))), [-1, -1], [1, 1], [0, 0])
     with pytest.raises(ValueError, match="optimize.least_squares"):
         minimize(quadratic, [-1] * 3, [1] * 3, [0, 0, 0], LEAST_SQUARES)
+
+
+def test_least_squares_refuses_residuals_that_change_length():
+    calls = []
+
+    def growing(x):
+        calls.append(1)
+        return np.ones(len(calls)) * x[0], np.ones((len(calls), 1))
+
+    with pytest.raises(ValueError, match="residuals of length 2"):
+        least_squares(growing, [-1], [1], [0.5])
