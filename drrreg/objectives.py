@@ -71,6 +71,7 @@ fix.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -183,8 +184,15 @@ class ViewTarget:
     open_sides: frozenset
     _support: tuple | None = field(default=None, repr=False)  # slices of the target's nonzero coverage
     _intensity: _Intensity | None = field(default=None, repr=False)
-    _polygon: np.ndarray | None = field(default=None, repr=False)  # outline edges (K, 2, 2), inside on the left
-    _polygon_rows: object = field(default=None, repr=False)  # drrreg.contour.SegmentRows of _polygon
+
+    @functools.cached_property
+    def _polygon(self) -> tuple[np.ndarray, SegmentRows]:
+        """The outline's edges (K, 2, 2) with the silhouette on their left, and their `SegmentRows`.
+
+        For the exact-outline objectives; made on first use.
+        """
+        polygon = _oriented_polygon(self.contours, self.coverage)
+        return polygon, SegmentRows(polygon)
 
     @property
     def has_silhouette(self) -> bool:
@@ -349,7 +357,6 @@ def _roi_mask(roi, size):
 def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides) -> ViewTarget:
     w, h = size
     contours, outline, tree, outline_1px, area_px, inert, support = (), np.zeros((0, 2)), None, np.zeros((0, 2)), 0.0, None, None
-    polygon = None
     if cov is not None:
         area_px = float(cov.sum(dtype=np.float64))
         if not area_px > 0:
@@ -374,13 +381,11 @@ def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides) -> ViewTarget
             inert = F.segment_inertia(p0[keep], p1[keep], normalise=True)
         r0, r1, c0, c1 = F._nonzero_bbox(cov > 0)
         support = (slice(r0, r1), slice(c0, c1))
-        polygon = _oriented_polygon(contours, cov)
     intensity = None if img is None else _intensity(img, roi)
     return ViewTarget(
         image_size_px=size, coverage=cov, mask=bin_mask, contours=contours, outline=outline, tree=tree,
         outline_1px=outline_1px, area_px=area_px, inertia=inert, image=img, roi=roi, polarity=polarity,
-        open_sides=frozenset(sides), _support=support, _intensity=intensity, _polygon=polygon,
-        _polygon_rows=None if polygon is None else SegmentRows(polygon))
+        open_sides=frozenset(sides), _support=support, _intensity=intensity)
 
 
 def _oriented_polygon(contours, cov) -> np.ndarray:
@@ -859,10 +864,10 @@ def _outline_overlap(target: ViewTarget, outline: np.ndarray) -> tuple[float, fl
     overlap's change by 1e-7 px times their perimeters), so that where the
     outlines share edges or vertices they cross properly.
     """
-    poly = target._polygon
+    poly, rows = target._polygon
     moved = outline + _SHIFT
     render, own = cut_at_crossings(moved, poly)
-    inter = (_cross_sum(render[target._polygon_rows.winding(render.mean(axis=1)) != 0])
+    inter = (_cross_sum(render[rows.winding(render.mean(axis=1)) != 0])
              + _cross_sum(own[winding_number(own.mean(axis=1), moved) != 0]))
     return inter, _cross_sum(outline), _cross_sum(poly)
 
