@@ -62,7 +62,10 @@ For the path-length objectives ``u`` is half the correlation loss, or 1 if
 the render is empty in the ROI.  Sides the target touches (a bone that runs
 out of the image, e.g. the humeral shaft) are *open*: the render may cross
 them freely, and outline points on them are not compared.  A target with
-only a grey image has all sides open.
+only a grey image has all sides open.  The exact-outline objectives
+(``contour_area``, ``contour_iou``, ``contour_inertia``) share the bounds of
+their pixel twins, penalise an outline that leaves the image on any side
+(``I`` then from the exact overlap), and refuse targets with open sides.
 
 Bad inputs (a render of the wrong size, NaN in a render, an objective that
 the target cannot support, unknown names) raise `ValueError` saying what to
