@@ -358,8 +358,8 @@ class Problem:
         for name, fluoro in views.items():
             target = self.targets[name]
             segments, ends = projected_contour(self._contour, fluoro, pose, world_points=True)
-            count = len(obj._contour_points(target))
             if len(segments) == 0:
+                count = len(obj._contour_points(target))
                 penalty = obj.contour_distance(target, segments, **kwargs)
                 fs.append(np.full(count, math.sqrt(weight * penalty / max(count, 1))))
                 jacobians.append(np.zeros((count, len(x))))

@@ -30,3 +30,11 @@ def humerus():
     from drrreg.mesh import load_mesh
 
     return load_mesh(DATA / "humerus_phantom.stl")
+
+
+def decimated_file(mesh, faces: int, path):
+    """`mesh` decimated to about `faces` faces, written to `path` and read back as scene files see it."""
+    from drrreg.mesh import levels_of_detail, load_mesh
+
+    levels_of_detail(mesh, [faces])[0].export(path)
+    return load_mesh(path)

@@ -8,10 +8,12 @@ import pytest
 from drrreg.batch import read_manifest, run_batch
 from drrreg.cli import main
 from drrreg.fluoroscope import biplane
-from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
+from drrreg.mesh import mesh_centroid
 from drrreg.pose import world_from_mesh
 from drrreg.synthetic import write_case
 from drrreg.track import COLUMNS, write_synthetic_sequence
+
+from conftest import decimated_file
 
 SMALL = {"search": {"rotation_deg": 5, "translation_mm": 5},
          "optimizer": {"max_evals": 60, "local_max_evals": 30, "restarts": 0}}
@@ -22,8 +24,7 @@ def manifest(tmp_path_factory, renderer, humerus):
     """Two 128 px scenes and a 3-frame sequence of a 2000-face humerus, with small budgets."""
     folder = tmp_path_factory.mktemp("batch")
     mesh_path = folder / "humerus_2k.stl"
-    levels_of_detail(humerus, [2000])[0].export(mesh_path)
-    mesh = load_mesh(mesh_path)
+    mesh = decimated_file(humerus, 2000, mesh_path)
     pivot = mesh_centroid(mesh)
     views = biplane(1000, 700, 4.0, (128, 128))
     truth = world_from_mesh([10, -20, 5], [2, -3, 4], "thesis", pivot)

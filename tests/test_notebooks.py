@@ -110,6 +110,13 @@ def _executed_with_summary(path):
     return nb, json.loads(lines[0][len("SUMMARY "):])
 
 
+def _check_platform_and_figures(nb, figures: int) -> None:
+    """The first code cell names the test's GL platform, and the notebook draws at least `figures` figures."""
+    first = next(c for c in nb.cells if c.cell_type == "code")
+    assert f"GL platform {PLATFORM}" in _stdout(first), _stdout(first)
+    assert _figures(nb) >= figures, f"expected at least {figures} figures, got {_figures(nb)}"
+
+
 # --- notebooks/perspective_vs_orthographic.ipynb --------------------------------------------------
 PVO = NOTEBOOK_DIR / "perspective_vs_orthographic.ipynb"
 
@@ -120,10 +127,7 @@ def pvo():
 
 
 def test_perspective_vs_orthographic_draws_its_figures_on_the_test_platform(pvo):
-    nb, _ = pvo
-    first = next(c for c in nb.cells if c.cell_type == "code")
-    assert f"GL platform {PLATFORM}" in _stdout(first), _stdout(first)
-    assert _figures(nb) >= 10, f"expected at least 10 figures, got {_figures(nb)}"
+    _check_platform_and_figures(pvo[0], 10)
 
 
 def test_orthographic_single_plane_cannot_see_y(pvo):
@@ -187,9 +191,7 @@ def cvf():
 
 def test_calibrated_in_vivo_fitting_calibrates_and_segments(cvf):
     nb, s = cvf
-    first = next(c for c in nb.cells if c.cell_type == "code")
-    assert f"GL platform {PLATFORM}" in _stdout(first), _stdout(first)
-    assert _figures(nb) >= 7, f"expected at least 7 figures, got {_figures(nb)}"
+    _check_platform_and_figures(nb, 7)
     for view, c in s["calibration"].items():
         assert c["undistortion_rms_px"] < 0.1, view          # the bead plate recovers the intensifier
         assert c["dlt_rms_px"] < 0.6, view                   # about the 0.2 px marker noise

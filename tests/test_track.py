@@ -10,13 +10,13 @@ import pytest
 
 from drrreg.cli import main
 from drrreg.fluoroscope import biplane
-from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
+from drrreg.mesh import load_mesh, mesh_centroid
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.scene import SceneError
 from drrreg.track import (COLUMNS, DOF_COLUMNS, POSE_COLUMNS, load_sequence, predict_pose, read_poses,
                           smooth_poses, track, write_synthetic_sequence)
 
-from conftest import DATA
+from conftest import DATA, decimated_file
 
 FRAMES = 6
 TOLERANCE = (0.2, 0.1)  # deg, mm at the centroid: 384 px images of 1.33 mm pixels (0.95 mm at the bone)
@@ -45,8 +45,7 @@ def case(tmp_path_factory, renderer, humerus):
     """A 6-frame biplane sequence of a 3000-face humerus, tracked once."""
     folder = tmp_path_factory.mktemp("sequence")
     mesh_path = folder / "humerus_3k.stl"
-    levels_of_detail(humerus, [3000])[0].export(mesh_path)
-    mesh = load_mesh(mesh_path)
+    mesh = decimated_file(humerus, 3000, mesh_path)
     pivot = mesh_centroid(mesh)
     truth = true_poses(pivot)
     centre = truth[0, :3, :3] @ pivot + truth[0, :3, 3]
@@ -109,8 +108,7 @@ def test_a_jump_beyond_the_narrow_search_falls_back_to_the_global_search(case, r
 def test_two_bones_each_with_its_own_mesh_pose_and_masks(tmp_path, renderer, humerus):
     meshes, truth = {}, {}
     for name, mesh in (("humerus", humerus), ("scapula", load_mesh(DATA / "scapula_phantom.stl"))):
-        levels_of_detail(mesh, [3000])[0].export(tmp_path / f"{name}.stl")
-        meshes[name] = (tmp_path / f"{name}.stl", load_mesh(tmp_path / f"{name}.stl"))
+        meshes[name] = (tmp_path / f"{name}.stl", decimated_file(mesh, 3000, tmp_path / f"{name}.stl"))
         pivot = mesh_centroid(meshes[name][1])
         truth[name] = true_poses(pivot)[:3] if name == "humerus" else np.stack(
             [world_from_mesh([0.3 * k, 0.2 * k, -0.4 * k], [-0.5 * k, 0.3 * k, 0.2 * k], "rotvec", pivot)
