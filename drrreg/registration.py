@@ -416,6 +416,11 @@ class RegistrationResult:
         Best objective so far after each evaluation (all stages in order;
         values of different levels are not comparable).
     restarts : int
+    attempts : list[dict]
+        Per attempt (the first search, then each restart): ``objective``, its
+        final value at full resolution, and ``x``, its final search
+        coordinates (`pose_from_x`).  An attempt far from the kept one that
+        ended higher found another local minimum.
     sid_mm : dict[str, float]
         With ``estimate_sid``: the fitted SID per perspective view.
     sid_profiles : dict[str, dict]
@@ -439,6 +444,7 @@ class RegistrationResult:
     stages: list
     history: np.ndarray
     restarts: int = 0
+    attempts: list = field(default_factory=list)
     sid_mm: dict = field(default_factory=dict)
     sid_profiles: dict = field(default_factory=dict)
 
@@ -453,6 +459,7 @@ class RegistrationResult:
             "evaluations": self.evaluations,
             "seconds": self.seconds,
             "restarts": self.restarts,
+            "attempts": self.attempts,
             **({"sid_mm": self.sid_mm, "sid_profiles": self.sid_profiles} if self.sid_mm else {}),
             "stages": self.stages,
             "history": np.asarray(self.history).tolist(),
@@ -600,6 +607,7 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
 
     best = None
     attempt = 0
+    attempts = []
     for attempt in range(settings.restarts + 1):
         x = x0
         if settings.global_algorithm:
@@ -617,6 +625,7 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
                         settings.seed + attempt, step).x
         pose = pose_from_x(x, T0, pivot)
         value, terms = refine[1].terms(pose, refine[1].views(x))
+        attempts.append({"objective": float(value), "x": np.asarray(x, dtype=float).tolist()})
         if best is None or value < best[0]:
             best = (value, terms, pose, x)
         if settings.restart_threshold is None or best[0] <= settings.restart_threshold:
@@ -626,7 +635,7 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
     fitted = refine[1].views(x)
     return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
                               sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
-                              np.asarray(history), attempt,
+                              np.asarray(history), attempt, attempts,
                               sid_mm={n: fitted[n].source_to_image_mm for n in sid_views},
                               sid_profiles={n: _sid_profile(refine[1], x, 6 + i, lower, upper)
                                             for i, n in enumerate(sid_views)})

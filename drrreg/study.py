@@ -127,11 +127,17 @@ OBJECTIVES = {
     "distance": Objective("distances", "mask", {"distance": 1.0}, {"contour_distance": 1.0},
                           {"local_max_evals": 150, "restarts": 1, "restart_threshold": 0.005}),
     # searched on rendered pixels, refined on the exact outline (smooth at sub-pixel scale); one restart
-    # above twice the residual of a fit in the basin of the truth (1 - IoU ~ 0.002, moments ~ 1e-5)
+    # above twice the residual of a fit in the basin of the truth (1 - IoU ~ 0.002, moments ~ 1e-5).
+    # 1 - IoU has a kink at its minimum (it grows as |outline offset|): BOBYQA's trust region shrinks
+    # fast there, and a step tolerance of 1e-3 stopped it up to 0.05 deg short along the flattest direction.
     "area": Objective("areas", "mask", {"iou": 1.0}, {"contour_iou": 1.0},
-                      {**_SMOOTH, "restarts": 1, "restart_threshold": 0.005, "local_max_evals": 150}),
+                      {**_SMOOTH, "restarts": 1, "restart_threshold": 0.005, "local_max_evals": 150,
+                       "xtol_deg": 1e-4, "xtol_mm": 1e-4}),
+    # The moments have other minima, 3 to 200 times above the truth's basin, where up to 40% of the global
+    # searches end (SP1, SP2, RGP2 orthographic: the report's "Other minima"); a restart leaves them, and
+    # five make a run that ends there rare (0.4^6 = 0.4%) at the cost of the runs that need them only.
     "inertia": Objective("moments", "mask", {"inertia": 1.0}, {"contour_inertia": 1.0},
-                         {**_SMOOTH, "restarts": 2, "restart_threshold": 3e-5}),
+                         {**_SMOOTH, "restarts": 5, "restart_threshold": 3e-5}),
     # 1 - NCC of line integrals is ~1e-7 at the truth: restart above 1e-5
     "ncc": Objective("intensity", "image", {"ncc": 1.0}, {"ncc": 1.0},
                      {"local_max_evals": 100, "restarts": 1, "restart_threshold": 1e-5}),
@@ -141,6 +147,7 @@ OBJECTIVES = {
 PLANES = {"dual": ("XZ", "YZ"), "single": ("XZ",)}
 PROJECTIONS = ("orthographic", "perspective")
 RANGES = (5.0, 20.0)
+FINE_TARGET_PX = 4096  # the default supersampled render of a mask target (GL's size limit is 8192 or more)
 SINGLE_PLANE_OBJECTIVES = ("distance",)  # the thesis ran single plane with distances only (4.1.3)
 
 #: (planes, range, selection) -> thesis table.
@@ -162,9 +169,11 @@ class StudySettings:
     field_of_view_mm : float
         Image side at the isocentre, mm (512 px at 0.82 mm in the prototype);
         the pixel size is ``field_of_view_mm / image_size_px``.
-    target_supersample : int
+    target_supersample : int or None
         Mask targets are rendered this many times finer and block-averaged,
-        so that their outline is sub-pixel accurate.
+        so that their outline is sub-pixel accurate; None: as many times as
+        keep that render within 4096 px (16 at 256 px: the error that the
+        outline's extraction leaves in a fit is 3-4 times smaller than at 8).
     source_to_image_mm, source_to_isocentre_mm : float
         Geometry of the perspective fluoroscope.
     mu_per_mm : float
@@ -180,7 +189,7 @@ class StudySettings:
     model_faces: int | None = 2500
     image_size_px: int = 256
     field_of_view_mm: float = 420.0
-    target_supersample: int = 8
+    target_supersample: int | None = None
     source_to_image_mm: float = 1000.0
     source_to_isocentre_mm: float = 700.0
     mu_per_mm: float = 0.05
@@ -194,6 +203,8 @@ class StudySettings:
         if int(self.image_size_px) != self.image_size_px or not 32 <= self.image_size_px <= 4096:
             raise ValueError(f"image_size_px must be a whole number of pixels in [32, 4096], "
                              f"got {self.image_size_px!r}")
+        if self.target_supersample is None:
+            object.__setattr__(self, "target_supersample", max(1, FINE_TARGET_PX // int(self.image_size_px)))
         if not self.field_of_view_mm > 0:
             raise ValueError(f"field_of_view_mm must be positive, got {self.field_of_view_mm!r}")
         if int(self.target_supersample) != self.target_supersample or self.target_supersample < 1:
@@ -344,8 +355,8 @@ ERR = [f"e_{d}_{u}" for d, u in zip(DOFS, UNITS)]
 FOUND = [f"{d}_{u}" for d, u in zip(DOFS, UNITS)]
 RUN_COLUMNS = (["setup", "projection", "planes", "objective", "range_deg_mm", "pose", "seed", "search_objective",
                 "refine_objective", "start_x"] + FOUND + ERR
-               + ["geodesic_deg", "objective_value", "evaluations", "restarts", "seconds", "cpu_seconds", "stage_evals",
-                  "history", "finished_utc"])
+               + ["geodesic_deg", "objective_value", "evaluations", "restarts", "attempts", "seconds", "cpu_seconds",
+                  "stage_evals", "history", "finished_utc"])
 _NUMERIC = set(FOUND + ERR + ["range_deg_mm", "geodesic_deg", "objective_value", "seconds", "cpu_seconds"])
 _INTEGER = {"seed", "evaluations", "restarts"}
 
@@ -467,6 +478,17 @@ def _history_samples(history, points: int = 32) -> str:
     return " ".join(f"{i + 1}:{h[i]:.6g}" for i in idx)
 
 
+def _attempts_text(attempts) -> str:
+    """``value:x1,...,x6`` per attempt, space separated (x: search coordinates about the truth)."""
+    return " ".join(f"{a['objective']:.6g}:" + ",".join(f"{v:.4f}" for v in a["x"]) for a in attempts)
+
+
+def _attempts(text: str) -> list[tuple[float, np.ndarray]]:
+    """(final objective, search coordinates) per attempt of a run, from its ``attempts`` field."""
+    pairs = [a.split(":") for a in text.split()]
+    return [(float(v), np.array([float(c) for c in x.split(",")])) for v, x in pairs]
+
+
 def _weights_text(weights: dict) -> str:
     return "+".join(weights)
 
@@ -534,6 +556,7 @@ class _Worker:
                "start_x": " ".join(f"{v:.4f}" for v in start),
                "geodesic_deg": geodesic_angle_deg(result.world_from_mesh, truth),
                "objective_value": result.objective, "evaluations": result.evaluations, "restarts": result.restarts,
+               "attempts": _attempts_text(result.attempts),
                "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3),
                "stage_evals": " ".join(str(s["evaluations"]) for s in result.stages),
                "history": _history_samples(result.history),
@@ -960,10 +983,13 @@ def _uniform_check(runs) -> list[str]:
             if not y:
                 continue
             se = rng / math.sqrt(12 * len(y))
+            on_bound = float(np.mean(np.isclose(y, rng, atol=1e-3)))
             lines.append(f"- {objective}, ±{rng:g}: mean |Δy| over {len(y)} runs = {np.mean(y):.2f} mm, sd "
                          f"{np.std(y, ddof=1) if len(y) > 1 else 0:.2f} mm; a uniform draw over ±{rng:g} mm gives "
                          f"R/2 = {rng / 2:.2f} ± {se:.2f} mm (standard error), "
-                         f"sd R/√12 = {rng / math.sqrt(12):.2f} mm.")
+                         f"sd R/√12 = {rng / math.sqrt(12):.2f} mm. {100 * on_bound:.0f}% of the runs end on a "
+                         f"bound (|Δy| = R: the global search's reflections are clipped to the box); a uniform draw "
+                         f"with that share on the bounds gives {on_bound * rng + (1 - on_bound) * rng / 2:.2f} mm.")
     return lines
 
 
@@ -1094,29 +1120,57 @@ def _convergence_figure(path: Path, runs):
     return path
 
 
-AMBIGUOUS_DEG = 1.0  # runs this far from the truth (geodesic) are profiled in ambiguity.png
+AMBIGUOUS_DEG = 1.0  # attempts that end this far from the truth (geodesic) found another minimum
+
+
+def _far_attempts(runs) -> list[tuple[dict, float, np.ndarray]]:
+    """(run, objective, search coordinates) of every attempt that ended more than `AMBIGUOUS_DEG` from the truth."""
+    return [(r, value, x) for r in runs for value, x in _attempts(r["attempts"])
+            if np.linalg.norm(x[:3]) > AMBIGUOUS_DEG]
+
+
+def _minima_lines(runs) -> list[str]:
+    """Per objective and case group: how often an attempt ended in another minimum, and how deep it was."""
+    far = _far_attempts(runs)
+    if not far:
+        return []
+    lines = ["| objective | planes | projection | range | runs | attempts | attempts in another minimum | "
+             "their objective (median) | objective in the truth's basin (median) | runs that ended there |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    groups = sorted({(r["objective"], r["planes"], r["projection"], r["range_deg_mm"]) for r, _, _ in far},
+                    key=lambda g: (list(OBJECTIVES).index(g[0]), list(PLANES).index(g[1]), g[2], g[3]))
+    for group in groups:
+        part = [r for r in runs if (r["objective"], r["planes"], r["projection"], r["range_deg_mm"]) == group]
+        attempts = [(v, x) for r in part for v, x in _attempts(r["attempts"])]
+        other = [v for v, x in attempts if np.linalg.norm(x[:3]) > AMBIGUOUS_DEG]
+        basin = [v for v, x in attempts if np.linalg.norm(x[:3]) <= AMBIGUOUS_DEG]
+        stuck = sum(r["geodesic_deg"] > AMBIGUOUS_DEG for r in part)
+        objective, planes, projection, rng = group
+        lines.append(f"| {OBJECTIVES[objective].thesis_name} ({objective}) | {planes} | {projection} | ±{rng:g} | "
+                     f"{len(part)} | {len(attempts)} | {len(other)} | {np.median(other):.3g} | "
+                     f"{np.median(basin) if basin else float('nan'):.3g} | {stuck} |")
+    return lines
 
 
 def _ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: int = 41):
-    """The refinement objective along the straight path from the truth to the worst runs' poses.
+    """The refinement objective along the straight path from the truth to the farthest attempts' poses.
 
-    Per study objective and pose, the run farthest from the truth (if more
-    than `AMBIGUOUS_DEG`): a second minimum at its end, as deep as the
-    truth's, shows an objective that cannot tell the two poses apart (the
-    pose is ambiguous for it), where a slope towards the truth would show a
-    search that stopped early.
+    Per study objective and pose, the attempt (first search or restart) that
+    ended farthest from the truth, if more than `AMBIGUOUS_DEG`: a second
+    minimum at its end as deep as the truth's shows an objective that cannot
+    tell the two poses apart (the pose is ambiguous for it); a higher one is
+    a local minimum that a restart can leave (above the restart threshold);
+    a slope towards the truth shows a search that stopped early.
     """
     from matplotlib.figure import Figure
-    from scipy.spatial.transform import Rotation
 
-    from .pose import world_from_mesh
     from .registration import Problem
 
     far = {}
-    for r in runs:
-        key = (r["objective"], r["pose"])
-        if r["geodesic_deg"] > AMBIGUOUS_DEG and r["geodesic_deg"] > far.get(key, {"geodesic_deg": 0})["geodesic_deg"]:
-            far[key] = r
+    for run, value, x in _far_attempts(runs):
+        key = (run["objective"], run["pose"])
+        if key not in far or np.linalg.norm(x[:3]) > np.linalg.norm(far[key][2][:3]):
+            far[key] = (run, value, x)
     if not far:
         return None
     worker = _Worker(mesh_path, settings, "", renderer=renderer)
@@ -1125,27 +1179,25 @@ def _ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: 
     axes = np.atleast_1d(fig.subplots(1, len(names), squeeze=False)[0])
     t = np.linspace(-0.5, 1.5, samples)
     for ax, objective in zip(axes, names):
-        for (name, pose), run in sorted(far.items()):
+        for (name, pose), (run, value, x) in sorted(far.items()):
             if name != objective:
                 continue
             case = _case_of(run)
             views, targets = worker.targets(case)
-            truth = worker.truth(pose)
-            found = world_from_mesh([run[c] for c in FOUND[:3]], [run[c] for c in FOUND[3:]], "thesis")
-            x_found = np.r_[Rotation.from_matrix(found[:3, :3] @ truth[:3, :3].T).as_rotvec(degrees=True),
-                            found[:3, 3] - truth[:3, 3]]  # search coordinates about the mesh centroid, the origin
             reg = settings.registration(objective, case.range_deg_mm, 0)
-            problem = Problem(renderer, worker.mesh, views, targets, reg.refine_objective, truth, np.zeros(3),
-                              reg.objective_options, reg.antialias)
-            values = np.array([problem(k * x_found) for k in t])
+            # search coordinates about the truth, rotating about the mesh centroid (the origin)
+            problem = Problem(renderer, worker.mesh, views, targets, reg.refine_objective, worker.truth(pose),
+                              np.zeros(3), reg.objective_options, reg.antialias)
+            values = np.array([problem(k * x) for k in t])
+            ended = "the run ended there" if run["geodesic_deg"] > AMBIGUOUS_DEG else "a restart left it"
             ax.plot(t, values, lw=1, label=f"{pose} {case.planes} {case.projection[:5]} ±{case.range_deg_mm:g} "
-                                           f"({run['geodesic_deg']:.1f}°)")
+                                           f"({np.linalg.norm(x[:3]):.1f}°; {ended})")
         ax.axvline(0, color="0.6", lw=0.5)
         ax.axvline(1, color="0.6", lw=0.5)
         ax.set_yscale("log")
-        ax.set_xlabel("0: truth, 1: the run's result", fontsize=7)
+        ax.set_xlabel("0: truth, 1: the attempt's result", fontsize=7)
         ax.set_title(f"{OBJECTIVES[objective].thesis_name}: {_weights_text(OBJECTIVES[objective].refine)} "
-                     "from the truth to the worst run", fontsize=7)
+                     "from the truth to the farthest attempt", fontsize=7)
         ax.tick_params(labelsize=6)
         ax.legend(fontsize=5)
     fig.tight_layout()
@@ -1244,8 +1296,16 @@ def write_report(out: Path, runs, summary, settings: StudySettings, mesh_path, t
     check = _uniform_check(runs)
     if check:
         lines += ["Under orthographic single-plane projection y does not change the image: its error is that of a "
-                  "uniform draw over the bounds (the start and the global search's population are uniform):", "",
+                  "uniform draw over the bounds (the start and the global search's population are uniform), and of "
+                  "the bounds themselves where the search pushed y onto them:", "",
                   *check, ""]
+    minima = _minima_lines(runs)
+    if minima:
+        lines += ["## Other minima", "",
+                  f"Attempts (a global search and its refinement; a run restarts while its best is above the "
+                  f"objective's restart threshold) that ended more than {AMBIGUOUS_DEG:g}° from the truth, with "
+                  "the objective there and in the truth's basin (figures/ambiguity.png profiles the farthest per "
+                  "pose):", "", *minima, ""]
     for spec, table in THESIS_TABLES.items():
         section = _table_section(spec, index, thesis, poses)
         if len(section) > 2:
@@ -1258,10 +1318,12 @@ def write_report(out: Path, runs, summary, settings: StudySettings, mesh_path, t
         lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures if not f.startswith("figures/overlays")]
         if "figures/ambiguity.png" in figures:
             lines += ["", (f"ambiguity.png: the refinement objective along the straight path (in rotation vector "
-                           f"and translation) from the true pose (0) to the pose of the run farthest from it (1), for "
-                           f"each objective and pose with a run more than {AMBIGUOUS_DEG:g}° off. A second minimum at "
-                           "1 about as deep as the truth's is an ambiguity of the objective (it cannot tell the poses "
-                           "apart); a slope down towards 0 is a search that stopped early.")]
+                           f"and translation) from the true pose (0) to the pose where an attempt (a global search "
+                           f"and its refinement) ended farthest from it (1), for each objective and pose with an "
+                           f"attempt more than {AMBIGUOUS_DEG:g}° off. A second minimum at 1 about as deep as the "
+                           "truth's is an ambiguity of the objective (it cannot tell the poses apart); a higher one "
+                           "is a local minimum that restarts leave; a slope down towards 0 is a search that stopped "
+                           "early.")]
         overlays = [f for f in figures if f.startswith("figures/overlays")]
         if overlays:
             lines += ["", "Best run (lowest objective) per pose and projection, target blue, projection red, overlap "

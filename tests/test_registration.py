@@ -72,6 +72,12 @@ def test_poor_result_triggers_a_restart(renderer, case):
     result = register(model, views, targets, start, pivot, settings, renderer)
     assert result.restarts == 2
     assert sum(s["algorithm"] == "GN_CRS2_LM" for s in result.stages) == 3
+    # every attempt is reported; the result is the lowest, at that attempt's search coordinates
+    assert len(result.attempts) == 3
+    kept = min(result.attempts, key=lambda a: a["objective"])
+    assert result.objective == kept["objective"]
+    np.testing.assert_allclose(result.world_from_mesh, pose_from_x(kept["x"], start, pivot), atol=1e-9)
+    assert result.to_dict()["attempts"] == result.attempts
 
 
 def test_every_objective_is_minimal_near_the_truth(renderer, case):

@@ -64,6 +64,39 @@ def test_tiny_study_writes_runs_errors_report_and_figures(tiny):
         assert (out / "figures" / name).stat().st_size > 1000
 
 
+def test_runs_record_every_attempt(tiny):
+    for run in study.read_runs(tiny[0] / "runs.csv"):
+        attempts = study._attempts(run["attempts"])
+        assert len(attempts) == run["restarts"] + 1
+        value, x = min(attempts, key=lambda a: a[0])
+        assert value == pytest.approx(run["objective_value"], rel=1e-5)
+        # search coordinates about the truth: the rotation vector's length is the geodesic error
+        assert np.linalg.norm(x[:3]) == pytest.approx(run["geodesic_deg"], abs=1e-3)
+
+
+def test_attempts_in_other_minima_are_tabled_and_profiled(tiny, renderer, tmp_path):
+    runs = study.read_runs(tiny[0] / "runs.csv")
+    assert study._minima_lines(runs) == []
+    assert study._ambiguity_figure(tmp_path / "none.png", runs, TINY, study.DEFAULT_MESH, renderer) is None
+    # a restart that left a minimum 8 deg away, with 100 times the objective
+    value = study._attempts(runs[0]["attempts"])[0][0]
+    runs[0] = {**runs[0], "restarts": 1, "attempts": f"{100 * value:.6g}:8,0,0,0,0,0 {runs[0]['attempts']}"}
+    header, rule, row = study._minima_lines(runs)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:8] == ["distances (distance)", "dual", "orthographic", "±5", "2", "3", "1", f"{100 * value:.3g}"]
+    assert cells[-1] == "0"  # no run ended there
+    path = study._ambiguity_figure(tmp_path / "ambiguity.png", runs, TINY, study.DEFAULT_MESH, renderer)
+    assert path.stat().st_size > 1000
+
+
+def test_orthographic_depth_is_compared_with_a_uniform_draw_and_the_bounds():
+    runs = [{"planes": "single", "projection": "orthographic", "range_deg_mm": 5.0, "objective": "distance",
+             "e_y_mm": y} for y in (5.0, -5.0, 1.0, -2.0)]
+    (line,) = study._uniform_check(runs)
+    assert "mean |Δy| over 4 runs = 3.25 mm" in line and "R/2 = 2.50" in line
+    assert "50% of the runs end on a bound" in line and "gives 3.75 mm" in line  # 0.5 * 5 + 0.5 * 2.5
+
+
 def test_rerun_computes_nothing(copy_of_tiny, renderer, monkeypatch):
     before = (copy_of_tiny / "runs.csv").read_bytes()
 
