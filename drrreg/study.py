@@ -1295,17 +1295,17 @@ def write_report(out: Path, runs, summary, settings: StudySettings, mesh_path, t
     ]
     check = _uniform_check(runs)
     if check:
-        lines += ["Under orthographic single-plane projection y does not change the image: its error is that of a "
-                  "uniform draw over the bounds (the start and the global search's population are uniform), and of "
-                  "the bounds themselves where the search pushed y onto them:", "",
+        lines += [("Under orthographic single-plane projection y does not change the image: its error is that of "
+                   "a uniform draw over the bounds (the start and the global search's population are uniform), and "
+                   "of the bounds themselves where the search pushed y onto them:"), "",
                   *check, ""]
     minima = _minima_lines(runs)
     if minima:
         lines += ["## Other minima", "",
-                  f"Attempts (a global search and its refinement; a run restarts while its best is above the "
-                  f"objective's restart threshold) that ended more than {AMBIGUOUS_DEG:g}° from the truth, with "
-                  "the objective there and in the truth's basin (figures/ambiguity.png profiles the farthest per "
-                  "pose):", "", *minima, ""]
+                  (f"Attempts (a global search and its refinement; a run restarts while its best is above the "
+                   f"objective's restart threshold) that ended more than {AMBIGUOUS_DEG:g}° from the truth, with "
+                   "the objective there and in the truth's basin (figures/ambiguity.png profiles the farthest per "
+                   "pose):"), "", *minima, ""]
     for spec, table in THESIS_TABLES.items():
         section = _table_section(spec, index, thesis, poses)
         if len(section) > 2:

@@ -81,7 +81,7 @@ def test_attempts_in_other_minima_are_tabled_and_profiled(tiny, renderer, tmp_pa
     # a restart that left a minimum 8 deg away, with 100 times the objective
     value = study._attempts(runs[0]["attempts"])[0][0]
     runs[0] = {**runs[0], "restarts": 1, "attempts": f"{100 * value:.6g}:8,0,0,0,0,0 {runs[0]['attempts']}"}
-    header, rule, row = study._minima_lines(runs)
+    _header, _rule, row = study._minima_lines(runs)
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[:8] == ["distances (distance)", "dual", "orthographic", "±5", "2", "3", "1", f"{100 * value:.3g}"]
     assert cells[-1] == "0"  # no run ended there
