@@ -134,8 +134,9 @@ OBJECTIVES = {
                       {**_SMOOTH, "restarts": 1, "restart_threshold": 0.005, "local_max_evals": 150,
                        "xtol_deg": 1e-4, "xtol_mm": 1e-4}),
     # The moments have other minima, 3 to 200 times above the truth's basin, where up to 40% of the global
-    # searches end (SP1, SP2, RGP2 orthographic: the report's "Other minima"); a restart leaves them, and
-    # five make a run that ends there rare (0.4^6 = 0.4%) at the cost of the runs that need them only.
+    # searches end (SP1, SP2, RGP2 orthographic: the report's "Other minima"); a restart leaves those above
+    # the threshold, and five make a run that ends there rare (0.4^6 = 0.4%) at the cost of the runs that
+    # need them only.
     "inertia": Objective("moments", "mask", {"inertia": 1.0}, {"contour_inertia": 1.0},
                          {**_SMOOTH, "restarts": 5, "restart_threshold": 3e-5}),
     # 1 - NCC of line integrals is ~1e-7 at the truth: restart above 1e-5
