@@ -1132,23 +1132,26 @@ def _far_attempts(runs) -> list[tuple[dict, float, np.ndarray]]:
 
 def _minima_lines(runs) -> list[str]:
     """Per objective and case group: how often an attempt ended in another minimum, and how deep it was."""
+    def group(run):
+        return run["objective"], run["planes"], run["projection"], run["range_deg_mm"]
+
     far = _far_attempts(runs)
     if not far:
         return []
     lines = ["| objective | planes | projection | range | runs | attempts | attempts in another minimum | "
              "their objective (median) | objective in the truth's basin (median) | runs that ended there |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    groups = sorted({(r["objective"], r["planes"], r["projection"], r["range_deg_mm"]) for r, _, _ in far},
+    groups = sorted({group(r) for r, _, _ in far},
                     key=lambda g: (list(OBJECTIVES).index(g[0]), list(PLANES).index(g[1]), g[2], g[3]))
-    for group in groups:
-        part = [r for r in runs if (r["objective"], r["planes"], r["projection"], r["range_deg_mm"]) == group]
-        attempts = [(v, x) for r in part for v, x in _attempts(r["attempts"])]
-        other = [v for v, x in attempts if np.linalg.norm(x[:3]) > AMBIGUOUS_DEG]
-        basin = [v for v, x in attempts if np.linalg.norm(x[:3]) <= AMBIGUOUS_DEG]
+    for key in groups:
+        part = [r for r in runs if group(r) == key]
+        other = [v for r, v, _ in far if group(r) == key]
+        attempts = sum(r["restarts"] + 1 for r in part)
+        basin = [v for r in part for v, x in _attempts(r["attempts"]) if np.linalg.norm(x[:3]) <= AMBIGUOUS_DEG]
         stuck = sum(r["geodesic_deg"] > AMBIGUOUS_DEG for r in part)
-        objective, planes, projection, rng = group
+        objective, planes, projection, rng = key
         lines.append(f"| {OBJECTIVES[objective].thesis_name} ({objective}) | {planes} | {projection} | ±{rng:g} | "
-                     f"{len(part)} | {len(attempts)} | {len(other)} | {np.median(other):.3g} | "
+                     f"{len(part)} | {attempts} | {len(other)} | {np.median(other):.3g} | "
                      f"{np.median(basin) if basin else float('nan'):.3g} | {stuck} |")
     return lines
 

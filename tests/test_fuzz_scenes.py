@@ -114,15 +114,22 @@ def test_malformed_json_scene(files, text):
     expect_clean_failure(load_scene, path)
 
 
+def mutated_file(doc, path, value, file):
+    """`file` holding `doc` with one value replaced; None if `path` does not apply."""
+    doc = mutate(doc, path, value)
+    if doc is None:
+        return None
+    file.write_text(json.dumps(doc))
+    return file
+
+
 @FUZZ
 @given(path=st.sampled_from(SCENE_PATHS), value=VALUES)
 def test_scene_with_one_bad_value(files, path, value):
     folder, scene, _ = files
-    doc = mutate(scene, path, value)
-    if doc is None:
+    file = mutated_file(scene, path, value, folder / "mutated_scene.json")
+    if file is None:
         return
-    file = folder / "mutated_scene.json"
-    file.write_text(json.dumps(doc))
     loaded = expect_clean_failure(load_scene, file)
     if loaded is not None:
         expect_clean_failure(lambda s: settings_from_scene(s.settings, str(s.path)), loaded)
@@ -132,10 +139,7 @@ def test_scene_with_one_bad_value(files, path, value):
 @given(path=st.sampled_from(SEQUENCE_PATHS), value=VALUES)
 def test_sequence_with_one_bad_value(files, path, value):
     folder, _, sequence = files
-    doc = mutate(sequence, path, value)
-    if doc is None:
-        return
-    file = folder / "mutated_sequence.json"
-    file.write_text(json.dumps(doc))
-    expect_clean_failure(load_sequence, file)
+    file = mutated_file(sequence, path, value, folder / "mutated_sequence.json")
+    if file is not None:
+        expect_clean_failure(load_sequence, file)
 
