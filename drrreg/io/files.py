@@ -1,0 +1,138 @@
+"""Writing files without losing data.
+
+One implementation serves every writer in drrreg:
+
+- `write_atomic` / `write_text` / `write_json` replace a file's whole content
+  atomically: the data go to a uniquely named temporary file in the target's
+  folder, are flushed and fsync'ed, then renamed over the target.  A reader
+  sees the old file or the new one, never half of one; two writers of one path
+  never share a temporary file; the temporary file is removed on every error.
+- `append_text` appends whole lines durably (one write, flush, fsync), so an
+  interrupted run loses at most the line being written.
+- `check_writable` refuses, before any work starts, an output whose folder
+  cannot be written or whose path is not a regular file.
+
+Missing folders on the way to an output are created.
+
+Symbolic links are followed deliberately: writing through a link replaces the
+file it points to and keeps the link.  Anything else that is not a regular
+file (a folder, a FIFO, a device) is refused with `drrreg.errors.OutputError`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import stat
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import OutputError
+
+__all__ = ["append_text", "check_writable", "json_default", "write_atomic", "write_json", "write_text"]
+
+
+def _regular_target(path) -> Path:
+    """The path to write, links resolved; refuse anything that is not a regular file."""
+    path = Path(path)
+    target = path.resolve() if path.is_symlink() else path
+    try:
+        mode = target.stat().st_mode
+    except FileNotFoundError:
+        return target
+    if not stat.S_ISREG(mode):
+        raise OutputError(f"{path}: not a regular file (a folder, FIFO or device); "
+                          "choose the path of a file to write")
+    return target
+
+
+def check_writable(path) -> Path:
+    """Refuse an output that cannot be written, before any work is done.
+
+    Returns the path that will be written (symbolic links resolved).
+    """
+    target = _regular_target(path)
+    folder = target.parent
+    while not folder.exists():  # writers create missing folders: the nearest existing one must be writable
+        folder = folder.parent
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: folder {folder} is not writable; choose another output path")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise OutputError(f"{path}: the file exists and is read-only; choose another output path")
+    return target
+
+
+@contextlib.contextmanager
+def write_atomic(path, mode: str = "w", newline: str | None = None):
+    """Open a temporary file that replaces ``path`` when the block ends without error.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "a.txt"
+    >>> with write_atomic(out) as f:
+    ...     _ = f.write("hello\\n")
+    >>> out.read_text()
+    'hello\\n'
+    """
+    target = _regular_target(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        kwargs = {} if "b" in mode else {"newline": newline, "encoding": "utf-8"}
+        with os.fdopen(fd, mode, **kwargs) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        with contextlib.suppress(FileNotFoundError):
+            # Keep the permissions of a file being replaced (mkstemp makes 0600).
+            os.chmod(tmp, stat.S_IMODE(target.stat().st_mode))
+        if not target.exists():
+            os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_text(path, text: str) -> Path:
+    """Replace ``path``'s content with ``text`` atomically; returns the path."""
+    with write_atomic(path) as f:
+        f.write(text)
+    return Path(path)
+
+
+def json_default(obj):
+    """JSON encoding of numpy values and paths (for ``json.dumps(default=...)``)."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def write_json(path, data) -> Path:
+    """Write ``data`` as indented JSON, atomically; numpy values become lists and numbers."""
+    return write_text(path, json.dumps(data, indent=2, default=json_default) + "\n")
+
+
+def append_text(path, text: str) -> None:
+    """Append whole lines durably: one write, flushed and fsync'ed."""
+    target = _regular_target(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with open(target, "a", newline="", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
