@@ -33,6 +33,7 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse
 import trimesh
 
 __all__ = [
@@ -648,3 +649,32 @@ def levels_of_detail(mesh: trimesh.Trimesh, face_counts, name: str = "mesh") -> 
             trimesh.repair.fix_winding(lod)
         out.append(validate_mesh(lod, name=f"{name} decimated to {count} faces"))
     return out
+
+
+# --------------------------------------------------------------------------
+# offset surfaces
+# --------------------------------------------------------------------------
+
+
+def offset_surface(mesh: trimesh.Trimesh, distance_mm: float, smoothing_iterations: int = 10) -> trimesh.Trimesh:
+    """The surface moved along its normals by `distance_mm` (negative: inward), same topology.
+
+    Vertex normals are smoothed first (Laplacian averaging over neighbours,
+    `smoothing_iterations` times) so that sharp creases of a coarse mesh do
+    not fold the offset surface.  The result is watertight when `mesh` is,
+    and is wound the same way; where the bone is thinner than
+    ``2 |distance_mm|`` it folds through itself, so keep `distance_mm` below
+    the half-thickness of the bone's thinnest part that matters.
+    """
+    if not np.isfinite(distance_mm):
+        raise ValueError(f"distance_mm must be finite, got {distance_mm!r}")
+    normals = np.asarray(mesh.vertex_normals, dtype=float).copy()
+    edges = np.asarray(mesh.edges_unique)
+    n = len(mesh.vertices)
+    # each vertex and its neighbours, equally weighted
+    adjacency = scipy.sparse.coo_matrix((np.ones(2 * len(edges) + n), (np.r_[edges[:, 0], edges[:, 1], np.arange(n)],
+                                         np.r_[edges[:, 1], edges[:, 0], np.arange(n)])), shape=(n, n)).tocsr()
+    for _ in range(int(smoothing_iterations)):
+        normals = adjacency @ normals
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return trimesh.Trimesh(mesh.vertices + distance_mm * normals, mesh.faces.copy(), process=False)
