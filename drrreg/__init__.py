@@ -2,10 +2,12 @@
 
 The stages, each a module that knows only those below it: `pose` ->
 `fluoroscope` -> `mesh` -> `render` (with `gl`, `raycast`, `contour`) ->
-`features` -> `objectives` -> `optimize` -> `registration` -> `scene`, `cli`.
+`features` -> `objectives` -> `optimize` -> `registration` -> `track`, `study`, `batch`, `cli`;
+every file format in `drrreg.io`.
 
 >>> import drrreg
->>> result = drrreg.register_scene("scene.json")   # doctest: +SKIP
+>>> from drrreg.io.scene import load_scene
+>>> result = drrreg.register_scene(load_scene("scene.json"))   # doctest: +SKIP
 
 `drrreg.register` registers a mesh to targets given in Python (see
 `drrreg.registration.register`).

@@ -123,10 +123,11 @@ def run_job(job: Job, platform: str | None = None) -> dict:
     if job.kind == "scene":
         if Path(job.out).exists():
             return {**info, "status": "kept", "seconds": 0.0}
+        from .io.files import write_json
+        from .io.scene import load_scene
         from .registration import register_scene
-        from .scene import write_json
 
-        result = register_scene(job.path, worker_renderer(platform))
+        result = register_scene(load_scene(job.path), worker_renderer(platform))
         write_json(job.out, {"scene": job.path, **result.to_dict()})
         summary = {"objective": result.objective, "evaluations": result.evaluations}
     else:
@@ -197,7 +198,7 @@ def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None =
         entries in manifest order, each with its status ("done", "kept" or
         "error" with the message).
     """
-    from .scene import write_json
+    from .io.files import write_json
 
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ValueError(f"the number of local workers (--jobs) must be a whole number >= 1, got {workers!r}")

@@ -53,7 +53,7 @@ def _renderer(platform):
 
 
 def _render_views(renderer, fluoroscopes: dict, meshes, poses, kinds, out: Path, attenuation=None) -> dict:
-    from .scene import write_json
+    from .io.files import write_json
 
     out.mkdir(parents=True, exist_ok=True)
     written = {}
@@ -85,7 +85,7 @@ def _scale(text):
 
 
 def cmd_render(args) -> int:
-    from .scene import load_scene
+    from .io.scene import load_scene
 
     scene = load_scene(args.scene, _scale(args.mesh_scale))
     with _renderer(args.platform) as renderer:
@@ -119,7 +119,7 @@ class _Progress:
 
 def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bool, **overrides):
     from .registration import register_scene
-    from .scene import write_json
+    from .io.files import write_json
 
     progress = _Progress(not quiet)
     try:
@@ -134,7 +134,8 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
 
 
 def _write_overlays(scene, renderer, world_from_mesh, out: Path) -> None:
-    from .features import outline_contours, read_image
+    from .features import outline_contours
+    from .io.images import read_image
     from .overlay import write_overlay
     from .registration import targets_from_scene
 
@@ -148,7 +149,7 @@ def _write_overlays(scene, renderer, world_from_mesh, out: Path) -> None:
 
 
 def cmd_register(args) -> int:
-    from .scene import load_scene
+    from .io.scene import load_scene
 
     scene = load_scene(args.scene, _scale(args.mesh_scale))
     with _renderer(args.platform) as renderer:
@@ -165,7 +166,7 @@ def cmd_demo(args) -> int:
     from .fluoroscope import biplane
     from .mesh import load_mesh, mesh_centroid
     from .pose import geodesic_angle_deg, world_from_mesh
-    from .scene import load_scene
+    from .io.scene import load_scene
     from .synthetic import write_case
 
     out = Path(args.out)
@@ -196,13 +197,14 @@ def cmd_demo(args) -> int:
 
 def cmd_calibrate(args) -> int:
     from . import calibration
+    from .io import cameras
 
     out = Path(args.out)
     if args.format == "dlt":
         if args.image_size is None:
             raise UsageError("calibration needs --image-size W H")
         fluoro, report = calibration.calibrate_dlt_file(args.file, tuple(args.image_size), args.pixel_spacing)
-        calibration.write_fluoroscope(out, fluoro, report)
+        cameras.write_fluoroscope(out, fluoro, report)
         print(f"calibrated from {report['points_csv']}: reprojection RMS {report['rms_reprojection_px']:.3f} px, "
               f"SID {report['source_to_image']:.2f} {report['source_to_image_unit']}, principal point "
               f"({fluoro.principal_point_px[0]:.1f}, {fluoro.principal_point_px[1]:.1f}) px -> {out}")
@@ -210,12 +212,12 @@ def cmd_calibrate(args) -> int:
     if args.format == "xmalab":
         if args.image_size is None:
             raise UsageError("XMALab DLT coefficients need --image-size W H")
-        fluoros = calibration.read_xmalab_dlt(args.file, tuple(args.image_size), args.pixel_spacing or 1.0)
+        fluoros = cameras.read_xmalab_dlt(args.file, tuple(args.image_size), args.pixel_spacing or 1.0)
     else:
-        fluoros = [calibration.read_mayacam(args.file, args.pixel_spacing or 1.0)]
+        fluoros = [cameras.read_mayacam(args.file, args.pixel_spacing or 1.0)]
     names = [f"{out.stem}_{i}{out.suffix}" for i in range(len(fluoros))] if len(fluoros) > 1 else [out.name]
     for name, fluoro in zip(names, fluoros):
-        calibration.write_fluoroscope(out.with_name(name), fluoro, {"source": str(args.file), "format": args.format})
+        cameras.write_fluoroscope(out.with_name(name), fluoro, {"source": str(args.file), "format": args.format})
     print(f"imported {len(fluoros)} fluoroscope(s) from {args.file}: {', '.join(names)}")
     return 0
 
@@ -223,7 +225,8 @@ def cmd_calibrate(args) -> int:
 def cmd_segment(args) -> int:
     import cv2
 
-    from .features import outline_contours, read_image, read_mask, write_outline_csv
+    from .features import outline_contours
+    from .io.images import read_image, read_mask, write_outline_csv
     from .overlay import write_overlay
     from .segmentation import roi_from_box, segment_bone
 

@@ -17,10 +17,7 @@ centres), so that they are sub-pixel accurate for anti-aliased silhouettes.
 
 from __future__ import annotations
 
-import csv
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 from skimage.measure import find_contours
@@ -33,20 +30,12 @@ __all__ = [
     "resample_polyline",
     "mask_from_outline",
     "coverage_from_outline",
-    "read_outline_csv",
-    "write_outline_csv",
-    "read_image",
-    "read_mask",
-    "read_soft_mask",
     "inertia",
     "segment_inertia",
     "attenuation_image",
     "downsample_image",
     "downsample_points",
 ]
-
-_IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".dcm")
-
 
 # --------------------------------------------------------------------------
 # outlines
@@ -391,192 +380,6 @@ def _size(image_size_px) -> tuple[int, int]:
             or np.any(arr != np.round(arr)):
         raise ValueError(f"image_size_px must be (width, height), two positive integers, got {image_size_px!r}")
     return int(arr[0]), int(arr[1])
-
-
-# --------------------------------------------------------------------------
-# files
-# --------------------------------------------------------------------------
-def _existing(path) -> Path:
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"no such file: {os.fspath(p)!r}")
-    if not p.is_file():
-        raise ValueError(f"{os.fspath(p)!r} is not a file")
-    return p
-
-
-def read_outline_csv(path) -> np.ndarray:
-    """Read an outline (closed polygon) from a CSV file of pixel coordinates.
-
-    The file has two columns, ``u`` (column, x) and ``v`` (row, y), in the
-    image convention of this module, with an optional header ``x,y`` or
-    ``u,v`` (any case, spaces allowed); blank lines are skipped.
-
-    Returns
-    -------
-    ndarray, shape (N, 2), float64
-
-    Raises
-    ------
-    FileNotFoundError
-        If the file does not exist.
-    ValueError
-        For a wrong header, a row without exactly two columns, a value that is
-        not a number, NaN or infinite values, or fewer than 3 points; the
-        message names the file and the line.
-    """
-    p = _existing(path)
-    rows = []
-    first = True
-    with open(p, newline="") as fh:
-        for lineno, row in enumerate(csv.reader(fh), start=1):
-            cells = [c.strip() for c in row]
-            if not cells or all(c == "" for c in cells):
-                continue
-            if first:
-                first = False
-                if not _is_number(cells[0]):
-                    header = [c.lower() for c in cells]
-                    if header not in (["x", "y"], ["u", "v"]):
-                        raise ValueError(
-                            f"{p}: line {lineno}: header must be 'x,y' or 'u,v' (or no header), got {','.join(cells)!r}")
-                    continue
-            if len(cells) != 2:
-                raise ValueError(f"{p}: line {lineno}: expected 2 columns (x, y), got {len(cells)}: {row!r}")
-            try:
-                x, y = float(cells[0]), float(cells[1])
-            except ValueError:
-                raise ValueError(f"{p}: line {lineno}: not a number: {row!r}") from None
-            if not (math.isfinite(x) and math.isfinite(y)):
-                raise ValueError(f"{p}: line {lineno}: NaN or infinite coordinate: {row!r}")
-            rows.append((x, y))
-    if len(rows) < 3:
-        raise ValueError(f"{p}: an outline needs at least 3 points, got {len(rows)}")
-    return np.array(rows, dtype=float)
-
-
-def _is_number(s: str) -> bool:
-    try:
-        float(s)
-    except ValueError:
-        return False
-    return True
-
-
-def write_outline_csv(path, points) -> None:
-    """Write outline points ``(u, v)`` to a CSV file with header ``x,y`` (readable by `read_outline_csv`)."""
-    pts = np.asarray(points, dtype=float)
-    if pts.ndim != 2 or pts.shape[1] != 2:
-        raise ValueError(f"points must have shape (N, 2), got {pts.shape}")
-    with open(path, "w", newline="") as fh:
-        fh.write("x,y\n")
-        for x, y in pts:
-            fh.write(f"{float(x)!r},{float(y)!r}\n")
-
-
-def read_image(path) -> np.ndarray:
-    """Read a grey image as float32, values unscaled.
-
-    Supported: PNG (8- or 16-bit, grey, grey+alpha, RGB or RGBA), TIFF (8-
-    or 16-bit integer or 32/64-bit float, single page), NPY (any real 2-D
-    array or a (h, w, 3|4) colour array) and DICOM (first frame, rescaled and
-    oriented as `drrreg.dicom.read_dicom_fluoroscopy` does).  Values keep their range: an 8-bit
-    image gives 0..255, a 16-bit one 0..65535.  Colour images become grey by
-    the Rec. 709 luminance ``0.2125 R + 0.7154 G + 0.0721 B``; an alpha
-    channel is dropped.
-
-    Returns
-    -------
-    ndarray, shape (height, width), float32
-
-    Raises
-    ------
-    FileNotFoundError
-        If the file does not exist.
-    ValueError
-        For an unsupported suffix, an unreadable file, or an array that is not
-        a 2-D grey or colour image (e.g. a multi-page TIFF).
-    """
-    return _read_grey(path)[0]
-
-
-def _read_grey(path) -> tuple[np.ndarray, float | None]:
-    """`read_image`, and the full scale of the file's integer type (None for floats)."""
-    p = _existing(path)
-    suffix = p.suffix.lower()
-    if suffix not in _IMAGE_SUFFIXES:
-        raise ValueError(f"{p}: unsupported image type {suffix!r}; use one of {', '.join(_IMAGE_SUFFIXES)}")
-    try:
-        if suffix == ".npy":
-            arr = np.load(p, allow_pickle=False)
-        elif suffix == ".dcm":
-            from .dicom import read_dicom_fluoroscopy
-
-            arr = read_dicom_fluoroscopy(p).image
-        elif suffix in (".tif", ".tiff"):
-            import tifffile
-
-            arr = tifffile.imread(p)
-        else:
-            import imageio.v3 as iio
-
-            arr = iio.imread(p, plugin="pillow")
-    except Exception as exc:  # noqa: BLE001 - report any reader failure the same way
-        raise ValueError(f"{p}: cannot read image: {exc}") from exc
-    arr = np.asarray(arr)
-    if arr.dtype == bool:
-        arr = arr.astype(np.uint8)
-    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
-        raise ValueError(f"{p}: image must hold real numbers, got dtype {arr.dtype}")
-    full_scale = float(np.iinfo(arr.dtype).max) if np.issubdtype(arr.dtype, np.integer) else None
-    if arr.ndim == 3 and arr.shape[2] in (1, 2, 3, 4):
-        if arr.shape[2] <= 2:
-            arr = arr[..., 0]
-        else:
-            arr = arr[..., :3].astype(np.float64) @ np.array([0.2125, 0.7154, 0.0721])
-    if arr.ndim != 2:
-        raise ValueError(f"{p}: expected a 2-D grey or (h, w, 3|4) colour image, got shape {arr.shape}")
-    out = arr.astype(np.float32)
-    if not np.all(np.isfinite(out)):
-        raise ValueError(f"{p}: image contains NaN or infinite values")
-    return out, full_scale
-
-
-def read_mask(path) -> np.ndarray:
-    """Read a segmentation mask (any `read_image` format): nonzero pixels are inside.
-
-    Returns
-    -------
-    ndarray of bool, shape (height, width)
-    """
-    return read_image(path) != 0
-
-
-def read_soft_mask(path) -> np.ndarray:
-    """Read a soft segmentation (any `read_image` format) as coverage in [0, 1].
-
-    The fraction of each pixel inside the bone, or a segmentation's
-    probability: integer images are divided by their type's full scale (255
-    for 8 bits, 65535 for 16), float images must already lie in [0, 1].  The
-    outline is the 0.5 iso-line, sub-pixel where the values are graded (an
-    anti-aliased mask, partial-volume edges).
-
-    Returns
-    -------
-    ndarray of float32, shape (height, width)
-
-    Raises
-    ------
-    ValueError
-        Float values outside [0, 1], or as `read_image`.
-    """
-    image, full_scale = _read_grey(path)
-    if full_scale is not None:
-        return image / np.float32(full_scale)
-    if image.size and (image.min() < 0 or image.max() > 1):
-        raise ValueError(f"{path}: a float soft mask must lie in [0, 1], got values in "
-                         f"[{image.min():g}, {image.max():g}]")
-    return image
 
 
 # --------------------------------------------------------------------------

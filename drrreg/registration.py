@@ -32,7 +32,9 @@ from scipy.spatial.transform import Rotation
 
 from . import objectives as obj
 from .contour import contour_model, projected_contour, silhouette_outline
+from .errors import InputError
 from .fluoroscope import pixel_jacobian, pixel_sid_derivative
+from .io.images import read_view_targets
 from .mesh import levels_of_detail, mesh_centroid
 from .optimize import (
     GLOBAL_ALGORITHMS,
@@ -45,7 +47,7 @@ from .pose import check_rigid, pose_parameters, rigid
 
 __all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
            "points_jacobian",
-           "pyramid_levels", "settings_from_scene", "targets_from_scene"]
+           "pyramid_levels", "settings_from_options", "targets_from_scene"]
 
 
 @dataclass
@@ -194,43 +196,16 @@ class RegistrationSettings:
         return np.r_[self.rotation_range_deg, self.translation_range_mm]
 
 
-_SCENE_KEYS = {
-    "search": {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm", "pivot": None},
-    "objective": None,  # the section is the weights dict itself
-    "optimizer": {"global": "global_algorithm", "local": "local_algorithm", "max_evals": "global_max_evals",
-                  "local_max_evals": "local_max_evals", "coarse_size_px": "coarse_size_px",
-                  "global_faces": "global_faces", "seed": "seed", "restarts": "restarts",
-                  "restart_threshold": "restart_threshold", "time_limit_s": "max_seconds",
-                  "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm", "ftol_rel": "ftol_rel", "ftol_abs": "ftol_abs",
-                  "population": "population",
-                  "convention": "convention", "objective_options": "objective_options",
-                  "refine_objective": "refine_objective", "antialias": "antialias",
-                  "estimate_sid": "estimate_sid", "sid_range_mm": "sid_range_mm",
-                  "second_stage_range": "second_stage_range"},
-}
+def settings_from_options(options: dict, where: str = "settings", **overrides) -> RegistrationSettings:
+    """`RegistrationSettings` from keyword options and overrides (None: keep), errors prefixed by `where`.
 
-
-def settings_from_scene(settings: dict, where: str = "scene", **overrides) -> RegistrationSettings:
-    """`RegistrationSettings` from a scene's "search", "objective", "optimizer" sections."""
-    kwargs = {}
-    for section, keys in _SCENE_KEYS.items():
-        spec = settings.get(section)
-        if spec is None:
-            continue
-        if not isinstance(spec, dict):
-            raise ValueError(f"{where}: {section} must be an object")
-        if keys is None:
-            kwargs["objective"] = spec
-            continue
-        unknown = sorted(set(spec) - set(keys))
-        if unknown:
-            raise ValueError(f"{where}: {section}: unknown key(s) {unknown}; known: {', '.join(keys)}")
-        kwargs.update({keys[k]: v for k, v in spec.items() if keys[k] is not None})
-    kwargs.update({k: v for k, v in overrides.items() if v is not None})
+    The options of a scene or sequence file are `drrreg.io.scene.registration_options`.
+    """
+    kwargs = {**options, **{k: v for k, v in overrides.items() if v is not None}}
     try:
         return RegistrationSettings(**kwargs)
     except (TypeError, ValueError, OverflowError) as exc:
-        raise ValueError(f"{where}: {exc}") from None
+        raise InputError(f"{where}: {exc}") from None
 
 
 def pose_from_x(x, initial_world_from_mesh, pivot_mm) -> np.ndarray:
@@ -667,36 +642,24 @@ def targets_from_scene(scene, polarity: str = "dark") -> dict:
         A view without target data, an unreadable file, or one whose size is
         not the fluoroscope's image size (the message names view and file).
     """
-    from .features import read_image, read_mask, read_outline_csv
-
     targets = {}
     for name, view in scene.views.items():
-        size = view.fluoroscope.image_size_px
         try:
-            roi = None if view.roi is None else read_mask(view.roi)
-            if view.mask is not None:
-                targets[name] = obj.make_target(size, mask=read_mask(view.mask), roi=roi)
-            elif view.contour is not None:
-                targets[name] = obj.make_target(size, outline=read_outline_csv(view.contour), roi=roi)
-            elif view.image is not None:
-                targets[name] = obj.make_target(size, image=read_image(view.image), roi=roi, polarity=polarity)
-            else:
-                raise ValueError("no target: give 'image', 'mask' or 'contour'")
+            data = read_view_targets(view)
+            if "image" in data:
+                data["polarity"] = polarity
+            targets[name] = obj.make_target(view.fluoroscope.image_size_px, **data)
         except (OSError, ValueError) as exc:
-            raise ValueError(f"{scene.path}: view {name!r}: {exc}") from None
+            raise InputError(f"{scene.path}: view {name!r}: {exc}") from None
     return targets
 
 
 def register_scene(scene, renderer=None, progress=None, **overrides) -> RegistrationResult:
-    """`register` with everything read from a scene file (a path) or a loaded `drrreg.scene.Scene`.
+    """`register` with everything a loaded scene (`drrreg.io.scene.load_scene`) gives.
 
     Keyword overrides replace settings of the scene file (e.g. ``seed=3``).
     """
-    if not hasattr(scene, "views"):
-        from .scene import load_scene
-
-        scene = load_scene(scene)
-    settings = settings_from_scene(scene.settings, str(scene.path), **overrides)
+    settings = settings_from_options(scene.registration_options, str(scene.path), **overrides)
     needs_image = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
     targets = targets_from_scene(scene, polarity=scene.settings.get("polarity", "dark"))
     for name, target in targets.items():

@@ -64,6 +64,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .io.files import append_text, write_atomic, write_text
+
 __all__ = [
     "DEFAULT_MESH",
     "THESIS_POSES",
@@ -368,14 +370,6 @@ def _run_line(row: dict) -> str:
     return buf.getvalue()
 
 
-def _append_line(path: Path, line: str) -> None:
-    """Append one line durably: a single write, flush and fsync."""
-    with path.open("a", newline="") as f:
-        f.write(line)
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def _corrupt(path, lineno, why) -> ValueError:
     return ValueError(f"{path}, line {lineno}: {why}; delete that line (or the file) and run again to recompute it")
 
@@ -634,13 +628,11 @@ def _case_order(case: Case) -> tuple:
 
 
 def _write_csv_atomic(path: Path, columns, rows) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
+    with write_atomic(path, newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(columns), lineterminator="\n")
         writer.writeheader()
         for row in rows:
             writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-    os.replace(tmp, path)
 
 
 def comparison_lines(summary: list[dict], thesis: dict) -> list[str]:
@@ -760,7 +752,7 @@ def run_study(out, cases: list[Case], runs: int = 20, mesh_path=DEFAULT_MESH, se
     finished = {(_case_of(r), r["seed"]) for r in done}
     pending = [(case, seed) for case in cases for seed in range(int(runs)) if (case, seed) not in finished]
     if not runs_path.exists() or runs_path.stat().st_size == 0:
-        _append_line(runs_path, ",".join(RUN_COLUMNS) + "\n")
+        append_text(runs_path, ",".join(RUN_COLUMNS) + "\n")
     own = renderer is None
     renderer = Renderer(platform) if own else renderer  # here, so that a GL problem shows before any worker starts
     bar = tqdm(total=len(pending), unit="run", file=sys.stderr, disable=not progress or not pending, smoothing=0.05)
@@ -769,7 +761,7 @@ def run_study(out, cases: list[Case], runs: int = 20, mesh_path=DEFAULT_MESH, se
         if jobs == 1 or len(pending) <= 1:
             worker = _Worker(mesh_path, settings, setup, platform, renderer)
             for case, seed in pending:
-                _append_line(runs_path, _run_line(worker.run(case, seed)))
+                append_text(runs_path, _run_line(worker.run(case, seed)))
                 bar.update()
         else:
             _run_pool(pending, int(jobs), (str(mesh_path), settings, setup, renderer.platform), runs_path, bar)
@@ -793,7 +785,7 @@ def _run_pool(pending, jobs: int, initargs, runs_path: Path, bar) -> None:
     try:
         futures = [pool.submit(_run_job, job) for job in pending]
         for future in as_completed(futures):
-            _append_line(runs_path, _run_line(future.result()))
+            append_text(runs_path, _run_line(future.result()))
             bar.update()
     except BrokenProcessPool:
         raise ChildProcessError(f"a worker process died (killed, or out of memory); the finished runs are kept in "
@@ -1332,8 +1324,4 @@ def write_report(out: Path, runs, summary, settings: StudySettings, mesh_path, t
         if overlays:
             lines += ["", "Best run (lowest objective) per pose and projection, target blue, projection red, overlap "
                       "green, over the DRR-like image: " + ", ".join(f"[{Path(f).stem}]({f})" for f in overlays)]
-    path = out / "report.md"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text(out / "report.md", "\n".join(lines) + "\n")

@@ -12,9 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .features import outline_contours, write_outline_csv
+from .features import outline_contours
+from .io.files import write_json
+from .io.images import write_outline_csv
+from .io.scene import scene_dict
 from .render import beer_lambert
-from .scene import scene_dict, write_json
 
 __all__ = ["TARGET_KINDS", "write_case"]
 

@@ -14,32 +14,8 @@ and "optimizer" sections, centred on the prediction.  The first frame is
 predicted by the initial pose, the second by the first frame's pose.  Poses
 flagged ``poor`` or missing do not feed the prediction.
 
-Sequence file (JSON)::
-
-    {
-      "bones": [                                  # one entry per bone: its own mesh and pose
-        {"name": "humerus", "mesh": "humerus.stl", "mesh_scale": 1.0,
-         "initial_pose": {"world_from_mesh": 4x4}}      # of the first frame; or rotation_deg +
-      ],                                                # translation_mm (+ convention), about the centroid
-      "views": [
-        {"name": "A", "fluoroscope": {...},       # as in scene files (drrreg.scene)
-         "frames": "A/mask_*.png",                # glob (sorted; frame number = last number in the
-                                                  # file name), or a list of paths (frame = index);
-                                                  # with several bones: {"humerus": ..., "scapula": ...}
-         "roi": "A_roi.png"}                      # optional fixed region of interest
-      ],
-      "frame_type": "mask",                       # the frame files: mask, soft_mask (coverage or probability,
-                                                  # see drrreg.features.read_soft_mask), contour (CSV) or image
-      "polarity": "dark",                         # of grey images
-      "tracking": {"rotation_deg": 5, "translation_mm": 5, "downsample": 1, "max_evals": 200,
-                   "xtol_deg": 0.001, "xtol_mm": 0.001, "fallback_threshold": null,
-                   "mask_others": false, "mask_margin_px": 5},
-      "search": {...}, "objective": {...}, "optimizer": {...},   # the global fallback, as in scenes
-      "truth": {...}                              # optional, ignored (synthetic sequences' true poses)
-    }
-
-Paths are relative to the sequence file.  A frame number missing from one
-view's files, or a file that cannot be read, makes a ``missing_frame`` row.
+The sequence file (JSON) is read by `drrreg.io.sequence` (its docstring has the
+format); `load_sequence` builds the settings from it.
 
 Output CSV, one row per frame and bone (`COLUMNS`): ``frame, bone``, the
 4x4 ``world_from_mesh`` row by row (``T00 .. T33``), the 6-DOF pose in the
@@ -59,11 +35,7 @@ the prediction), so it writes the same poses as an uninterrupted run.
 from __future__ import annotations
 
 import csv
-import glob
-import json
 import math
-import os
-import re
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -71,9 +43,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import SceneError, parse_initial_pose, parse_views, resolve_path, write_json
+from .io.files import append_text, write_json, write_text
+from .io.images import read_mask, read_target_file
+from .io.scene import SceneError
+from .io.sequence import Bone, read_sequence
+from .registration import settings_from_options
 
-__all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "FLAGS", "TrackingSettings", "Bone", "Sequence", "TrackResult",
+__all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "FLAGS", "TrackingSettings", "Sequence", "TrackResult",
            "load_sequence", "predict_pose", "track", "read_poses", "write_poses", "smooth_poses",
            "write_overlays", "write_synthetic_sequence"]
 
@@ -82,14 +58,9 @@ GOOD_FLAGS = ("ok", "global_fallback")  # frames whose poses feed the prediction
 POSE_COLUMNS = [f"T{i}{j}" for i in range(4) for j in range(4)]
 DOF_COLUMNS = ["alpha_deg", "beta_deg", "gamma_deg", "x_mm", "y_mm", "z_mm"]
 COLUMNS = ["frame", "bone", *POSE_COLUMNS, *DOF_COLUMNS, "objective", "evaluations", "seconds", "flag"]
-FRAME_TYPES = ("mask", "soft_mask", "contour", "image")
 
 #: Default fallback threshold per view, px^2 of contour_distance (a converged fit of whole-pixel masks gives ~0.1).
 THRESHOLD_PER_VIEW = 0.25
-
-_SEQUENCE_KEYS = {"bones", "views", "frame_type", "polarity", "tracking", "search", "objective", "optimizer", "truth"}
-_BONE_KEYS = {"name", "mesh", "mesh_scale", "repair_mesh", "initial_pose"}
-_VIEW_KEYS = {"name", "fluoroscope", "frames", "roi"}
 
 
 @dataclass
@@ -151,38 +122,6 @@ def _positive_number(value) -> bool:
         return False
 
 
-_TRACKING_KEYS = {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm",
-                  "downsample": "downsample", "max_evals": "max_evals", "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm",
-                  "fallback_threshold": "fallback_threshold", "mask_others": "mask_others",
-                  "mask_margin_px": "mask_margin_px"}
-
-
-@dataclass
-class Bone:
-    """One tracked bone of a sequence.
-
-    Attributes
-    ----------
-    name : str
-    mesh_path : Path
-    mesh : trimesh.Trimesh
-        Loaded, validated, scaled to mm.
-    pivot_mm : ndarray (3,)
-        The mesh centroid: centre of the search's rotations and of the CSV's 6-DOF pose.
-    initial_world_from_mesh : ndarray (4, 4)
-        Pose of the first frame.
-    frames : dict[str, dict[int, Path]]
-        Per view, frame number -> file.
-    """
-
-    name: str
-    mesh_path: Path
-    mesh: object
-    pivot_mm: np.ndarray
-    initial_world_from_mesh: np.ndarray
-    frames: dict
-
-
 @dataclass
 class Sequence:
     """A parsed sequence file.
@@ -193,7 +132,7 @@ class Sequence:
     fluoroscopes : dict[str, fluoroscope]
     rois : dict[str, ndarray or None]
         Fixed region of interest per view.
-    bones : list[Bone]
+    bones : list[drrreg.io.sequence.Bone]
     frames : list[int]
         Frame numbers, sorted: every number any view has a file for.
     frame_type : {"mask", "soft_mask", "contour", "image"}
@@ -252,87 +191,8 @@ class FrameError(ValueError):
 # --------------------------------------------------------------------------
 # sequence files
 # --------------------------------------------------------------------------
-def _read_json(path: Path) -> dict:
-    if not path.is_file():
-        raise SceneError(f"{path}: sequence file not found")
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SceneError(f"{path}: not valid JSON: {exc}") from None
-    if not isinstance(doc, dict):
-        raise SceneError(f"{path}: a sequence file must be an object with keys 'bones' and 'views'")
-    return doc
-
-
-def _frame_number(path: str, where: str) -> int:
-    numbers = re.findall(r"\d+", Path(path).stem)
-    if not numbers:
-        raise SceneError(f"{where}: {path} has no frame number in its name (e.g. mask_012.png); "
-                         "name the files with numbers or list them in order")
-    return int(numbers[-1])
-
-
-def _frame_files(spec, base: Path, where: str) -> dict[int, Path]:
-    """Frame number -> path, from a glob pattern or a list of paths."""
-    if isinstance(spec, str) and spec:
-        pattern = spec if Path(spec).is_absolute() else os.path.join(glob.escape(str(base)), spec)
-        matches = sorted(glob.glob(pattern))
-        if not matches:
-            raise SceneError(f"{where}: no file matches {spec!r} (relative to {base})")
-        files = {}
-        for m in matches:
-            number = _frame_number(m, where)
-            if number in files:
-                raise SceneError(f"{where}: {files[number].name} and {Path(m).name} have the same frame number "
-                                 f"{number}")
-            files[number] = Path(m)
-        return files
-    if isinstance(spec, list) and spec:
-        return {i: resolve_path(base, p, f"{where}[{i}]", must_exist=False) for i, p in enumerate(spec)}
-    raise SceneError(f"{where}: give a glob pattern such as 'A/mask_*.png' or a list of file paths")
-
-
-def _check_keys(spec, known: set, where: str) -> None:
-    if not isinstance(spec, dict):
-        raise SceneError(f"{where}: must be an object")
-    unknown = sorted(set(spec) - known)
-    if unknown:
-        raise SceneError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
-
-
-def _bone(spec, index: int, base: Path, where: str):
-    """(name, mesh path, mesh, centroid, initial pose) of a "bones" entry."""
-    from .mesh import load_mesh, mesh_centroid
-
-    at = f"{where}: bones[{index}]"
-    _check_keys(spec, _BONE_KEYS, at)
-    name = spec.get("name", f"bone{index}")
-    if not isinstance(name, str) or not name or "," in name:
-        raise SceneError(f"{at}.name: must be a non-empty string without commas")
-    if "mesh" not in spec:
-        raise SceneError(f"{at}: missing key 'mesh' (path of the bone mesh)")
-    mesh_path = resolve_path(base, spec["mesh"], f"{at}.mesh")
-    try:
-        mesh = load_mesh(mesh_path, scale=spec.get("mesh_scale", 1.0), repair=bool(spec.get("repair_mesh", False)))
-    except (OSError, ValueError) as exc:
-        raise SceneError(f"{at}.mesh: {exc}") from None
-    pivot = mesh_centroid(mesh)
-    if "initial_pose" not in spec:
-        raise SceneError(f"{at}: missing key 'initial_pose' (the pose of the first frame)")
-    return name, mesh_path, mesh, pivot, parse_initial_pose(spec["initial_pose"], pivot, f"{at}.initial_pose")
-
-
-def _tracking(spec, where: str) -> TrackingSettings:
-    spec = {} if spec is None else spec
-    _check_keys(spec, set(_TRACKING_KEYS), f"{where}: tracking")
-    try:
-        return TrackingSettings(**{_TRACKING_KEYS[k]: v for k, v in spec.items()})
-    except ValueError as exc:
-        raise SceneError(f"{where}: tracking: {exc}") from None
-
-
 def load_sequence(path) -> Sequence:
-    """Read and validate a sequence file (see the module docstring).
+    """Read and validate a sequence file (see `drrreg.io.sequence`) and build its settings.
 
     Raises
     ------
@@ -342,50 +202,15 @@ def load_sequence(path) -> Sequence:
         read while tracking (a bad one is a ``missing_frame``).
     """
     from . import objectives as obj
-    from .features import read_mask
-    from .registration import settings_from_scene
 
-    path = Path(path).expanduser().resolve()
-    doc = _read_json(path)
-    base, where = path.parent, str(path)
-    _check_keys(doc, _SEQUENCE_KEYS, where)
-    specs = doc.get("bones")
-    if not isinstance(specs, list) or not specs:
-        raise SceneError(f"{where}: 'bones' must be a non-empty list of {{'name', 'mesh', 'initial_pose'}} objects")
-    bones = [_bone(spec, i, base, where) for i, spec in enumerate(specs)]
-    names = [b[0] for b in bones]
-    if len(set(names)) != len(names):
-        raise SceneError(f"{where}: bones: duplicate bone names {names}")
-    view_specs = doc.get("views")
-    if not isinstance(view_specs, list) or not view_specs:
-        raise SceneError(f"{where}: 'views' must be a non-empty list of views")
-    for i, spec in enumerate(view_specs):
-        _check_keys(spec, _VIEW_KEYS, f"{where}: views[{i}]")
-        if "frames" not in spec:
-            raise SceneError(f"{where}: views[{i}]: missing key 'frames' (glob pattern or list of frame files)")
-    views = parse_views(view_specs, base, where)
-    frames = {name: {} for name in names}
-    for i, (view, spec) in enumerate(zip(views, view_specs)):
-        at = f"{where}: views[{i}].frames"
-        per_bone = spec["frames"]
-        if isinstance(per_bone, dict):
-            if set(per_bone) != set(names):
-                raise SceneError(f"{at}: give the frames of each bone {names}, got {sorted(per_bone)}")
-            for bone in names:
-                frames[bone][view] = _frame_files(per_bone[bone], base, f"{at}.{bone}")
-        else:
-            files = _frame_files(per_bone, base, at)
-            for bone in names:
-                frames[bone][view] = files
-    frame_type = doc.get("frame_type", "mask")
-    if frame_type not in FRAME_TYPES:
-        raise SceneError(f"{where}: frame_type must be one of {', '.join(FRAME_TYPES)}, got {frame_type!r}")
-    polarity = doc.get("polarity", "dark")
-    if polarity not in ("dark", "bright"):
-        raise SceneError(f"{where}: polarity must be 'dark' or 'bright', got {polarity!r}")
-    tracking = _tracking(doc.get("tracking"), where)
+    file = read_sequence(path)
+    where, views = str(file.path), file.views
     try:
-        settings = settings_from_scene(doc, where)
+        tracking = TrackingSettings(**file.tracking)
+    except ValueError as exc:
+        raise SceneError(f"{where}: tracking: {exc}") from None
+    try:
+        settings = settings_from_options(file.registration, where)
     except ValueError as exc:
         raise SceneError(str(exc)) from None
     if settings.estimate_sid or settings.second_stage_range is not None:
@@ -398,7 +223,7 @@ def load_sequence(path) -> Sequence:
                          f"{settings.refine_objective} (the default {THRESHOLD_PER_VIEW} px^2 per view is for "
                          "contour_distance)")
     intensity = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
-    if frame_type == "image" and not intensity:
+    if file.frame_type == "image" and not intensity:
         raise SceneError(f"{where}: frame_type 'image' (grey frames) needs the intensity objectives ('ncc', "
                          "'gradient_correlation'); outline objectives need masks or contours")
     for view in views.values():
@@ -412,11 +237,8 @@ def load_sequence(path) -> Sequence:
             rois[name] = None if view.roi is None else read_mask(view.roi)
         except (OSError, ValueError) as exc:
             raise SceneError(f"{where}: view {name!r}: roi: {exc}") from None
-    bone_objects = [Bone(name, mesh_path, mesh, pivot, initial, frames[name])
-                    for name, mesh_path, mesh, pivot, initial in bones]
-    numbers = sorted({n for b in bone_objects for files in b.frames.values() for n in files})
-    return Sequence(path, {n: v.fluoroscope for n, v in views.items()}, rois, bone_objects, numbers, frame_type,
-                    polarity, tracking, settings)
+    return Sequence(file.path, {n: v.fluoroscope for n, v in views.items()}, rois, file.bones, file.frames,
+                    file.frame_type, file.polarity, tracking, settings)
 
 
 # --------------------------------------------------------------------------
@@ -460,24 +282,20 @@ def predict_pose(history, frame: int, initial) -> np.ndarray:
     return rigid(Rotation.from_matrix(T[:3, :3]).as_matrix(), T[:3, 3])
 
 
-def _read_frame_file(frame_type: str, path: Path):
-    from .features import read_image, read_mask, read_outline_csv, read_soft_mask
-
+def _read_frame_file(frame_type: str, path: Path) -> dict:
+    """``{make_target argument: array}`` of one frame file; FrameError if it is missing or unreadable."""
     if not path.is_file():
         raise FrameError(f"{path}: file not found")
     try:
-        readers = {"mask": read_mask, "soft_mask": read_soft_mask, "contour": read_outline_csv, "image": read_image}
-        return readers[frame_type](path)
+        return read_target_file(frame_type, path)
     except (OSError, ValueError) as exc:
         raise FrameError(str(exc)) from None
 
 
-def _target(sequence: Sequence, view: str, data, roi):
+def _target(sequence: Sequence, view: str, data: dict, roi):
     from .objectives import make_target
 
-    size = sequence.fluoroscopes[view].image_size_px
-    key = {"mask": "mask", "soft_mask": "mask", "contour": "outline", "image": "image"}[sequence.frame_type]
-    return make_target(size, roi=roi, polarity=sequence.polarity, **{key: data})
+    return make_target(sequence.fluoroscopes[view].image_size_px, roi=roi, polarity=sequence.polarity, **data)
 
 
 def _render_bones(renderer, fluoroscope, posed) -> np.ndarray:
@@ -610,7 +428,7 @@ def track(sequence: Sequence, out_csv, renderer, progress=None) -> TrackResult:
     views_narrow = {n: f.downsampled(sequence.tracking.downsample) for n, f in sequence.fluoroscopes.items()}
     for i, frame in enumerate(pending, 1):
         new = _track_frame(sequence, frame, history, renderer, narrow, views_narrow)
-        _append(out, "".join(_line(r) for r in new))
+        append_text(out, "".join(_line(r) for r in new))
         for row in new:
             if row["flag"] in GOOD_FLAGS:
                 history[row["bone"]].append((frame, _pose(row)))
@@ -684,7 +502,7 @@ def _resume(out: Path, sequence: Sequence) -> list[dict]:
     """Complete frames already in `out`; writes the header to a new file, repairs a cut one."""
     if not out.exists() or out.stat().st_size == 0:
         out.parent.mkdir(parents=True, exist_ok=True)
-        _append(out, ",".join(COLUMNS) + "\n")
+        append_text(out, ",".join(COLUMNS) + "\n")
         return []
     lines, partial = _read_lines(out)
     rows = [_parse(fields, f"{out}, line {i}") for i, fields in enumerate(csv.reader(lines), 2)]
@@ -699,34 +517,13 @@ def _resume(out: Path, sequence: Sequence) -> list[dict]:
     complete = {f: entries for f, entries in by_frame.items() if {r["bone"] for r, _ in entries} == names}
     if partial or len(complete) < len(by_frame):
         kept = [line for entries in complete.values() for _, line in entries]
-        _rewrite(out, ",".join(COLUMNS) + "\n" + "".join(line + "\n" for line in kept))
+        write_text(out, ",".join(COLUMNS) + "\n" + "".join(line + "\n" for line in kept))
     return [row for entries in complete.values() for row, _ in entries]
-
-
-def _append(path: Path, text: str) -> None:
-    """Append whole lines durably: one write, flushed and fsync'ed."""
-    with path.open("a", newline="") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
-def _rewrite(path: Path, text: str) -> None:
-    """Replace a file's contents atomically (temporary file, fsync, rename)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w", newline="") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    tmp.replace(path)
 
 
 def write_poses(path, rows) -> Path:
     """Write rows (as `read_poses` gives them) as a track CSV, atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _rewrite(path, ",".join(COLUMNS) + "\n" + "".join(_line(r) for r in rows))
-    return path
+    return write_text(path, ",".join(COLUMNS) + "\n" + "".join(_line(r) for r in rows))
 
 
 # --------------------------------------------------------------------------

@@ -10,8 +10,15 @@ from drrreg.calibration import (
     calibrate_dlt,
     calibrate_dlt_file,
     calibration_cage,
-    dlt_coefficients,
     dlt_projection_matrix,
+)
+from drrreg.fluoroscope import (
+    PerspectiveFluoroscope,
+    fluoroscope_from_dict,
+    world_from_source_looking_at,
+)
+from drrreg.io.cameras import (
+    dlt_coefficients,
     fluoroscope_from_dlt,
     read_calibration_points,
     read_mayacam,
@@ -19,11 +26,6 @@ from drrreg.calibration import (
     write_fluoroscope,
     write_mayacam,
     write_xmalab_dlt,
-)
-from drrreg.fluoroscope import (
-    PerspectiveFluoroscope,
-    fluoroscope_from_dict,
-    world_from_source_looking_at,
 )
 from drrreg.pose import geodesic_angle_deg
 

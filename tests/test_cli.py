@@ -8,9 +8,10 @@ import pytest
 
 from drrreg.cli import main
 from drrreg.fluoroscope import biplane
+from drrreg.io.files import write_json
+from drrreg.io.scene import load_scene, scene_dict
 from drrreg.mesh import mesh_centroid
 from drrreg.pose import world_from_mesh
-from drrreg.scene import load_scene, scene_dict, write_json
 from drrreg.synthetic import write_case
 
 from conftest import DATA
@@ -176,7 +177,7 @@ def test_calibrate_dlt_writes_a_fluoroscope_the_scene_accepts(tmp_path, capsys):
 
 
 def test_segment_writes_an_outline_csv(tmp_path, capsys):
-    from drrreg.features import read_outline_csv
+    from drrreg.io.images import read_outline_csv
 
     v, u = np.mgrid[0:120, 0:160]
     image = np.where((u - 80) ** 2 / 30**2 + (v - 60) ** 2 / 20**2 < 1, 60, 200).astype(np.uint8)

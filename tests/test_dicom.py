@@ -8,7 +8,7 @@ pydicom = pytest.importorskip("pydicom")
 from pydicom.dataset import FileDataset, FileMetaDataset  # noqa: E402
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid  # noqa: E402
 
-from drrreg.dicom import read_dicom_fluoroscopy  # noqa: E402
+from drrreg.io.dicom import read_dicom_fluoroscopy  # noqa: E402
 
 
 def _write(path, pixels, **tags):
@@ -92,8 +92,9 @@ def test_frames_and_errors(tmp_path):
 
 
 def test_scene_views_take_geometry_and_image_from_dicom(tmp_path):
-    from drrreg.features import read_image
-    from drrreg.scene import SceneError, load_scene, write_json
+    from drrreg.io.files import write_json
+    from drrreg.io.images import read_image
+    from drrreg.io.scene import SceneError, load_scene
 
     from conftest import DATA
 

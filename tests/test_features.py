@@ -5,6 +5,7 @@ import pytest
 
 from drrreg import features as F
 from drrreg.fluoroscope import PerspectiveFluoroscope
+from drrreg.io.images import read_image, read_mask, read_outline_csv, read_soft_mask, write_outline_csv
 
 
 # --------------------------------------------------------------------------
@@ -182,16 +183,16 @@ def test_coverage_from_outline_has_polygon_area():
 def test_outline_csv_round_trip(tmp_path):
     pts = np.array([[1.25, 2.5], [10.0, 3.125], [7.5, 9.0], [0.1, 5.0]])
     path = tmp_path / "outline.csv"
-    F.write_outline_csv(path, pts)
+    write_outline_csv(path, pts)
     assert path.read_text().splitlines()[0] == "x,y"
-    assert np.array_equal(F.read_outline_csv(path), pts)
+    assert np.array_equal(read_outline_csv(path), pts)
 
 
 @pytest.mark.parametrize("text", ["u,v\n1,2\n3,4\n5,6\n", "1,2\n3,4\n5,6\n", " X , Y \n1,2\n\n3,4\n5,6\n"])
 def test_outline_csv_headers(tmp_path, text):
     path = tmp_path / "o.csv"
     path.write_text(text)
-    assert np.array_equal(F.read_outline_csv(path), [[1, 2], [3, 4], [5, 6]])
+    assert np.array_equal(read_outline_csv(path), [[1, 2], [3, 4], [5, 6]])
 
 
 @pytest.mark.parametrize("text, words", [
@@ -206,12 +207,12 @@ def test_outline_csv_errors(tmp_path, text, words):
     path = tmp_path / "bad.csv"
     path.write_text(text)
     with pytest.raises(ValueError, match=words):
-        F.read_outline_csv(path)
+        read_outline_csv(path)
 
 
 def test_outline_csv_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such file"):
-        F.read_outline_csv(tmp_path / "nothing.csv")
+        read_outline_csv(tmp_path / "nothing.csv")
 
 
 def test_read_image_png_tiff_npy(tmp_path):
@@ -230,30 +231,30 @@ def test_read_image_png_tiff_npy(tmp_path):
     np.save(tmp_path / "a.npy", img16.astype(np.float64))
     for name, ref in [("a8.png", img8), ("a16.png", img16), ("a8.tif", img8), ("a16.tiff", img16),
                       ("af.tif", imgf), ("a.npy", img16)]:
-        out = F.read_image(tmp_path / name)
+        out = read_image(tmp_path / name)
         assert out.dtype == np.float32 and out.shape == (20, 30), name
         assert np.array_equal(out, ref.astype(np.float32)), name
     rgb = np.zeros((5, 6, 3), np.uint8)
     rgb[..., 1] = 200
     iio.imwrite(tmp_path / "rgb.png", rgb)
-    assert np.allclose(F.read_image(tmp_path / "rgb.png"), 0.7154 * 200, atol=1e-3)
+    assert np.allclose(read_image(tmp_path / "rgb.png"), 0.7154 * 200, atol=1e-3)
 
 
 def test_read_image_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
-        F.read_image(tmp_path / "missing.png")
+        read_image(tmp_path / "missing.png")
     (tmp_path / "x.bmp").write_bytes(b"BM")
     with pytest.raises(ValueError, match="unsupported"):
-        F.read_image(tmp_path / "x.bmp")
+        read_image(tmp_path / "x.bmp")
     (tmp_path / "broken.png").write_text("not a png")
     with pytest.raises(ValueError, match="cannot read"):
-        F.read_image(tmp_path / "broken.png")
+        read_image(tmp_path / "broken.png")
     np.save(tmp_path / "vol.npy", np.zeros((3, 4, 5, 6)))
     with pytest.raises(ValueError, match="2-D"):
-        F.read_image(tmp_path / "vol.npy")
+        read_image(tmp_path / "vol.npy")
     np.save(tmp_path / "nan.npy", np.full((3, 4), np.nan))
     with pytest.raises(ValueError, match="NaN"):
-        F.read_image(tmp_path / "nan.npy")
+        read_image(tmp_path / "nan.npy")
 
 
 def test_read_mask(tmp_path):
@@ -262,10 +263,10 @@ def test_read_mask(tmp_path):
     m = np.zeros((8, 9), np.uint8)
     m[2:5, 3:7] = 255
     iio.imwrite(tmp_path / "m.png", m)
-    out = F.read_mask(tmp_path / "m.png")
+    out = read_mask(tmp_path / "m.png")
     assert out.dtype == bool and np.array_equal(out, m > 0)
     np.save(tmp_path / "m.npy", m > 0)
-    assert np.array_equal(F.read_mask(tmp_path / "m.npy"), m > 0)
+    assert np.array_equal(read_mask(tmp_path / "m.npy"), m > 0)
 
 
 def test_read_soft_mask_scales_by_the_file_type(tmp_path):
@@ -273,14 +274,14 @@ def test_read_soft_mask_scales_by_the_file_type(tmp_path):
 
     m = np.array([[0, 64, 128, 255]], np.uint8)
     iio.imwrite(tmp_path / "m8.png", m)
-    np.testing.assert_allclose(F.read_soft_mask(tmp_path / "m8.png"), m / 255.0, atol=1e-7)
+    np.testing.assert_allclose(read_soft_mask(tmp_path / "m8.png"), m / 255.0, atol=1e-7)
     iio.imwrite(tmp_path / "m16.png", (m.astype(np.uint16) * 257))  # 16 bits: the same fractions
-    np.testing.assert_allclose(F.read_soft_mask(tmp_path / "m16.png"), m / 255.0, atol=1e-7)
+    np.testing.assert_allclose(read_soft_mask(tmp_path / "m16.png"), m / 255.0, atol=1e-7)
     np.save(tmp_path / "p.npy", np.array([[0.0, 0.25, 1.0]]))
-    np.testing.assert_allclose(F.read_soft_mask(tmp_path / "p.npy"), [[0.0, 0.25, 1.0]])
+    np.testing.assert_allclose(read_soft_mask(tmp_path / "p.npy"), [[0.0, 0.25, 1.0]])
     np.save(tmp_path / "bad.npy", np.array([[0.0, 2.0]]))
     with pytest.raises(ValueError, match=r"must lie in \[0, 1\]"):
-        F.read_soft_mask(tmp_path / "bad.npy")
+        read_soft_mask(tmp_path / "bad.npy")
 
 
 # --------------------------------------------------------------------------

@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 
 from drrreg.fluoroscope import biplane
 from drrreg.pose import world_from_mesh
-from drrreg.registration import settings_from_scene
-from drrreg.scene import load_scene, scene_dict
+from drrreg.io.scene import load_scene, scene_dict
+from drrreg.registration import settings_from_options
 from drrreg.track import load_sequence
 
 FUZZ = settings(max_examples=60, deadline=timedelta(seconds=5),
@@ -132,7 +132,7 @@ def test_scene_with_one_bad_value(files, path, value):
         return
     loaded = expect_clean_failure(load_scene, file)
     if loaded is not None:
-        expect_clean_failure(lambda s: settings_from_scene(s.settings, str(s.path)), loaded)
+        expect_clean_failure(lambda s: settings_from_options(s.registration_options, str(s.path)), loaded)
 
 
 @FUZZ

@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from drrreg.fluoroscope import biplane, orthographic_views
+from drrreg.io.scene import SceneError, registration_options
 from drrreg.mesh import levels_of_detail, mesh_centroid
 from drrreg.objectives import make_target
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.registration import (Problem, RegistrationSettings, points_jacobian, pose_from_x, register,
-                                 settings_from_scene)
+                                 settings_from_options)
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +134,10 @@ def test_bad_settings(kwargs, message):
         RegistrationSettings(**kwargs)
 
 
+def settings_from_scene(sections, where="scene"):
+    return settings_from_options(registration_options(sections, where), where)
+
+
 def test_settings_from_scene_sections():
     s = settings_from_scene({"search": {"rotation_deg": 5, "translation_mm": [1, 2, 3], "pivot": "centroid"},
                              "objective": {"iou": 1.0},
@@ -143,8 +148,10 @@ def test_settings_from_scene_sections():
     assert settings_from_scene({}).refine_objective == {"contour_distance": 1.0}
     assert settings_from_scene({}).local_algorithm == "least_squares"  # "auto" for contour distances
     assert settings_from_scene({"objective": {"iou": 1.0}}).local_algorithm == "LN_BOBYQA"
-    with pytest.raises(ValueError, match="unknown key"):
+    with pytest.raises(SceneError, match=r"s\.json: optimizer: unknown key\(s\) \['generations'\]"):
         settings_from_scene({"optimizer": {"generations": 200}}, "s.json")
+    with pytest.raises(ValueError, match="s.json: rotation_range_deg must be positive"):
+        settings_from_scene({"search": {"rotation_deg": 0}}, "s.json")
 
 
 def test_robust_losses_ignore_outline_the_bone_cannot_explain(renderer, case):

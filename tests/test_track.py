@@ -12,7 +12,7 @@ from drrreg.cli import main
 from drrreg.fluoroscope import biplane
 from drrreg.mesh import load_mesh, mesh_centroid
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
-from drrreg.scene import SceneError
+from drrreg.io.scene import SceneError
 from drrreg.track import (COLUMNS, DOF_COLUMNS, POSE_COLUMNS, load_sequence, predict_pose, read_poses,
                           smooth_poses, track, write_synthetic_sequence)
 

@@ -20,9 +20,13 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
       "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration
     }
 
+The "search", "objective" and "optimizer" sections set
+`drrreg.registration.RegistrationSettings` (`SETTINGS_KEYS` maps their keys
+to its fields; `registration_options` reads them).
+
 The fluoroscope forms are those of `drrreg.fluoroscope.fluoroscope_from_dict`,
 plus ``{"dicom": "a.dcm"}``: the geometry of a DICOM image's tags
-(`drrreg.dicom.read_dicom_fluoroscopy`).
+(`drrreg.io.dicom.read_dicom_fluoroscopy`).
 Every error is a `SceneError` naming the file and the key to fix.
 """
 
@@ -34,17 +38,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .fluoroscope import fluoroscope_from_dict
-from .mesh import load_mesh, mesh_centroid
-from .pose import check_rigid, world_from_mesh
+from ..errors import InputError
+from ..fluoroscope import fluoroscope_from_dict
+from ..mesh import load_mesh, mesh_centroid
+from ..pose import check_rigid, world_from_mesh
+from .dicom import read_dicom_fluoroscopy
 
-__all__ = ["SceneError", "View", "Scene", "load_scene", "scene_dict", "write_json", "resolve_path", "parse_views",
-           "parse_initial_pose"]
+__all__ = ["SceneError", "View", "Scene", "load_scene", "scene_dict", "resolve_path", "parse_views",
+           "parse_initial_pose", "registration_options", "SETTINGS_KEYS"]
 
 TARGET_KEYS = ("image", "mask", "contour")
 
 
-class SceneError(ValueError):
+class SceneError(InputError):
     """An unreadable or inconsistent scene file; the message names file and key."""
 
 
@@ -90,6 +96,11 @@ class Scene:
     @property
     def fluoroscopes(self) -> dict:
         return {name: view.fluoroscope for name, view in self.views.items()}
+
+    @property
+    def registration_options(self) -> dict:
+        """`drrreg.registration.RegistrationSettings` keyword arguments of the settings (see `registration_options`)."""
+        return registration_options(self.settings, str(self.path))
 
 
 def _read_document(path: Path) -> dict:
@@ -156,8 +167,6 @@ def parse_initial_pose(spec, pivot, where: str) -> np.ndarray:
 
 def _fluoroscope(spec, base: Path, where: str):
     if isinstance(spec, dict) and "dicom" in spec:
-        from .dicom import read_dicom_fluoroscopy
-
         path = resolve_path(base, spec["dicom"], f"{where}.dicom")
         dicom = read_dicom_fluoroscopy(path)
         if dicom.fluoroscope is None:
@@ -253,21 +262,56 @@ def scene_dict(mesh_path, fluoroscopes: dict, world_from_mesh, targets: dict | N
     }
 
 
-def write_json(path, data) -> Path:
-    """Write JSON atomically (a temporary file renamed into place): never half-written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    tmp.replace(path)
-    return path
+#: Keys of a scene's (or sequence's) registration sections -> `drrreg.registration.RegistrationSettings`
+#: fields (None: read elsewhere).  The "objective" section is the weights dict itself.
+SETTINGS_KEYS = {
+    "search": {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm", "pivot": None},
+    "objective": None,
+    "optimizer": {"global": "global_algorithm", "local": "local_algorithm", "max_evals": "global_max_evals",
+                  "local_max_evals": "local_max_evals", "coarse_size_px": "coarse_size_px",
+                  "global_faces": "global_faces", "seed": "seed", "restarts": "restarts",
+                  "restart_threshold": "restart_threshold", "time_limit_s": "max_seconds",
+                  "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm", "ftol_rel": "ftol_rel", "ftol_abs": "ftol_abs",
+                  "population": "population",
+                  "convention": "convention", "objective_options": "objective_options",
+                  "refine_objective": "refine_objective", "antialias": "antialias",
+                  "estimate_sid": "estimate_sid", "sid_range_mm": "sid_range_mm",
+                  "second_stage_range": "second_stage_range"},
+}
 
 
-def _json_default(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
+def registration_options(settings: dict, where: str = "scene") -> dict:
+    """`drrreg.registration.RegistrationSettings` keyword arguments of the "search", "objective", "optimizer" sections.
+
+    Parameters
+    ----------
+    settings : dict
+        A scene's `Scene.settings` (or a sequence file's document).
+    where : str
+        Names the file in errors.
+
+    Raises
+    ------
+    SceneError
+        A section that is not an object, or an unknown key (naming the known ones).
+
+    Examples
+    --------
+    >>> registration_options({"search": {"rotation_deg": 5}, "optimizer": {"seed": 3}})
+    {'rotation_range_deg': 5, 'seed': 3}
+    """
+    kwargs = {}
+    for section, keys in SETTINGS_KEYS.items():
+        spec = settings.get(section)
+        if spec is None:
+            continue
+        if not isinstance(spec, dict):
+            raise SceneError(f"{where}: {section} must be an object")
+        if keys is None:
+            kwargs["objective"] = spec
+            continue
+        unknown = sorted(set(spec) - set(keys))
+        if unknown:
+            raise SceneError(f"{where}: {section}: unknown key(s) {unknown}; known: {', '.join(keys)}")
+        kwargs.update({keys[k]: v for k, v in spec.items() if keys[k] is not None})
+    return kwargs

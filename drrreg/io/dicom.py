@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .fluoroscope import PerspectiveFluoroscope, world_from_source_looking_at
+from ..errors import InputError
+from ..fluoroscope import PerspectiveFluoroscope, world_from_source_looking_at
 
 __all__ = ["GEOMETRY_TAGS", "DicomFluoroscopy", "read_dicom_fluoroscopy"]
 
@@ -79,7 +80,7 @@ def _direction(letters: str) -> np.ndarray:
     """LPS direction of a PatientOrientation value such as "L", "FL" or "HP"."""
     vec = sum((np.asarray(_LPS[c], float) for c in letters.upper() if c in _LPS), np.zeros(3))
     if not np.any(vec):
-        raise ValueError(f"PatientOrientation value {letters!r} has none of L, R, A, P, H, F")
+        raise InputError(f"PatientOrientation value {letters!r} has none of L, R, A, P, H, F")
     return vec / np.linalg.norm(vec)
 
 
@@ -94,13 +95,13 @@ def read_dicom_fluoroscopy(path, frame: int = 0) -> DicomFluoroscopy:
 
     Raises
     ------
-    FileNotFoundError, ValueError
+    FileNotFoundError, InputError
         Missing file, not DICOM, no pixel data, frame out of range.
     """
     try:
         import pydicom
     except ImportError:
-        raise ValueError("reading DICOM needs pydicom: pip install pydicom") from None
+        raise InputError("reading DICOM needs pydicom: pip install pydicom") from None
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: DICOM file not found")
@@ -108,14 +109,14 @@ def read_dicom_fluoroscopy(path, frame: int = 0) -> DicomFluoroscopy:
         ds = pydicom.dcmread(path)
         pixels = ds.pixel_array
     except Exception as exc:  # pydicom raises many kinds: report them as one
-        raise ValueError(f"{path}: not a readable DICOM image ({type(exc).__name__}: {exc})") from None
+        raise InputError(f"{path}: not a readable DICOM image ({type(exc).__name__}: {exc})") from None
     frames = int(getattr(ds, "NumberOfFrames", 1) or 1)
     if frames > 1:
         if not 0 <= frame < frames:
-            raise ValueError(f"{path}: frame {frame} out of range (the run has {frames} frames)")
+            raise InputError(f"{path}: frame {frame} out of range (the run has {frames} frames)")
         pixels = pixels[frame]
     if pixels.ndim != 2:
-        raise ValueError(f"{path}: expected a grey image, got pixel data of shape {pixels.shape}")
+        raise InputError(f"{path}: expected a grey image, got pixel data of shape {pixels.shape}")
     image = pixels.astype(np.float32) * float(getattr(ds, "RescaleSlope", 1) or 1) + float(
         getattr(ds, "RescaleIntercept", 0) or 0)
     tags = {k: getattr(ds, k) for k in GEOMETRY_TAGS if k in ds and getattr(ds, k) not in (None, "")}
