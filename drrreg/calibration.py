@@ -1,4 +1,4 @@
-"""Fluoroscope calibration: a camera from a calibration object, and the camera files of XROMM tools.
+"""Fluoroscope calibration: a camera from the markers of a calibration object (DLT).
 
 Calibration object (DLT)
     `calibrate_dlt` takes the 3D positions of the markers of a calibration

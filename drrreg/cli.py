@@ -118,8 +118,8 @@ class _Progress:
 
 
 def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bool, **overrides):
-    from .registration import register_scene
     from .io.files import write_json
+    from .registration import register_scene
 
     progress = _Progress(not quiet)
     try:

@@ -115,7 +115,7 @@ def read_image(path) -> np.ndarray:
     Supported: PNG (8- or 16-bit, grey, grey+alpha, RGB or RGBA), TIFF (8-
     or 16-bit integer or 32/64-bit float, single page), NPY (any real 2-D
     array or a (h, w, 3|4) colour array) and DICOM (first frame, rescaled and
-    oriented as `drrreg.dicom.read_dicom_fluoroscopy` does).  Values keep their range: an 8-bit
+    oriented as `drrreg.io.dicom.read_dicom_fluoroscopy` does).  Values keep their range: an 8-bit
     image gives 0..255, a 16-bit one 0..65535.  Colour images become grey by
     the Rec. 709 luminance ``0.2125 R + 0.7154 G + 0.0721 B``; an alpha
     channel is dropped.
