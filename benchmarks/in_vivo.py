@@ -41,7 +41,7 @@ SETTINGS = dict(objective={"distance": 1.0}, refine_objective={"gradient_correla
 
 def _case(renderer, humerus, scapula, seed: int):
     from drrreg.fluoroscope import biplane
-    from drrreg.objectives import make_target
+    from drrreg.targets import make_target
     from drrreg.pose import world_from_mesh
     from drrreg.segmentation import roi_from_box, segment_bone
     from drrreg.simulate import simulate_fluoroscopy

@@ -48,7 +48,7 @@ def _setup(size: int, faces: int):
     from drrreg.fluoroscope import biplane
     from drrreg.features import attenuation_image
     from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
-    from drrreg.objectives import make_target
+    from drrreg.targets import make_target
     from drrreg.pose import world_from_mesh
     from drrreg.render import Renderer, beer_lambert
 

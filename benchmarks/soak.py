@@ -49,7 +49,7 @@ def main(argv=None) -> int:
 
     from drrreg.fluoroscope import biplane
     from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
-    from drrreg.objectives import make_target
+    from drrreg.targets import make_target
     from drrreg.pose import world_from_mesh
     from drrreg.registration import RegistrationSettings, register
     from drrreg.render import Renderer

@@ -1,8 +1,8 @@
 """Objective functions comparing renders of the bone with the target images (thesis 3.2.2).
 
-Every objective takes a `ViewTarget` (what is known about one view, made once
-by `make_target`) and one render of the current pose for that view, and
-returns a finite float to minimise:
+Every objective takes a `drrreg.targets.ViewTarget` (what is known about one
+view, made once by `drrreg.targets.make_target`) and one render of the current
+pose for that view, and returns a finite float to minimise:
 
 =======================  ============  =====================================================
 name                     render        value (0 at a perfect match)
@@ -21,8 +21,13 @@ name                     render        value (0 at a perfect match)
 ``gradient_correlation`` path_length   ``1 - GC`` (Penney et al. 1998), in [0, 2]
 =======================  ============  =====================================================
 
-Renders
--------
+Each is registered in `OBJECTIVES` as an `Objective` record: its metric, the
+render it compares, what the target must hold, and the bound of its values.
+The record applies the checks and penalties below, the same for every metric;
+the public functions (`distance`, `iou_loss`, ...) call their records.
+
+Renders (`RENDER_KINDS`)
+------------------------
 ``coverage``
     float image in [0, 1] of shape (height, width): fraction of each pixel
     covered by the projected bone (anti-aliased silhouette); a bool mask is
@@ -50,47 +55,59 @@ computed and a penalty is returned instead::
 
     penalty = bound * (PENALTY_OFFSET + u),     PENALTY_OFFSET = 2,
 
-where ``bound`` is an upper bound of the objective over silhouettes inside
-the view (``w^2 + h^2`` for ``distance``, twice that for
+where ``bound`` (`Objective.bound`) is an upper bound of the objective over
+silhouettes inside the view (``w^2 + h^2`` for ``distance``, twice that for
 ``symmetric_distance``, 1 for ``area``, ``iou`` and ``dice``, ``Ref^2`` for
 the thesis form of ``area``, 2 for ``ncc`` and ``gradient_correlation``, see
 `inertia` for its bound), so that a penalty always exceeds every in-view
 value, and ``u`` in [0, 1] still tells the optimiser which way to go back:
 the fraction of the target area the render does not cover, ``1 - I / Ref``
 (1 for an empty render, so an empty render is the worst case, ``3 * bound``).
-For the path-length objectives ``u`` is half the correlation loss, or 1 if
-the render is empty in the ROI.  Sides the target touches (a bone that runs
-out of the image, e.g. the humeral shaft) are *open*: the render may cross
-them freely, and outline points on them are not compared.  A target with
-only a grey image has all sides open.  The exact-outline objectives
-(``contour_area``, ``contour_iou``, ``contour_inertia``) share the bounds of
-their pixel twins, penalise an outline that leaves the image on any side
-(``I`` then from the exact overlap), and refuse targets with open sides.
+A value that cannot be computed (no outline point of the render in the ROI)
+or is not finite is penalised the same way.  For the path-length objectives
+``u`` is half the correlation loss (the value over its bound), or 1 if the
+render is empty in the ROI; for ``contour_distance`` an empty contour gives
+``u = 1``.  Sides the target touches (a bone that runs out of the image, e.g.
+the humeral shaft) are *open*: the render may cross them freely, and outline
+points on them are not compared.  A target with only a grey image has all
+sides open.  The exact-outline objectives (``contour_area``, ``contour_iou``,
+``contour_inertia``) share the bounds of their pixel twins, penalise an
+outline that leaves the image on any side (``I`` then from the exact
+overlap), and refuse targets with open sides.
 
 Bad inputs (a render of the wrong size, NaN in a render, an objective that
-the target cannot support, unknown names) raise `ValueError` saying what to
-fix.
+the target cannot support, unknown names or options) raise `ValueError`
+saying what to fix.
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from . import features as F
-from .contour import SegmentRows, cut_at_crossings, cut_into_pieces, winding_number
+from .contour import cut_at_crossings, cut_into_pieces, winding_number
+from .targets import (BORDER_COVERAGE, OUTLINE_LEVEL, ViewTarget, check_image, sobel_gradients,
+                      zero_mean_unit)
 
 __all__ = [
-    "ViewTarget",
-    "make_target",
+    "Objective",
+    "OBJECTIVES",
+    "RENDER_KINDS",
+    "PENALTY_OFFSET",
+    "LOSSES",
+    "evaluate",
     "distance",
     "symmetric_distance",
     "contour_distance",
     "contour_residuals",
+    "contour_points",
     "area",
     "iou_loss",
     "dice_loss",
@@ -101,430 +118,180 @@ __all__ = [
     "contour_inertia",
     "ncc",
     "gradient_correlation",
-    "OBJECTIVES",
-    "RENDER_KIND",
-    "LOSSES",
-    "SIDES",
-    "PENALTY_OFFSET",
-    "evaluate",
 ]
 
-SIDES = ("left", "right", "top", "bottom")
+RENDER_KINDS = ("coverage", "path_length", "contour", "outline")
+"""The renders objectives compare (see the module docstring); `Problem.renders` of `drrreg.registration` makes them."""
 PENALTY_OFFSET = 2.0
-OUTLINE_STEP_PX = 0.25  # spacing of the densified target outline (KD-tree)
-_LEVEL = 0.5
-_BORDER_EPS = 1e-3  # coverage above which a border pixel counts as touched
+LOSSES = ("squared", "huber", "truncated")
 _PATH_EPS_MM = 1e-6  # path length above which a pixel counts as bone
-_POLARITIES = {"dark": -1.0, "bright": 1.0}
 _SHIFT = np.array([1.234e-7, 2.718e-7])  # px, generic: off every line of the outlines' edges
+_NEEDS = ("silhouette", "image")
 
 
 # --------------------------------------------------------------------------
-# targets
+# the record of one objective, and the penalty step they share
 # --------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
-class _Intensity:
-    """Grey-image data precomputed for `ncc` and `gradient_correlation`."""
+class _Seen:
+    """A render checked against the target: what the metric and the penalty step need."""
 
-    box: tuple  # slices of the ROI's bounding box
-    inner: np.ndarray | None  # ROI inside the box (None: the whole box)
-    grad_box: tuple  # box grown by one pixel (for 3x3 gradients)
-    grad_inner: tuple  # slices of `box` inside `grad_box`
-    image_n: np.ndarray | None  # zero-mean, unit-norm image samples
-    gu_n: np.ndarray | None  # same for the Sobel gradients along u and v
-    gv_n: np.ndarray | None
+    data: np.ndarray  # the render, validated
+    measurable: bool  # the metric can be computed (the render is not empty)
+    inside: bool  # ... and stays inside the view: no penalty
+    away: Callable[[float], float]  # value / bound (NaN: not computed) -> u in [0, 1] of the penalty
+    above: np.ndarray | None = None  # coverage: pixels above the outline level
+    bbox: tuple | None = None  # coverage: their bounding box, grown by one pixel
+    points: np.ndarray | None = None  # contour: the target outline points compared
 
 
 @dataclass(frozen=True, eq=False)
-class ViewTarget:
-    """What the objectives need to know about one view, precomputed once by `make_target`.
+class Objective:
+    """One registered objective: its metric, the render it compares, what it needs, its bound.
+
+    Calling the record, ``objective(target, render, **options)``, checks the
+    target and the render, and returns the metric's value or the penalty (see
+    the module docstring); it is what `evaluate` and the public functions
+    (`distance`, ...) call.
 
     Attributes
     ----------
-    image_size_px : (int, int)
-        Width and height of the view's images.
-    coverage : (h, w) float32 array or None
-        Target silhouette as coverage in [0, 1] (a mask as 0/1, an outline
-        anti-aliased by 4x4 supersampling, or the block mean of a finer level).
-    mask : (h, w) bool array or None
-        Target silhouette as a mask (pixel centres inside the outline, or
-        ``coverage >= 0.5``).
-    contours : tuple of (N_i, 2) arrays
-        Closed outline pieces ``(u, v)``, sub-pixel.
-    outline : (N, 2) array
-        The pieces concatenated.
-    tree : scipy.spatial.cKDTree or None
-        KD-tree of the outline resampled every `OUTLINE_STEP_PX` px, without
-        the parts on open sides (outside the pixel centres' box).
-    outline_1px : (M, 2) array
-        The same outline resampled every pixel (for ``symmetric_distance``).
-    area_px : float
-        Target area ``Ref``, pixels (sum of the coverage).
-    inertia : (eigenvalues, eigenvectors, centroid) or None
-        Of the outline as a uniform line density (`drrreg.features.segment_inertia`).
-    image : (h, w) float32 array or None
-        Grey target image.
-    roi : (h, w) bool array or None
-        Pixels compared by the intensity objectives (None: all).
-    polarity : str
-        ``"dark"`` (bone darker than background) or ``"bright"``.
-    open_sides : frozenset of str
-        Sides (`SIDES`) the render may cross without penalty.
+    name : str
+        The objective's name in `OBJECTIVES`, registration weights and scene files.
+    function : callable
+        The public function, ``function(target, render, **options) -> float``;
+        its keyword arguments and their defaults are the objective's `options`.
+    render_kind : str
+        The render it compares, one of `RENDER_KINDS`.
+    needs : {"silhouette", "image"}
+        What the target must hold: a mask or outline, or a grey image.
+    bound : callable
+        ``bound(target, **options) -> float``: above every value of a render
+        inside the view, the scale of the penalty.  Raises `ValueError` where
+        the objective is undefined for the target (e.g. ``ncc`` of a constant image).
+    metric : callable
+        ``metric(target, seen, **options) -> float``: the value for a render
+        the penalty step found inside the view; NaN where it cannot be computed.
     """
 
-    image_size_px: tuple[int, int]
-    coverage: np.ndarray | None
-    mask: np.ndarray | None
-    contours: tuple
-    outline: np.ndarray
-    tree: cKDTree | None
-    outline_1px: np.ndarray
-    area_px: float
-    inertia: tuple | None
-    image: np.ndarray | None
-    roi: np.ndarray | None
-    polarity: str
-    open_sides: frozenset
-    _support: tuple | None = field(default=None, repr=False)  # slices of the target's nonzero coverage
-    _intensity: _Intensity | None = field(default=None, repr=False)
+    name: str
+    function: Callable
+    render_kind: str
+    needs: str
+    bound: Callable
+    metric: Callable
 
     @functools.cached_property
-    def _polygon(self) -> tuple[np.ndarray, SegmentRows]:
-        """The outline's edges (K, 2, 2) with the silhouette on their left, and their `SegmentRows`.
+    def options(self) -> dict:
+        """Keyword options of the objective and their defaults (those of `function`)."""
+        parameters = list(inspect.signature(self.function).parameters.values())[2:]
+        return {p.name: p.default for p in parameters}
 
-        For the exact-outline objectives; made on first use.
-        """
-        polygon = _oriented_polygon(self.contours, self.coverage)
-        return polygon, SegmentRows(polygon)
-
-    @property
-    def has_silhouette(self) -> bool:
-        """Whether a mask or outline was given (needed by the coverage objectives)."""
-        return self.coverage is not None
-
-    def downsampled(self, factor: int) -> "ViewTarget":
-        """The target at a coarser level of the image pyramid.
-
-        Images are cropped to multiples of `factor` and block-averaged
-        (`drrreg.features.downsample_image`): the mask becomes a coverage
-        image, the grey image its block mean, and the ROI keeps the coarse
-        pixels at least half inside it.  Outline coordinates are mapped with
-        ``(p + 0.5) / factor - 0.5``.  The size is ``image_size_px // factor``,
-        that of ``fluoroscope.downsampled(factor)``.  Open sides are kept (and
-        sides the coarse target touches are added).
-        """
-        f = F._factor(factor, self.image_size_px[::-1])
-        if f == 1:
-            return self
-        w, h = self.image_size_px
-        size = (w // f, h // f)
-        cov = None if self.coverage is None else F.downsample_image(self.coverage, f)
-        contours = [F.downsample_points(c, f) for c in self.contours]
-        image = None if self.image is None else F.downsample_image(self.image, f)
-        roi = None
-        if self.roi is not None:
-            frac = F.downsample_image(self.roi, f)
-            roi = frac >= 0.5 if np.any(frac >= 0.5) else frac > 0
-        return _build(size, cov, None, contours, image, roi, self.polarity, set(self.open_sides) | _touched_sides(cov))
+    def __call__(self, target: ViewTarget, render, **options) -> float:
+        unknown = sorted(set(options) - set(self.options))
+        if unknown:
+            raise ValueError(f"objective {self.name!r} has no option(s) {unknown}; its options: "
+                             f"{', '.join(self.options) or 'none'}")
+        options = {**self.options, **options}
+        _require(target, self)
+        bound = float(self.bound(target, **options))
+        seen = _SCREENS[self.render_kind](target, render, self.name)
+        value = float(self.metric(target, seen, **options)) if seen.measurable else math.nan
+        if seen.inside and math.isfinite(value):
+            return value
+        u = seen.away(value / bound)
+        return float(bound * (PENALTY_OFFSET + min(max(u, 0.0), 1.0)))
 
 
-def _touched_sides(cov) -> set:
-    if cov is None:
-        return set(SIDES)
-    edges = {"left": cov[:, 0], "right": cov[:, -1], "top": cov[0, :], "bottom": cov[-1, :]}
-    return {s for s, e in edges.items() if e.max() > _BORDER_EPS}
-
-
-def _check_shape(arr, size, name) -> None:
-    w, h = size
-    if arr.ndim != 2:
-        raise ValueError(f"{name} must be a 2-D (height, width) image, got shape {arr.shape}")
-    if arr.shape != (h, w):
-        hint = " (it looks transposed: arrays are indexed [row, column] = [v, u])" if arr.shape == (w, h) else ""
-        raise ValueError(
-            f"{name} has shape {arr.shape} (height, width) but image_size_px is ({w}, {h}) (width, height), "
-            f"so shape ({h}, {w}) is expected{hint}; fix image_size_px or the image, or use "
-            f"target.downsampled(factor) for a coarser pyramid level")
-
-
-def _numeric(arr, name) -> np.ndarray:
-    if arr.dtype != bool and not np.issubdtype(arr.dtype, np.number):
-        raise ValueError(f"{name} must be boolean or numeric, got dtype {arr.dtype}")
-    return arr
-
-
-def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, polarity: str = "dark",
-                open_sides=None) -> ViewTarget:
-    """Precompute what the objectives need for one view.
-
-    Parameters
-    ----------
-    image_size_px : (int, int)
-        Width and height of the view (the fluoroscope's ``image_size_px``).
-    mask : (h, w) array_like, optional
-        Target silhouette: bool, or numbers with nonzero = inside, or floats in
-        [0, 1] taken as coverage.
-    outline : (N, 2) array_like or list of them, optional
-        Target outline, ``(u, v)`` pixel coordinates of a closed polygon (or
-        several pieces, even-odd rule).  Without a mask, the mask is filled
-        from it (pixel centres inside) and the coverage by 4x4 supersampling;
-        without an outline, it is the 0.5 iso-line of the mask.
-    image : (h, w) array_like, optional
-        Grey fluoroscopy image, for ``ncc`` and ``gradient_correlation``.
-    roi : (h, w) bool array_like or (u_min, v_min, u_max, v_max), optional
-        Region compared by the intensity objectives: a mask, or the box of
-        pixel centres with ``u_min <= u <= u_max`` and ``v_min <= v <= v_max``.
-        The whole image by default.
-    polarity : {"dark", "bright"}
-        How bone appears in `image`: ``"dark"`` (raw fluoroscopy, low
-        intensity ``exp(-mu L)`` behind bone) compares the image with
-        ``-path_length``, ``"bright"`` (inverted display) with ``+path_length``.
-    open_sides : iterable of {"left", "right", "top", "bottom"}, optional
-        Image sides the bone may cross; by default those the target or its
-        ROI touches (all four for a target with only a grey image).
-
-    Returns
-    -------
-    ViewTarget
-
-    Raises
-    ------
-    ValueError
-        If nothing is given, shapes do not match `image_size_px`, values are
-        NaN, the silhouette is empty, or an option is unknown.
-    """
-    size = F._size(image_size_px)
-    w, h = size
-    if mask is None and outline is None and image is None:
-        raise ValueError("make_target needs a mask, an outline or an image")
-    if polarity not in _POLARITIES:
-        raise ValueError(f"polarity must be one of {sorted(_POLARITIES)}, got {polarity!r}")
-    cov = bin_mask = None
-    if mask is not None:
-        m = _numeric(np.asarray(mask), "mask")
-        _check_shape(m, size, "mask")
-        if m.dtype != bool and not np.all(np.isfinite(m)):
-            raise ValueError("mask contains NaN or infinite values")
-        if m.dtype == bool:
-            cov = m.astype(np.float32)
-        elif np.issubdtype(m.dtype, np.floating) and m.min() >= 0 and m.max() <= 1:
-            cov = m.astype(np.float32)
-        else:
-            cov = (m != 0).astype(np.float32)
-    pieces = None
-    if outline is not None:
-        pieces = F._polygon_pieces(outline)
-        if sum(len(p) for p in pieces) < 3 or any(len(p) < 3 for p in pieces):
-            raise ValueError("an outline needs at least 3 points per piece")
-        if cov is None:
-            cov = F.coverage_from_outline(pieces, size, supersample=4)
-            bin_mask = F.mask_from_outline(pieces, size)
-    img = None
-    if image is not None:
-        img = _numeric(np.asarray(image), "image")
-        _check_shape(img, size, "image")
-        img = img.astype(np.float32)
-        if not np.all(np.isfinite(img)):
-            raise ValueError("image contains NaN or infinite values")
-    roi_mask = _roi_mask(roi, size)
-    if open_sides is None:
-        # A segmentation may stop short of the border its ROI reaches: the bone may go on there.
-        sides = _touched_sides(cov) | (_touched_sides(roi_mask) if roi_mask is not None else set())
-    else:
-        sides = {open_sides} if isinstance(open_sides, str) else set(open_sides)
-        if not sides <= set(SIDES):
-            raise ValueError(f"open_sides must be among {SIDES}, got {sorted(sides - set(SIDES))}")
-    return _build(size, cov, bin_mask, pieces, img, roi_mask, polarity, sides)
-
-
-def _roi_mask(roi, size):
-    if roi is None:
-        return None
-    w, h = size
-    arr = np.asarray(roi)
-    if arr.shape == (4,) and arr.dtype != bool:
-        u0, v0, u1, v1 = (float(x) for x in arr)
-        m = np.zeros((h, w), bool)
-        c0, c1 = max(math.ceil(u0), 0), min(math.floor(u1), w - 1)
-        r0, r1 = max(math.ceil(v0), 0), min(math.floor(v1), h - 1)
-        if c1 >= c0 and r1 >= r0:
-            m[r0:r1 + 1, c0:c1 + 1] = True
-    else:
-        _check_shape(arr, size, "roi")
-        m = arr.astype(bool)
-    if not m.any():
-        raise ValueError(f"roi {roi if arr.shape == (4,) else 'mask'} contains no pixel of the {w}x{h} image")
-    return m
-
-
-def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides) -> ViewTarget:
-    w, h = size
-    contours, outline, tree, outline_1px, area_px, inert, support = (), np.zeros((0, 2)), None, np.zeros((0, 2)), 0.0, None, None
-    if cov is not None:
-        area_px = float(cov.sum(dtype=np.float64))
-        if not area_px > 0:
-            raise ValueError(
-                f"the target silhouette is empty in the {w}x{h} image: check the mask, or that the outline is in "
-                f"pixel coordinates (u = column, v = row) of this image")
-        if bin_mask is None:
-            bin_mask = cov >= _LEVEL
-        if pieces is None:
-            pieces = F.outline_contours(cov, _LEVEL)
-        contours = tuple(np.asarray(p, dtype=float) for p in pieces)
-        outline = np.concatenate(contours) if contours else np.zeros((0, 2))
-        fine = _inside_box(np.concatenate([F.resample_polyline(c, OUTLINE_STEP_PX) for c in contours]), size)
-        if len(fine) == 0:
-            raise ValueError("the target outline lies entirely on the image border or outside it")
-        tree = cKDTree(fine)
-        outline_1px = _inside_box(np.concatenate([F.resample_polyline(c, 1.0) for c in contours]), size)
-        p0 = np.concatenate(contours)
-        p1 = np.concatenate([np.roll(c, -1, axis=0) for c in contours])
-        keep = _in_box(p0, size) & _in_box(p1, size)
-        if np.any(keep):
-            inert = F.segment_inertia(p0[keep], p1[keep], normalise=True)
-        r0, r1, c0, c1 = F._nonzero_bbox(cov > 0)
-        support = (slice(r0, r1), slice(c0, c1))
-    intensity = None if img is None else _intensity(img, roi)
-    return ViewTarget(
-        image_size_px=size, coverage=cov, mask=bin_mask, contours=contours, outline=outline, tree=tree,
-        outline_1px=outline_1px, area_px=area_px, inertia=inert, image=img, roi=roi, polarity=polarity,
-        open_sides=frozenset(sides), _support=support, _intensity=intensity)
-
-
-def _oriented_polygon(contours, cov) -> np.ndarray:
-    """The closed outline pieces as edges (K, 2, 2), each piece turned to have the silhouette on its left.
-
-    Pieces are resampled every pixel at most (chords of an outline whose
-    radius of curvature is 10 px or more stray by 0.01 px or less).
-    """
-    from scipy.ndimage import map_coordinates
-
-    edges = []
-    for c in contours:
-        c = F.resample_polyline(c, 1.0)
-        e = np.stack([c, np.roll(c, -1, axis=0)], axis=1)
-        d = e[:, 1] - e[:, 0]
-        k = int(np.argmax(np.hypot(*d.T)))
-        left = e[k].mean(axis=0) + 0.5 * np.array([-d[k, 1], d[k, 0]]) / np.hypot(*d[k])
-        right = 2 * e[k].mean(axis=0) - left
-        covered = map_coordinates(cov, [[left[1], right[1]], [left[0], right[0]]], order=1, mode="constant")
-        edges.append(e if covered[0] > covered[1] else e[::-1, ::-1])
-    return np.concatenate(edges)
-
-
-def _in_box(p, size):
-    w, h = size
-    tol = 1e-9
-    return (p[:, 0] >= -tol) & (p[:, 0] <= w - 1 + tol) & (p[:, 1] >= -tol) & (p[:, 1] <= h - 1 + tol)
-
-
-def _inside_box(p, size):
-    return p[_in_box(p, size)]
-
-
-def _dot(a, b) -> float:
-    # not `a @ b`: a BLAS call, whose threads cost milliseconds on a busy machine
-    return float(np.multiply(a, b).sum())
-
-
-def _unit(x):
-    x = x.astype(np.float64) - x.mean(dtype=np.float64)
-    n = math.sqrt(_dot(x, x))
-    return x / n if n > 1e-12 * max(1.0, np.abs(x).max()) and n > 0 else None
-
-
-def _intensity(img, roi) -> _Intensity:
-    h, w = img.shape
-    if roi is None:
-        r0, r1, c0, c1, inner = 0, h, 0, w, None
-    else:
-        r0, r1, c0, c1 = F._nonzero_bbox(roi)
-        inner = roi[r0:r1, c0:c1]
-        inner = None if inner.all() else inner.copy()
-    box = (slice(r0, r1), slice(c0, c1))
-    g0, g1, gc0, gc1 = max(r0 - 1, 0), min(r1 + 1, h), max(c0 - 1, 0), min(c1 + 1, w)
-    grad_box = (slice(g0, g1), slice(gc0, gc1))
-    grad_inner = (slice(r0 - g0, r1 - g0), slice(c0 - gc0, c1 - gc0))
-    gu, gv = _sobel(img[grad_box])
-    pick = (lambda a: a.ravel()) if inner is None else (lambda a: a[inner])
-    return _Intensity(box, inner, grad_box, grad_inner, _unit(pick(img[box])),
-                      _unit(pick(gu[grad_inner])), _unit(pick(gv[grad_inner])))
-
-
-try:  # OpenCV's Sobel is several times faster than scipy's
-    import cv2
-
-    def _sobel(a):
-        a = np.ascontiguousarray(a, dtype=np.float32)
-        return (cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT_101),
-                cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT_101))
-except ImportError:  # pragma: no cover
-    from scipy import ndimage
-
-    def _sobel(a):
-        a = np.asarray(a, dtype=np.float32)
-        return ndimage.sobel(a, axis=1, mode="mirror"), ndimage.sobel(a, axis=0, mode="mirror")
+def _require(target: ViewTarget, objective: Objective) -> None:
+    if objective.needs == "silhouette" and not target.has_silhouette:
+        raise ValueError(f"objective {objective.name!r} needs a target mask or outline; "
+                         f"this target has only a grey image")
+    if objective.needs == "image" and target.intensity is None:
+        raise ValueError(f"objective {objective.name!r} needs a target grey image; give make_target(image=...)")
 
 
 # --------------------------------------------------------------------------
-# renders and the view test
+# renders and the view test, per render kind
 # --------------------------------------------------------------------------
-def _render(target: ViewTarget, arr, kind: str) -> np.ndarray:
-    a = _numeric(np.asarray(arr), kind)
-    _check_shape(a, target.image_size_px, f"the {kind} render")
-    return a
-
-
-def _need_silhouette(target: ViewTarget, name: str) -> None:
-    if not target.has_silhouette:
-        raise ValueError(f"objective {name!r} needs a target mask or outline; this target has only a grey image")
-
-
-@dataclass
-class _View:
-    ok: bool
-    above: np.ndarray | None = None
-    bbox: tuple | None = None
-
-
-def _view(target: ViewTarget, cov: np.ndarray) -> _View:
+def _see_coverage(target: ViewTarget, coverage, name: str) -> _Seen:
     """Whether the silhouette is non-empty and stays inside the view (on the closed sides)."""
+    cov = check_image(coverage, target.image_size_px, "the coverage render")
     if cov.dtype != bool and not math.isfinite(float(cov.sum(dtype=np.float64))):
         raise ValueError("the coverage render contains NaN or infinite values")
-    above = cov > _LEVEL
+
+    def away(_):
+        return 1.0 - _intersection(target, cov) / target.area_px
+
+    above = cov > OUTLINE_LEVEL
     bbox = F._nonzero_bbox(above)
-    if bbox is None:
-        return _View(False)
-    closed = set(SIDES) - target.open_sides
-    if closed:
-        edges = {"left": cov[:, 0], "right": cov[:, -1], "top": cov[0, :], "bottom": cov[-1, :]}
-        if any(edges[s].max() > _BORDER_EPS for s in closed):
-            return _View(False)
-    return _View(True, above, F._grow_bbox(bbox, cov.shape))
+    if bbox is None or target.leaves_view(cov, BORDER_COVERAGE):
+        return _Seen(cov, False, False, away)
+    return _Seen(cov, True, True, away, above, F._grow_bbox(bbox, cov.shape))
+
+
+def _see_path_length(target: ViewTarget, path_length, name: str) -> _Seen:
+    """Whether the render has bone in the ROI's box, and whether it stays inside the view."""
+    pl = check_image(path_length, target.image_size_px, "the path_length render")
+    if pl.dtype == bool:
+        pl = pl.astype(np.float32)
+    if not math.isfinite(float(pl.sum(dtype=np.float64))):
+        raise ValueError("the path_length render contains NaN or infinite values")
+    measurable = bool(np.any(pl[target.intensity.box] > _PATH_EPS_MM))
+    inside = measurable and not target.leaves_view(pl, _PATH_EPS_MM)
+    return _Seen(pl, measurable, inside, lambda fraction: fraction if math.isfinite(fraction) else 1.0)
+
+
+def _contour_segments(contour) -> np.ndarray:
+    segments = np.asarray(contour, dtype=float)
+    if segments.ndim != 3 or segments.shape[1:] != (2, 2):
+        raise ValueError(f"the contour render must have shape (K, 2, 2), got {segments.shape}")
+    return segments
+
+
+def _see_contour(target: ViewTarget, contour, name: str) -> _Seen:
+    """Whether there are contour edges and target outline points to compare."""
+    segments = _contour_segments(contour)
+    points = contour_points(target)
+    ok = len(segments) > 0 and len(points) > 0
+    return _Seen(segments, ok, ok, lambda _: 1.0, points=points)
+
+
+def _see_outline(target: ViewTarget, outline, name: str) -> _Seen:
+    """Whether the outline is non-empty and inside the image (beyond the outermost pixel centres by < 0.5 px)."""
+    if target.open_sides:
+        raise ValueError(f"objective {name!r} compares whole silhouettes, but the target touches the image's "
+                         f"{', '.join(sorted(target.open_sides))} side(s): use {name.removeprefix('contour_')!r}")
+    segments = np.asarray(outline, dtype=float)
+    if segments.ndim != 3 or segments.shape[1:] != (2, 2):
+        raise ValueError(f"the outline render must have shape (K, 2, 2), got {segments.shape}")
+    if not np.all(np.isfinite(segments)):
+        raise ValueError("the outline render contains NaN or infinite values")
+
+    def away(_):
+        inter = _outline_overlap(target, segments)[0] if len(segments) else 0.0
+        return 1.0 - inter / target.area_px
+
+    w, h = target.image_size_px
+    p = segments.reshape(-1, 2)
+    ok = len(p) > 0 and bool(np.all((p > -0.5) & (p < (w - 0.5, h - 0.5))))
+    return _Seen(segments, ok, ok, away)
+
+
+_SCREENS = {"coverage": _see_coverage, "path_length": _see_path_length, "contour": _see_contour,
+            "outline": _see_outline}
 
 
 def _intersection(target: ViewTarget, cov: np.ndarray) -> float:
     """Soft intersection ``I = sum(min(coverage, target coverage))``, pixels."""
-    sl = target._support
+    sl = target.support
     c = cov[sl]
     if c.dtype == bool:
         return float(target.coverage[sl][c].sum(dtype=np.float64))
     return float(np.minimum(c, target.coverage[sl]).sum(dtype=np.float64))
 
 
-def _penalty(target: ViewTarget, cov: np.ndarray, bound: float) -> float:
-    """``bound * (PENALTY_OFFSET + u)``, ``u = 1 - I / Ref``: see the module docstring."""
-    u = 1.0 - _intersection(target, cov) / target.area_px
-    return float(bound * (PENALTY_OFFSET + min(max(u, 0.0), 1.0)))
-
-
-def _finite(value: float, target: ViewTarget, cov: np.ndarray, bound: float) -> float:
-    """`value`, or the penalty should it not be finite (it always is for valid renders)."""
-    value = float(value)
-    return value if math.isfinite(value) else _penalty(target, cov, bound)
-
-
-def _distance_bound(target: ViewTarget) -> float:
+def _distance_bound(target: ViewTarget, **_) -> float:
     w, h = target.image_size_px
     return float(w * w + h * h)
 
@@ -532,12 +299,9 @@ def _distance_bound(target: ViewTarget) -> float:
 # --------------------------------------------------------------------------
 # outline distances (thesis eq. 11)
 # --------------------------------------------------------------------------
-def _render_points(cov, view: _View) -> np.ndarray:
-    r0, r1, c0, c1 = view.bbox
-    return F._crossings(cov[r0:r1, c0:c1], view.above[r0:r1, c0:c1], _LEVEL, c0, r0)
-
-
-LOSSES = ("squared", "huber", "truncated")
+def _render_points(seen: _Seen) -> np.ndarray:
+    r0, r1, c0, c1 = seen.bbox
+    return F._crossings(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
 
 
 def _robust(d2: np.ndarray, loss: str, scale_px: float) -> np.ndarray:
@@ -579,22 +343,24 @@ def distance(target: ViewTarget, coverage, loss: str = "squared", scale_px: floa
 
     over the q outline points ``P_i`` of the render (0.5 iso-line crossings,
     `drrreg.features.level_crossings`) inside the target's ROI, and the
-    target outline ``g_j`` resampled every `OUTLINE_STEP_PX` px, so ``d_i``
-    approximates the distance to the target curve.  ``rho`` is the identity
-    (the thesis) or a robust `loss` with `scale_px` (see `_robust`).  One view
-    of the thesis's sum over planes k.  Penalty bound ``w^2 + h^2``.
+    target outline ``g_j`` resampled every `drrreg.targets.OUTLINE_STEP_PX`
+    px, so ``d_i`` approximates the distance to the target curve.  ``rho`` is
+    the identity (the thesis) or a robust `loss` (one of `LOSSES`) with
+    `scale_px`: ``"huber"`` is ``d^2`` up to `scale_px`, then linear
+    ``2 s d - s^2``; ``"truncated"`` is ``min(d^2, s^2)``, so that an outline
+    piece farther than `scale_px` (overlap, a segmentation cut) pulls no
+    harder than any other.  One view of the thesis's sum over planes k.
+    Penalty bound ``w^2 + h^2``.
     """
-    _need_silhouette(target, "distance")
-    cov = _render(target, coverage, "coverage")
-    view = _view(target, cov)
-    bound = _distance_bound(target)
-    if not view.ok:
-        return _penalty(target, cov, bound)
-    pts = _in_roi(target, _render_points(cov, view))
+    return OBJECTIVES["distance"](target, coverage, loss=loss, scale_px=scale_px)
+
+
+def _distance(target: ViewTarget, seen: _Seen, loss: str, scale_px: float) -> float:
+    pts = _in_roi(target, _render_points(seen))
     if len(pts) == 0:
-        return _penalty(target, cov, bound)
+        return math.nan
     d, _ = target.tree.query(pts)
-    return _finite(np.mean(_robust(d * d, loss, scale_px)), target, cov, bound)
+    return np.mean(_robust(d * d, loss, scale_px))
 
 
 def symmetric_distance(target: ViewTarget, coverage) -> float:
@@ -610,20 +376,18 @@ def symmetric_distance(target: ViewTarget, coverage) -> float:
     that the render does not reach (a too small silhouette).  Penalty bound
     ``2 (w^2 + h^2)``.
     """
-    _need_silhouette(target, "symmetric_distance")
-    cov = _render(target, coverage, "coverage")
-    view = _view(target, cov)
-    bound = 2 * _distance_bound(target)
-    if not view.ok:
-        return _penalty(target, cov, bound)
-    r0, r1, c0, c1 = view.bbox
-    pts = _render_points(cov, view)
-    p0, p1 = F._segments(cov[r0:r1, c0:c1], view.above[r0:r1, c0:c1], _LEVEL, c0, r0)
+    return OBJECTIVES["symmetric_distance"](target, coverage)
+
+
+def _symmetric_distance(target: ViewTarget, seen: _Seen) -> float:
+    r0, r1, c0, c1 = seen.bbox
+    pts = _render_points(seen)
+    p0, p1 = F._segments(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
     if len(pts) == 0 or len(p0) == 0:
-        return _penalty(target, cov, bound)
+        return math.nan
     d, _ = target.tree.query(pts)
     back, _ = cKDTree(np.concatenate([pts, (p0 + p1) / 2])).query(target.outline_1px)
-    return _finite(np.mean(d * d) + np.mean(back * back), target, cov, bound)
+    return np.mean(d * d) + np.mean(back * back)
 
 
 def _nearest_segments(points, segments, piece_px: float = 2.0, k: int = 4):
@@ -663,16 +427,9 @@ def _nearest_segments(points, segments, piece_px: float = 2.0, k: int = 4):
     return d2, owner[piece], t0[piece] + t * (t1[piece] - t0[piece])
 
 
-def _contour_points(target: ViewTarget) -> np.ndarray:
-    """The target outline points that `contour_distance` compares: every 2 px, inside the ROI."""
+def contour_points(target: ViewTarget) -> np.ndarray:
+    """The target outline points (M, 2) that `contour_distance` compares: every 2 px, inside the ROI."""
     return _in_roi(target, target.outline_1px[::2])
-
-
-def _contour_segments(contour) -> np.ndarray:
-    segments = np.asarray(contour, dtype=float)
-    if segments.ndim != 3 or segments.shape[1:] != (2, 2):
-        raise ValueError(f"the contour render must have shape (K, 2, 2), got {segments.shape}")
-    return segments
 
 
 def contour_distance(target: ViewTarget, contour, loss: str = "squared", scale_px: float = 3.0) -> float:
@@ -683,24 +440,22 @@ def contour_distance(target: ViewTarget, contour, loss: str = "squared", scale_p
         J = (1 / r) sum_j rho(min_k dist(g_j, s_k)^2)
 
     over the target outline points ``g_j`` every 2 pixels (off the image
-    border, inside the ROI) and the projected contour edges ``s_k`` of the
-    mesh (exact point-to-segment distances); ``rho`` is the identity or a
-    robust `loss` (see `_robust`): target outline that the bone cannot
-    explain (a neighbouring bone's edge, a segmentation error) then pulls
-    no harder than `scale_px`.  The contour moves continuously with the pose, so J is smooth
-    at sub-pixel scale where rendered outlines are a staircase: it is the
-    objective of the local refinement.  Interior contour pieces can only
-    shorten distances, so the optimum is that of the outline.  An empty
-    contour gives the penalty ``3 (w^2 + h^2)``.
+    border, inside the ROI: `contour_points`) and the projected contour
+    edges ``s_k`` of the mesh (exact point-to-segment distances); ``rho`` is
+    the identity or a robust `loss` (see `distance`): target outline that
+    the bone cannot explain (a neighbouring bone's edge, a segmentation
+    error) then pulls no harder than `scale_px`.  The contour moves
+    continuously with the pose, so J is smooth at sub-pixel scale where
+    rendered outlines are a staircase: it is the objective of the local
+    refinement.  Interior contour pieces can only shorten distances, so the
+    optimum is that of the outline.  An empty contour gives the penalty
+    ``3 (w^2 + h^2)``.
     """
-    _need_silhouette(target, "contour_distance")
-    segments = _contour_segments(contour)
-    bound = _distance_bound(target)
-    points = _contour_points(target)
-    if len(segments) == 0 or len(points) == 0:
-        return float(bound * (PENALTY_OFFSET + 1.0))
-    value = float(_robust(_nearest_segments(points, segments)[0], loss, scale_px).mean())
-    return value if math.isfinite(value) else float(bound * (PENALTY_OFFSET + 1.0))
+    return OBJECTIVES["contour_distance"](target, contour, loss=loss, scale_px=scale_px)
+
+
+def _contour_distance(target: ViewTarget, seen: _Seen, loss: str, scale_px: float) -> float:
+    return float(_robust(_nearest_segments(seen.points, seen.data)[0], loss, scale_px).mean())
 
 
 def _robust_residual(d: np.ndarray, loss: str, scale_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -724,15 +479,16 @@ def contour_residuals(target: ViewTarget, contour, loss: str = "squared", scale_
         contour_distance = sum_j f_j^2,    f_j = psi(d_j) / sqrt(r)
 
     where ``d_j`` is the *signed* distance (px) from target outline point
-    ``g_j`` to the nearest contour edge ``[a_k, b_k]`` (the sign of the cross
-    product ``(b_k - a_k) x (g_j - a_k)``: the projected contour is oriented,
-    see `drrreg.contour`), so that ``f_j`` changes smoothly as the contour
-    crosses ``g_j``, and ``psi(d) = sign(d) sqrt(rho(d^2))`` with ``rho`` the
-    robust `loss` (see `contour_distance`).  The nearest point is
-    ``c_j = (1 - t_j) a_k + t_j b_k``, and ``df_j/dc_j`` is its derivative,
-    so that for contour edges whose ends move at ``da``, ``db``:
-    ``df_j = df_dc_j . ((1 - t_j) da + t_j db)`` (to first order; the nearest
-    point's sliding along the edge does not change the distance).
+    ``g_j`` (`contour_points`) to the nearest contour edge ``[a_k, b_k]``
+    (the sign of the cross product ``(b_k - a_k) x (g_j - a_k)``: the
+    projected contour is oriented, see `drrreg.contour`), so that ``f_j``
+    changes smoothly as the contour crosses ``g_j``, and
+    ``psi(d) = sign(d) sqrt(rho(d^2))`` with ``rho`` the robust `loss` (see
+    `contour_distance`).  The nearest point is ``c_j = (1 - t_j) a_k + t_j b_k``,
+    and ``df/dc_j`` is its derivative, so that for contour edges whose ends
+    move at ``da``, ``db``: ``df_j = df_dc_j . ((1 - t_j) da + t_j db)`` (to
+    first order; the nearest point's sliding along the edge does not change
+    the distance).
 
     Returns
     -------
@@ -751,9 +507,9 @@ def contour_residuals(target: ViewTarget, contour, loss: str = "squared", scale_
         As `contour_distance`; also when the contour is empty (nothing of
         the bone projects in front of the source).
     """
-    _need_silhouette(target, "contour_distance")
+    _require(target, OBJECTIVES["contour_distance"])
     segments = _contour_segments(contour)
-    points = _contour_points(target)
+    points = contour_points(target)
     if len(segments) == 0:
         raise ValueError("the contour render is empty: no residuals")
     if len(points) == 0:
@@ -777,11 +533,13 @@ def contour_residuals(target: ViewTarget, contour, loss: str = "squared", scale_
 # --------------------------------------------------------------------------
 # areas (thesis eq. 10) and overlaps
 # --------------------------------------------------------------------------
-def _areas(target: ViewTarget, coverage, name: str):
-    _need_silhouette(target, name)
-    cov = _render(target, coverage, "coverage")
-    view = _view(target, cov)
-    return cov, view
+def _area_bound(target: ViewTarget, normalise: bool) -> float:
+    ref = target.area_px
+    return 1.0 if normalise else ref * ref
+
+
+def _unit_bound(target: ViewTarget) -> float:
+    return 1.0
 
 
 def area(target: ViewTarget, coverage, normalise: bool = True) -> float:
@@ -799,13 +557,13 @@ def area(target: ViewTarget, coverage, normalise: bool = True) -> float:
     penalised (use ``iou`` or ``dice`` for that).  Penalty bound 1, or
     ``Ref^2`` when not normalised.
     """
-    cov, view = _areas(target, coverage, "area")
+    return OBJECTIVES["area"](target, coverage, normalise=normalise)
+
+
+def _area(target: ViewTarget, seen: _Seen, normalise: bool) -> float:
     ref = target.area_px
-    bound = 1.0 if normalise else ref * ref
-    if not view.ok:
-        return _penalty(target, cov, bound)
-    diff = _intersection(target, cov) - ref
-    return _finite((diff / ref) ** 2 if normalise else diff * diff, target, cov, bound)
+    diff = _intersection(target, seen.data) - ref
+    return (diff / ref) ** 2 if normalise else diff * diff
 
 
 def _coverage_sum(cov) -> float:
@@ -819,39 +577,28 @@ def iou_loss(target: ViewTarget, coverage) -> float:
     the render's coverage, ``t`` the target coverage, ``A = sum c``.
     Penalty bound 1.
     """
-    cov, view = _areas(target, coverage, "iou")
-    if not view.ok:
-        return _penalty(target, cov, 1.0)
-    inter = _intersection(target, cov)
-    union = _coverage_sum(cov) + target.area_px - inter
-    return _finite(1.0 - inter / union, target, cov, 1.0)
+    return OBJECTIVES["iou"](target, coverage)
+
+
+def _iou(target: ViewTarget, seen: _Seen) -> float:
+    inter = _intersection(target, seen.data)
+    union = _coverage_sum(seen.data) + target.area_px - inter
+    return 1.0 - inter / union
 
 
 def dice_loss(target: ViewTarget, coverage) -> float:
     """``1 - 2 I / (A + Ref)``: soft Dice loss, in [0, 1] (``I``, ``A`` as in `iou_loss`).  Penalty bound 1."""
-    cov, view = _areas(target, coverage, "dice")
-    if not view.ok:
-        return _penalty(target, cov, 1.0)
-    inter = _intersection(target, cov)
-    return _finite(1.0 - 2.0 * inter / (_coverage_sum(cov) + target.area_px), target, cov, 1.0)
+    return OBJECTIVES["dice"](target, coverage)
+
+
+def _dice(target: ViewTarget, seen: _Seen) -> float:
+    inter = _intersection(target, seen.data)
+    return 1.0 - 2.0 * inter / (_coverage_sum(seen.data) + target.area_px)
 
 
 # --------------------------------------------------------------------------
 # areas and moments of the exact outline (drrreg.contour.silhouette_outline)
 # --------------------------------------------------------------------------
-def _outline_render(target: ViewTarget, outline, name: str) -> np.ndarray:
-    _need_silhouette(target, name)
-    if target.open_sides:
-        raise ValueError(f"objective {name!r} compares whole silhouettes, but the target touches the image's "
-                         f"{', '.join(sorted(target.open_sides))} side(s): use {name.removeprefix('contour_')!r}")
-    segments = np.asarray(outline, dtype=float)
-    if segments.ndim != 3 or segments.shape[1:] != (2, 2):
-        raise ValueError(f"the outline render must have shape (K, 2, 2), got {segments.shape}")
-    if not np.all(np.isfinite(segments)):
-        raise ValueError("the outline render contains NaN or infinite values")
-    return segments
-
-
 def _cross_sum(segments) -> float:
     """``sum cross(a, b) / 2``: the area enclosed by closed oriented edges (Green's theorem), px^2."""
     a, b = segments[:, 0], segments[:, 1]
@@ -867,25 +614,12 @@ def _outline_overlap(target: ViewTarget, outline: np.ndarray) -> tuple[float, fl
     overlap's change by 1e-7 px times their perimeters), so that where the
     outlines share edges or vertices they cross properly.
     """
-    poly, rows = target._polygon
+    poly, rows = target.polygon
     moved = outline + _SHIFT
     render, own = cut_at_crossings(moved, poly)
     inter = (_cross_sum(render[rows.winding(render.mean(axis=1)) != 0])
              + _cross_sum(own[winding_number(own.mean(axis=1), moved) != 0]))
     return inter, _cross_sum(outline), _cross_sum(poly)
-
-
-def _outline_view(target: ViewTarget, outline: np.ndarray) -> bool:
-    """Whether the outline is non-empty and inside the image (beyond the outermost pixel centres by < 0.5 px)."""
-    w, h = target.image_size_px
-    p = outline.reshape(-1, 2)
-    return len(p) > 0 and bool(np.all((p > -0.5) & (p < (w - 0.5, h - 0.5))))
-
-
-def _outline_penalty(target, outline, bound) -> float:
-    inter = _outline_overlap(target, outline)[0] if len(outline) else 0.0
-    u = 1.0 - inter / target.area_px
-    return float(bound * (PENALTY_OFFSET + min(max(u, 0.0), 1.0)))
 
 
 def contour_area(target: ViewTarget, outline, normalise: bool = True) -> float:
@@ -896,23 +630,23 @@ def contour_area(target: ViewTarget, outline, normalise: bool = True) -> float:
     (whose area ``Ref`` it also uses), not a sum over pixels; penalties as
     `area`.  The target must not touch the image border.
     """
-    outline = _outline_render(target, outline, "contour_area")
-    ref = target.area_px
-    bound = 1.0 if normalise else ref * ref
-    if not _outline_view(target, outline):
-        return _outline_penalty(target, outline, bound)
-    inter, _, ref = _outline_overlap(target, outline)
+    return OBJECTIVES["contour_area"](target, outline, normalise=normalise)
+
+
+def _contour_area(target: ViewTarget, seen: _Seen, normalise: bool) -> float:
+    inter, _, ref = _outline_overlap(target, seen.data)
     diff = inter - ref
-    return float((diff / ref) ** 2 if normalise else diff * diff)
+    return (diff / ref) ** 2 if normalise else diff * diff
 
 
 def contour_iou(target: ViewTarget, outline) -> float:
     """`iou_loss` of the exact outline, ``1 - I / (A + Ref - I)`` (see `contour_area`); in [0, 1]."""
-    outline = _outline_render(target, outline, "contour_iou")
-    if not _outline_view(target, outline):
-        return _outline_penalty(target, outline, 1.0)
-    inter, render, ref = _outline_overlap(target, outline)
-    return float(1.0 - inter / (render + ref - inter))
+    return OBJECTIVES["contour_iou"](target, outline)
+
+
+def _contour_iou(target: ViewTarget, seen: _Seen) -> float:
+    inter, render, ref = _outline_overlap(target, seen.data)
+    return 1.0 - inter / (render + ref - inter)
 
 
 def contour_inertia(target: ViewTarget, outline, centroid_weight: float = 1.0) -> float:
@@ -922,10 +656,11 @@ def contour_inertia(target: ViewTarget, outline, centroid_weight: float = 1.0) -
     iso-line of rendered pixels, so the moments vary smoothly with the pose;
     penalties and bound as `inertia`.  The target must not touch the image border.
     """
-    outline = _outline_render(target, outline, "contour_inertia")
-    bound = _inertia_bound(target, centroid_weight)
-    if not _outline_view(target, outline):
-        return _outline_penalty(target, outline, bound)
+    return OBJECTIVES["contour_inertia"](target, outline, centroid_weight=centroid_weight)
+
+
+def _contour_inertia(target: ViewTarget, seen: _Seen, centroid_weight: float) -> float:
+    outline = seen.data
     return _inertia_value(target, F.segment_inertia(outline[:, 0], outline[:, 1], normalise=True), centroid_weight)
 
 
@@ -986,18 +721,15 @@ def inertia(target: ViewTarget, coverage, centroid_weight: float = 1.0) -> float
     + 2 + centroid_weight * (w^2 + h^2) / lambdaRef1`` with ``L = (w^2 + h^2) / 4``,
     the largest eigenvalue an outline inside the image can have.
     """
-    _need_silhouette(target, "inertia")
-    cov = _render(target, coverage, "coverage")
-    view = _view(target, cov)
-    bound = _inertia_bound(target, centroid_weight)
-    if not view.ok:
-        return _penalty(target, cov, bound)
-    r0, r1, c0, c1 = view.bbox
-    p0, p1 = F._segments(cov[r0:r1, c0:c1], view.above[r0:r1, c0:c1], _LEVEL, c0, r0)
+    return OBJECTIVES["inertia"](target, coverage, centroid_weight=centroid_weight)
+
+
+def _inertia(target: ViewTarget, seen: _Seen, centroid_weight: float) -> float:
+    r0, r1, c0, c1 = seen.bbox
+    p0, p1 = F._segments(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
     if len(p0) == 0:
-        return _penalty(target, cov, bound)
-    return _finite(_inertia_value(target, F.segment_inertia(p0, p1, normalise=True), centroid_weight),
-                   target, cov, bound)
+        return math.nan
+    return _inertia_value(target, F.segment_inertia(p0, p1, normalise=True), centroid_weight)
 
 
 def _inertia_bound(target: ViewTarget, centroid_weight: float) -> float:
@@ -1019,40 +751,21 @@ def _inertia_value(target: ViewTarget, current, centroid_weight: float) -> float
 # --------------------------------------------------------------------------
 # intensity objectives
 # --------------------------------------------------------------------------
-def _intensity_render(target: ViewTarget, path_length, name: str):
-    it = target._intensity
-    if it is None:
-        raise ValueError(f"objective {name!r} needs a target grey image; give make_target(image=...)")
-    pl = _render(target, path_length, "path_length")
-    if pl.dtype == bool:
-        pl = pl.astype(np.float32)
-    if not math.isfinite(float(pl.sum(dtype=np.float64))):
-        raise ValueError("the path_length render contains NaN or infinite values")
-    return it, pl
+def _dot(a, b) -> float:
+    # not `a @ b`: a BLAS call, whose threads cost milliseconds on a busy machine
+    return float(np.multiply(a, b).sum())
 
 
-def _leaves_view(target: ViewTarget, pl) -> bool:
-    closed = set(SIDES) - target.open_sides
-    if not closed:
-        return False
-    edges = {"left": pl[:, 0], "right": pl[:, -1], "top": pl[0, :], "bottom": pl[-1, :]}
-    return any(edges[s].max() > _PATH_EPS_MM for s in closed)
-
-
-def _correlation_loss(target, it, pl, signals) -> float:
-    """Shared tail of `ncc` and `gradient_correlation`: penalties and the [0, 2] loss."""
-    empty = not np.any(pl[it.box] > _PATH_EPS_MM)
+def _correlation_loss(signals) -> float:
+    """``1 - mean NCC`` of (unit reference, render samples) pairs, in [0, 2]; NaN if no render signal varies."""
     corr = []
     for ref, s in signals:
-        u = None if empty else _unit(s)
+        u = zero_mean_unit(s)
         corr.append(None if u is None else _dot(ref, u))
-    if empty or all(c is None for c in corr):
-        return 2.0 * (PENALTY_OFFSET + 1.0)
+    if all(c is None for c in corr):
+        return math.nan
     loss = 1.0 - sum(0.0 if c is None else c for c in corr) / len(corr)
-    loss = min(max(loss, 0.0), 2.0)
-    if _leaves_view(target, pl):
-        return 2.0 * (PENALTY_OFFSET + loss / 2.0)
-    return loss
+    return min(max(loss, 0.0), 2.0)
 
 
 def ncc(target: ViewTarget, path_length) -> float:
@@ -1069,12 +782,18 @@ def ncc(target: ViewTarget, path_length) -> float:
     Penalty (see the module docstring) when the render has no bone in the
     ROI (``2 * 3 = 6``) or leaves the view on a closed side.
     """
-    it, pl = _intensity_render(target, path_length, "ncc")
-    if it.image_n is None:
+    return OBJECTIVES["ncc"](target, path_length)
+
+
+def _ncc_bound(target: ViewTarget) -> float:
+    if target.intensity.image_n is None:
         raise ValueError("the target image is constant inside the ROI: ncc is undefined")
-    b = pl[it.box] * _POLARITIES[target.polarity]
-    b = b.ravel() if it.inner is None else b[it.inner]
-    return _correlation_loss(target, it, pl, [(it.image_n, b)])
+    return 2.0
+
+
+def _ncc(target: ViewTarget, seen: _Seen) -> float:
+    it = target.intensity
+    return _correlation_loss([(it.image_n, it.samples(seen.data[it.box] * target.path_length_sign))])
 
 
 def gradient_correlation(target: ViewTarget, path_length) -> float:
@@ -1090,43 +809,42 @@ def gradient_correlation(target: ViewTarget, path_length) -> float:
     gradient of the render with no variance counts as zero correlation.
     Penalties as `ncc`.
     """
-    it, pl = _intensity_render(target, path_length, "gradient_correlation")
-    if it.gu_n is None or it.gv_n is None:
+    return OBJECTIVES["gradient_correlation"](target, path_length)
+
+
+def _gradient_bound(target: ViewTarget) -> float:
+    if target.intensity.gu_n is None or target.intensity.gv_n is None:
         raise ValueError("the target image has no gradient along u or v inside the ROI: "
                          "gradient_correlation is undefined")
-    gu, gv = _sobel(pl[it.grad_box] * _POLARITIES[target.polarity])
-    gu, gv = gu[it.grad_inner], gv[it.grad_inner]
-    pick = (lambda a: a.ravel()) if it.inner is None else (lambda a: a[it.inner])
-    return _correlation_loss(target, it, pl, [(it.gu_n, pick(gu)), (it.gv_n, pick(gv))])
+    return 2.0
+
+
+def _gradient_correlation(target: ViewTarget, seen: _Seen) -> float:
+    it = target.intensity
+    gu, gv = sobel_gradients(seen.data[it.grad_box] * target.path_length_sign)
+    return _correlation_loss([(it.gu_n, it.samples(gu[it.grad_inner])), (it.gv_n, it.samples(gv[it.grad_inner]))])
 
 
 # --------------------------------------------------------------------------
 # registry and weighted sum
 # --------------------------------------------------------------------------
-OBJECTIVES = {
-    "distance": distance,
-    "symmetric_distance": symmetric_distance,
-    "contour_distance": contour_distance,
-    "area": area,
-    "iou": iou_loss,
-    "dice": dice_loss,
-    "inertia": inertia,
-    "contour_area": contour_area,
-    "contour_iou": contour_iou,
-    "contour_inertia": contour_inertia,
-    "ncc": ncc,
-    "gradient_correlation": gradient_correlation,
-}
-"""Objective name -> function ``f(target, render) -> float``."""
-
-RENDER_KIND = {name: {"ncc": "path_length", "gradient_correlation": "path_length", "contour_distance": "contour",
-                      "contour_area": "outline", "contour_iou": "outline", "contour_inertia": "outline"
-                      }.get(name, "coverage") for name in OBJECTIVES}
-"""Objective name -> the render it needs: ``"coverage"``, ``"path_length"``, ``"contour"`` or ``"outline"``."""
-
-for _name, _fn in OBJECTIVES.items():
-    _fn.kind = RENDER_KIND[_name]
-del _name, _fn
+OBJECTIVES = {o.name: o for o in (
+    Objective("distance", distance, "coverage", "silhouette", _distance_bound, _distance),
+    Objective("symmetric_distance", symmetric_distance, "coverage", "silhouette",
+              lambda target: 2 * _distance_bound(target), _symmetric_distance),
+    Objective("contour_distance", contour_distance, "contour", "silhouette", _distance_bound, _contour_distance),
+    Objective("area", area, "coverage", "silhouette", _area_bound, _area),
+    Objective("iou", iou_loss, "coverage", "silhouette", _unit_bound, _iou),
+    Objective("dice", dice_loss, "coverage", "silhouette", _unit_bound, _dice),
+    Objective("inertia", inertia, "coverage", "silhouette", _inertia_bound, _inertia),
+    Objective("contour_area", contour_area, "outline", "silhouette", _area_bound, _contour_area),
+    Objective("contour_iou", contour_iou, "outline", "silhouette", _unit_bound, _contour_iou),
+    Objective("contour_inertia", contour_inertia, "outline", "silhouette", _inertia_bound, _contour_inertia),
+    Objective("ncc", ncc, "path_length", "image", _ncc_bound, _ncc),
+    Objective("gradient_correlation", gradient_correlation, "path_length", "image", _gradient_bound,
+              _gradient_correlation),
+)}
+"""Objective name -> its `Objective` record."""
 
 
 def evaluate(weights: dict, targets: dict, renders: dict, options: dict | None = None):
@@ -1144,7 +862,7 @@ def evaluate(weights: dict, targets: dict, renders: dict, options: dict | None =
         View name -> target.  Every view of `targets` is evaluated.
     renders : dict[str, dict[str, ndarray]]
         View name -> ``{"coverage": ..., "path_length": ...}``, with at least
-        the kinds (`RENDER_KIND`) the weighted objectives need.
+        the kinds (`Objective.render_kind`) the weighted objectives need.
     options : dict[str, dict], optional
         Objective name -> keyword arguments, e.g. ``{"area": {"normalise": False}}``.
 
@@ -1177,14 +895,15 @@ def evaluate(weights: dict, targets: dict, renders: dict, options: dict | None =
     for name, wt in weights.items():
         if wt == 0:
             continue
-        fn, kind, kwargs = OBJECTIVES[name], RENDER_KIND[name], options.get(name, {})
+        objective, kwargs = OBJECTIVES[name], options.get(name, {})
+        kind = objective.render_kind
         per_term[name] = {}
         for view, target in targets.items():
             if view not in renders:
                 raise ValueError(f"no render for view {view!r} (renders have {sorted(renders)})")
             if kind not in renders[view]:
                 raise ValueError(f"the render of view {view!r} lacks {kind!r}, needed by {name!r}")
-            value = fn(target, renders[view][kind], **kwargs)
+            value = objective(target, renders[view][kind], **kwargs)
             per_term[name][view] = value
             total += float(wt) * value
     return float(total), per_term

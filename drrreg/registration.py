@@ -42,6 +42,7 @@ from .optimize import (
     minimize,
 )
 from .pose import check_rigid, pose_parameters, rigid
+from .targets import make_target
 
 __all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
            "points_jacobian",
@@ -295,7 +296,7 @@ class Problem:
         self.renderer, self.mesh, self.fluoroscopes, self.targets = renderer, mesh, fluoroscopes, targets
         self.weights, self.options = weights, options or {}
         self.initial, self.pivot = initial_world_from_mesh, pivot_mm
-        self.kinds = sorted({obj.RENDER_KIND[name] for name, w in weights.items() if w})
+        self.kinds = sorted({obj.OBJECTIVES[name].render_kind for name, w in weights.items() if w})
         self._coverage_kind = "coverage" if antialias else "silhouette"
         self._contour = contour_model(mesh) if {"contour", "outline"} & set(self.kinds) else None
         sizes = {f.image_size_px for f in fluoroscopes.values()}
@@ -359,7 +360,7 @@ class Problem:
             target = self.targets[name]
             segments, ends = projected_contour(self._contour, fluoro, pose, world_points=True)
             if len(segments) == 0:
-                count = len(obj._contour_points(target))
+                count = len(obj.contour_points(target))
                 penalty = obj.contour_distance(target, segments, **kwargs)
                 fs.append(np.full(count, math.sqrt(weight * penalty / max(count, 1))))
                 jacobians.append(np.zeros((count, len(x))))
@@ -496,7 +497,7 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
     fluoroscopes : dict[str, fluoroscope]
         The views.
     targets : dict[str, ViewTarget]
-        Per view, from `drrreg.objectives.make_target` (same names and image sizes).
+        Per view, from `drrreg.targets.make_target` (same names and image sizes).
     initial_world_from_mesh : (4, 4) array_like
         Centre of the search.
     pivot_mm : (3,) array_like, optional
@@ -675,11 +676,11 @@ def targets_from_scene(scene, polarity: str = "dark") -> dict:
         try:
             roi = None if view.roi is None else read_mask(view.roi)
             if view.mask is not None:
-                targets[name] = obj.make_target(size, mask=read_mask(view.mask), roi=roi)
+                targets[name] = make_target(size, mask=read_mask(view.mask), roi=roi)
             elif view.contour is not None:
-                targets[name] = obj.make_target(size, outline=read_outline_csv(view.contour), roi=roi)
+                targets[name] = make_target(size, outline=read_outline_csv(view.contour), roi=roi)
             elif view.image is not None:
-                targets[name] = obj.make_target(size, image=read_image(view.image), roi=roi, polarity=polarity)
+                targets[name] = make_target(size, image=read_image(view.image), roi=roi, polarity=polarity)
             else:
                 raise ValueError("no target: give 'image', 'mask' or 'contour'")
         except (OSError, ValueError) as exc:
@@ -697,7 +698,7 @@ def register_scene(scene, renderer=None, progress=None, **overrides) -> Registra
 
         scene = load_scene(scene)
     settings = settings_from_scene(scene.settings, str(scene.path), **overrides)
-    needs_image = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
+    needs_image = any(obj.OBJECTIVES[n].needs == "image" for n in {**settings.objective, **settings.refine_objective})
     targets = targets_from_scene(scene, polarity=scene.settings.get("polarity", "dark"))
     for name, target in targets.items():
         if target.has_silhouette is False and not needs_image:

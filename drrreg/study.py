@@ -514,7 +514,7 @@ class _Worker:
 
     def targets(self, case: Case):
         """(views, targets) of a case, made once per process."""
-        from .objectives import make_target
+        from .targets import make_target
         from .render import beer_lambert
 
         kind = OBJECTIVES[case.objective].target

@@ -397,7 +397,7 @@ def load_sequence(path) -> Sequence:
         raise SceneError(f"{where}: tracking.fallback_threshold: give it for the objective "
                          f"{settings.refine_objective} (the default {THRESHOLD_PER_VIEW} px^2 per view is for "
                          "contour_distance)")
-    intensity = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
+    intensity = any(obj.OBJECTIVES[n].needs == "image" for n in {**settings.objective, **settings.refine_objective})
     if frame_type == "image" and not intensity:
         raise SceneError(f"{where}: frame_type 'image' (grey frames) needs the intensity objectives ('ncc', "
                          "'gradient_correlation'); outline objectives need masks or contours")
@@ -473,7 +473,7 @@ def _read_frame_file(frame_type: str, path: Path):
 
 
 def _target(sequence: Sequence, view: str, data, roi):
-    from .objectives import make_target
+    from .targets import make_target
 
     size = sequence.fluoroscopes[view].image_size_px
     key = {"mask": "mask", "soft_mask": "mask", "contour": "outline", "image": "image"}[sequence.frame_type]

@@ -5,6 +5,7 @@ import pytest
 import trimesh
 
 from drrreg import objectives as O
+from drrreg.targets import make_target
 from drrreg.contour import (
     SegmentRows,
     contour_model,
@@ -66,7 +67,7 @@ def test_contour_bounds_the_rendered_silhouette(renderer, humerus):
     model = contour_model(humerus)
     for fluoro in VIEWS.values():
         mask = renderer.render(fluoro, humerus, pose, "silhouette")
-        target = O.make_target(fluoro.image_size_px, mask=mask)
+        target = make_target(fluoro.image_size_px, mask=mask)
         # the rendered outline lies on the contour to within the pixel staircase
         assert O.contour_distance(target, projected_contour(model, fluoro, pose)) < 0.15
 
@@ -96,7 +97,7 @@ def test_pixel_jacobian_matches_finite_differences(view):
 def square_target(size=64):
     mask = np.zeros((size, size), bool)
     mask[16:48, 16:48] = True
-    return O.make_target((size, size), mask=mask)
+    return make_target((size, size), mask=mask)
 
 
 def square_contour(shift=(0.0, 0.0), half=16.0, centre=31.5):
@@ -174,7 +175,7 @@ def test_silhouette_outline_drops_folds_and_hidden_edges_and_closes_around_the_s
         gaps = np.min(np.linalg.norm(outline[:, 1][:, None] - outline[None, :, 0], axis=2), axis=1)
         assert gaps.max() < 1e-6
         # it runs along the rendered silhouette's edge, and the contour's interior folds are gone
-        target = O.make_target(fluoro.image_size_px, mask=coverage)
+        target = make_target(fluoro.image_size_px, mask=coverage)
         assert O.contour_distance(target, outline) < 0.05
         assert len(outline) < len(cut_at_crossings(segments)[0])
         # the silhouette is on the left of every piece

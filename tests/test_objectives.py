@@ -1,4 +1,4 @@
-"""Tests of drrreg.objectives: each objective on anti-aliased synthetic silhouettes and DRRs."""
+"""Tests of drrreg.objectives and drrreg.targets: each objective on anti-aliased synthetic silhouettes and DRRs."""
 
 import math
 
@@ -7,11 +7,13 @@ import pytest
 
 from drrreg import features as F
 from drrreg import objectives as O
+from drrreg.render import KINDS
+from drrreg.targets import make_target
 
 SIZE = (128, 120)  # width, height
 CX, CY, A, B, THETA = 60.3, 62.8, 34.0, 19.0, 20.0  # target ellipse: centre, semi-axes (px), angle (deg)
-COVERAGE_OBJECTIVES = [n for n, k in O.RENDER_KIND.items() if k == "coverage"]
-INTENSITY_OBJECTIVES = [n for n, k in O.RENDER_KIND.items() if k == "path_length"]
+COVERAGE_OBJECTIVES = [n for n, o in O.OBJECTIVES.items() if o.render_kind == "coverage"]
+INTENSITY_OBJECTIVES = [n for n, o in O.OBJECTIVES.items() if o.render_kind == "path_length"]
 
 
 # --------------------------------------------------------------------------
@@ -59,15 +61,15 @@ def truth():
 @pytest.fixture(scope="module", params=["outline", "soft_mask", "bool_mask"])
 def target(request, truth):
     if request.param == "outline":
-        return O.make_target(SIZE, outline=ellipse_outline())
+        return make_target(SIZE, outline=ellipse_outline())
     if request.param == "soft_mask":
-        return O.make_target(SIZE, mask=truth)
-    return O.make_target(SIZE, mask=truth >= 0.5)
+        return make_target(SIZE, mask=truth)
+    return make_target(SIZE, mask=truth >= 0.5)
 
 
 @pytest.fixture(scope="module")
 def outline_target():
-    return O.make_target(SIZE, outline=ellipse_outline())
+    return make_target(SIZE, outline=ellipse_outline())
 
 
 SWEEPS = {
@@ -108,7 +110,7 @@ def test_area_thesis_form_and_normalisation(outline_target):
     assert O.area(t, cov) == pytest.approx(((inter - t.area_px) / t.area_px) ** 2)
     # scale free: the same relative motion of a twice larger image gives the same normalised value
     big_size = (SIZE[0] * 2, SIZE[1] * 2)
-    big_t = O.make_target(big_size, mask=ellipse_coverage(size=big_size, cx=2 * CX + 0.5, cy=2 * CY + 0.5, a=2 * A, b=2 * B))
+    big_t = make_target(big_size, mask=ellipse_coverage(size=big_size, cx=2 * CX + 0.5, cy=2 * CY + 0.5, a=2 * A, b=2 * B))
     big_cov = ellipse_coverage(du=12, size=big_size, cx=2 * CX + 0.5, cy=2 * CY + 0.5, a=2 * A, b=2 * B)
     assert O.area(big_t, big_cov) == pytest.approx(O.area(t, cov), rel=0.1)
 
@@ -211,7 +213,7 @@ def test_open_sides_follow_the_target():
     # a bone running out of the bottom of the image
     size = (100, 90)
     cov = ellipse_coverage(size=size, cx=50, cy=80, a=20, b=35, dtheta=70)
-    t = O.make_target(size, mask=cov)
+    t = make_target(size, mask=cov)
     assert t.open_sides == frozenset({"bottom"})
     moved = ellipse_coverage(du=2, size=size, cx=50, cy=80, a=20, b=35, dtheta=70)
     for name in COVERAGE_OBJECTIVES:
@@ -240,21 +242,21 @@ def drr():
 @pytest.mark.parametrize("name", INTENSITY_OBJECTIVES)
 def test_intensity_objectives(name, polarity, image_of, drr):
     fn = O.OBJECTIVES[name]
-    t = O.make_target(SIZE, image=image_of(drr), polarity=polarity)
+    t = make_target(SIZE, image=image_of(drr), polarity=polarity)
     values = [fn(t, ellipsoid_path_length(du=d)) for d in (0, 1, 2, 4, 8, 16)]
     assert values[0] < 1e-5
     assert np.all(np.diff(values) > 0), values
     assert all(0 <= v <= 2 for v in values)
     # the wrong polarity anti-correlates
     other = "bright" if polarity == "dark" else "dark"
-    assert fn(O.make_target(SIZE, image=image_of(drr), polarity=other), drr) > 1.99
+    assert fn(make_target(SIZE, image=image_of(drr), polarity=other), drr) > 1.99
     # empty render: finite penalty above any loss
     assert fn(t, np.zeros_like(drr)) > 2
 
 
 def test_ncc_of_attenuation_image_is_small(drr):
     image = 4000.0 * np.exp(-0.02 * drr)  # raw fluoroscopy: dark bone
-    t = O.make_target(SIZE, image=image, polarity="dark")
+    t = make_target(SIZE, image=image, polarity="dark")
     assert O.ncc(t, drr) < 0.02
     assert O.ncc(t, drr) < O.ncc(t, ellipsoid_path_length(du=3))
     assert O.gradient_correlation(t, drr) < 0.05
@@ -270,18 +272,18 @@ def test_roi_restricts_the_comparison(name, drr):
     roi_mask = np.zeros((SIZE[1], SIZE[0]), bool)
     roi_mask[:, :106] = True
     for roi in (box, roi_mask):
-        t = O.make_target(SIZE, image=spoilt, roi=roi)
+        t = make_target(SIZE, image=spoilt, roi=roi)
         assert fn(t, drr) < 1e-5
-    assert fn(O.make_target(SIZE, image=spoilt), drr) > 1e-3
+    assert fn(make_target(SIZE, image=spoilt), drr) > 1e-3
     # the render outside the ROI is ignored too
     changed = drr.copy()
     changed[:, 115:] = 7.0
-    t = O.make_target(SIZE, image=image, roi=box)
+    t = make_target(SIZE, image=image, roi=box)
     assert fn(t, changed) == pytest.approx(fn(t, drr), abs=1e-9)
 
 
 def test_intensity_penalty_with_a_silhouette_target(drr, truth):
-    t = O.make_target(SIZE, mask=truth, image=1000.0 - 5.0 * drr)
+    t = make_target(SIZE, mask=truth, image=1000.0 - 5.0 * drr)
     assert t.open_sides == frozenset()
     leaving = ellipsoid_path_length(du=-45)
     for name in INTENSITY_OBJECTIVES:
@@ -294,7 +296,7 @@ def test_intensity_penalty_with_a_silhouette_target(drr, truth):
 # pyramid
 # --------------------------------------------------------------------------
 def test_downsampled_target_is_consistent(drr):
-    t = O.make_target(SIZE, outline=ellipse_outline(), image=1000.0 - 5.0 * drr, roi=(10, 10, 117, 109))
+    t = make_target(SIZE, outline=ellipse_outline(), image=1000.0 - 5.0 * drr, roi=(10, 10, 117, 109))
     f = 2
     c = t.downsampled(f)
     assert c.image_size_px == (64, 60)
@@ -312,7 +314,7 @@ def test_downsampled_target_is_consistent(drr):
     assert coarse_d == pytest.approx(fine_d / f**2, rel=0.2)
     assert O.ncc(c, F.downsample_image(drr, f)) < 1e-3
     # odd sizes crop like fluoroscope.downsampled
-    odd = O.make_target((101, 77), mask=ellipse_coverage(size=(101, 77), cx=50, cy=38, a=20, b=12))
+    odd = make_target((101, 77), mask=ellipse_coverage(size=(101, 77), cx=50, cy=38, a=20, b=12))
     assert odd.downsampled(3).image_size_px == (33, 25)
     assert odd.downsampled(3).coverage.shape == (25, 33)
     with pytest.raises(ValueError):
@@ -322,19 +324,86 @@ def test_downsampled_target_is_consistent(drr):
 # --------------------------------------------------------------------------
 # evaluate and the registry
 # --------------------------------------------------------------------------
-def test_registry_kinds():
+PUBLIC = {"iou": "iou_loss", "dice": "dice_loss"}  # objective name -> public function, where they differ
+
+
+def test_registry_records_are_consistent():
     assert set(O.OBJECTIVES) == {"distance", "symmetric_distance", "contour_distance", "area", "iou", "dice",
                                  "inertia", "contour_area", "contour_iou", "contour_inertia", "ncc",
                                  "gradient_correlation"}
-    for name, fn in O.OBJECTIVES.items():
-        assert fn.kind == O.RENDER_KIND[name] in ("coverage", "path_length", "contour", "outline")
-    assert O.RENDER_KIND["contour_iou"] == "outline"
-    assert O.RENDER_KIND["ncc"] == "path_length" and O.RENDER_KIND["distance"] == "coverage"
-    assert O.RENDER_KIND["contour_distance"] == "contour"
+    for name, o in O.OBJECTIVES.items():
+        assert o.name == name
+        assert getattr(O, PUBLIC.get(name, name)) is o.function
+        assert o.render_kind in O.RENDER_KINDS
+        assert o.needs == ("image" if o.render_kind == "path_length" else "silhouette")
+    assert {o.render_kind for o in O.OBJECTIVES.values()} == set(O.RENDER_KINDS)
+    # images come from the renderer; contours and outlines from drrreg.contour
+    assert set(O.RENDER_KINDS) - {"contour", "outline"} <= set(KINDS)
+    assert O.OBJECTIVES["contour_iou"].render_kind == "outline"
+    assert O.OBJECTIVES["ncc"].render_kind == "path_length" and O.OBJECTIVES["distance"].render_kind == "coverage"
+    assert O.OBJECTIVES["contour_distance"].render_kind == "contour"
+    assert O.OBJECTIVES["area"].options == {"normalise": True}
+    assert O.OBJECTIVES["distance"].options == {"loss": "squared", "scale_px": 3.0}
+    assert O.OBJECTIVES["iou"].options == {}
+
+
+def _gradient_loss(image, path_length):
+    """1 - GC by scipy's Sobel (the 'mirror' border is OpenCV's BORDER_REFLECT_101)."""
+    from scipy import ndimage
+
+    corr = [np.corrcoef(ndimage.sobel(image.astype(np.float64), axis=a, mode="mirror").ravel(),
+                        ndimage.sobel(-path_length.astype(np.float64), axis=a, mode="mirror").ravel())[0, 1]
+            for a in (1, 0)]
+    return 1 - np.mean(corr)
+
+
+@pytest.fixture(scope="module")
+def penalty_cases(truth, drr, square_target):
+    """Render kind -> (target, renders inside the view, empty render, a render leaving the view, its u)."""
+    ellipse = make_target(SIZE, outline=ellipse_outline())
+    coverage_out = ellipse_coverage(du=-45)
+    image = 1000.0 - 5.0 * drr
+    grey = make_target(SIZE, mask=truth, image=image)
+    path_out = ellipsoid_path_length(du=-45)
+    square = square_outline(16.0, 16.0, 32.0)
+    return {
+        "coverage": (ellipse, [ellipse_coverage(**kw) for s in SWEEPS.values() for kw in s],
+                     np.zeros_like(truth), coverage_out,
+                     lambda name: 1 - np.minimum(coverage_out, ellipse.coverage).sum() / ellipse.area_px),
+        "path_length": (grey, [ellipsoid_path_length(du=d) for d in (0, 2, 8, -20)], np.zeros_like(drr), path_out,
+                        lambda name: (1 - np.corrcoef(image.ravel(), -path_out.ravel())[0, 1]) / 2 if name == "ncc"
+                        else _gradient_loss(image, path_out) / 2),
+        "outline": (square_target, [square_outline(16.0 + d, 16.0 - d / 2, 32.0 * s) for d in (0, 0.5, 3)
+                                    for s in (0.8, 1, 1.1)], np.zeros((0, 2, 2)),
+                    square_outline(-10.0, 16.0, 32.0), lambda name: 1 - 6 * 32 / 1024),  # overlap 6 x 32 px
+        "contour": (square_target, [square + [d, -d] for d in (0, 0.5, 3, 10)], np.zeros((0, 2, 2)), None, None),
+    }
+
+
+@pytest.mark.parametrize("name", list(O.OBJECTIVES))
+def test_every_objective_is_penalised_alike(name, penalty_cases):
+    objective = O.OBJECTIVES[name]
+    target, in_view, empty, leaving, u_of = penalty_cases[objective.render_kind]
+    bound = objective.bound(target, **objective.options)
+    assert math.isfinite(bound) and bound > 0
+    values = [objective.function(target, r) for r in in_view]
+    assert all(0 <= v < bound for v in values), (bound, values)
+    assert objective(target, empty) == objective.function(target, empty) == bound * (O.PENALTY_OFFSET + 1)
+    if leaving is not None:
+        u = u_of(name)
+        assert 0 < u < 1
+        assert objective(target, leaving) == pytest.approx(bound * (O.PENALTY_OFFSET + u), rel=1e-6)
+
+
+def test_objective_options_are_checked(outline_target, truth):
+    with pytest.raises(ValueError, match="no option.*'normalize'.*its options: normalise"):
+        O.OBJECTIVES["area"](outline_target, truth, normalize=False)
+    with pytest.raises(ValueError, match="'iou' has no option.*its options: none"):
+        O.evaluate({"iou": 1.0}, {"A": outline_target}, {"A": {"coverage": truth}}, {"iou": {"loss": "huber"}})
 
 
 def test_evaluate_weights_terms_and_views(drr, truth):
-    t = O.make_target(SIZE, mask=truth, image=1000.0 - 5.0 * drr)
+    t = make_target(SIZE, mask=truth, image=1000.0 - 5.0 * drr)
     targets = {"A": t, "B": t}
     renders = {"A": {"coverage": ellipse_coverage(du=2), "path_length": ellipsoid_path_length(du=2)},
                "B": {"coverage": ellipse_coverage(dtheta=5), "path_length": drr}}
@@ -361,35 +430,35 @@ def test_evaluate_weights_terms_and_views(drr, truth):
 # bad inputs
 # --------------------------------------------------------------------------
 def test_bad_inputs_raise_clear_errors(truth, drr):
-    t = O.make_target(SIZE, mask=truth)
+    t = make_target(SIZE, mask=truth)
     with pytest.raises(ValueError, match=r"shape \(120, 128\) is expected"):
         O.distance(t, np.zeros((64, 64)))
     with pytest.raises(ValueError, match="transposed"):
         O.iou_loss(t, np.zeros((128, 120)))
     with pytest.raises(ValueError, match="expected"):
-        O.make_target((100, 100), mask=truth)
+        make_target((100, 100), mask=truth)
     with pytest.raises(ValueError, match="transposed"):
-        O.make_target((120, 128), mask=truth)
+        make_target((120, 128), mask=truth)
     with pytest.raises(ValueError, match="NaN"):
         O.distance(t, np.full(truth.shape, np.nan, np.float32))
     with pytest.raises(ValueError, match="polarity"):
-        O.make_target(SIZE, image=drr, polarity="white")
+        make_target(SIZE, image=drr, polarity="white")
     with pytest.raises(ValueError, match="empty"):
-        O.make_target(SIZE, mask=np.zeros_like(truth))
+        make_target(SIZE, mask=np.zeros_like(truth))
     with pytest.raises(ValueError, match="empty"):
-        O.make_target(SIZE, outline=[(500, 500), (600, 500), (600, 600)])
+        make_target(SIZE, outline=[(500, 500), (600, 500), (600, 600)])
     with pytest.raises(ValueError, match="needs a mask"):
-        O.make_target(SIZE)
+        make_target(SIZE)
     with pytest.raises(ValueError, match="needs a target mask or outline"):
-        O.distance(O.make_target(SIZE, image=drr), truth)
+        O.distance(make_target(SIZE, image=drr), truth)
     with pytest.raises(ValueError, match="needs a target grey image"):
         O.ncc(t, drr)
     with pytest.raises(ValueError, match="constant"):
-        O.ncc(O.make_target(SIZE, image=np.ones_like(drr)), drr)
+        O.ncc(make_target(SIZE, image=np.ones_like(drr)), drr)
     with pytest.raises(ValueError, match="no pixel"):
-        O.make_target(SIZE, image=drr, roi=(500, 500, 600, 600))
+        make_target(SIZE, image=drr, roi=(500, 500, 600, 600))
     with pytest.raises(ValueError, match="open_sides"):
-        O.make_target(SIZE, mask=truth, open_sides=["up"])
+        make_target(SIZE, mask=truth, open_sides=["up"])
 
 
 def test_sides_the_roi_reaches_are_open():
@@ -402,9 +471,9 @@ def test_sides_the_roi_reaches_are_open():
     roi[10:, 15:50] = True
     image = np.where(bone, 0.3, 1.0).astype(np.float32)
     path = np.where(bone, 20.0, 0.0).astype(np.float32)
-    closed = O.make_target((64, 64), mask=seg, image=image)
+    closed = make_target((64, 64), mask=seg, image=image)
     assert O.distance(closed, bone.astype(np.float32)) > 1000  # a penalty: the render leaves the view
-    t = O.make_target((64, 64), mask=seg, image=image, roi=roi)
+    t = make_target((64, 64), mask=seg, image=image, roi=roi)
     assert "bottom" in t.open_sides
     assert O.distance(t, bone.astype(np.float32)) < 1.0
     assert O.gradient_correlation(t, path) < 0.1
@@ -422,7 +491,7 @@ def square_outline(lo_u, lo_v, side, pieces=8):
 
 @pytest.fixture(scope="module")
 def square_target():
-    return O.make_target((64, 64), outline=square_outline(16.0, 16.0, 32.0)[:, 0])
+    return make_target((64, 64), outline=square_outline(16.0, 16.0, 32.0)[:, 0])
 
 
 @pytest.mark.parametrize("du, dv", [(0.0, 0.0), (0.3, 0.0), (2.5, -1.25), (40.0, 0.0)])
@@ -441,7 +510,7 @@ def test_contour_inertia_is_zero_only_for_the_same_outline():
     rectangle = np.concatenate([square_outline(16.0, 16.0, 16.0), square_outline(32.0, 16.0, 16.0)])
     inner = np.all(np.isclose(rectangle[:, :, 0], 32.0), axis=1)  # the shared side, run both ways: drop it
     rectangle = rectangle[~inner]
-    target = O.make_target((64, 64), outline=np.array([[16, 16], [48, 16], [48, 32], [16, 32]], float))
+    target = make_target((64, 64), outline=np.array([[16, 16], [48, 16], [48, 32], [16, 32]], float))
     assert O.contour_inertia(target, rectangle) == pytest.approx(0.0, abs=1e-12)
     shifted = rectangle + [0.5, 0.0]
     assert O.contour_inertia(target, shifted) > 0
@@ -453,7 +522,7 @@ def test_contour_objectives_refuse_open_targets_and_bad_renders(square_target):
     mask = np.zeros((64, 64), bool)
     mask[10:, 20:40] = True  # runs out of the bottom of the image
     with pytest.raises(ValueError, match="touches the image's bottom side"):
-        O.contour_iou(O.make_target((64, 64), mask=mask), square_outline(20.0, 20.0, 10.0))
+        O.contour_iou(make_target((64, 64), mask=mask), square_outline(20.0, 20.0, 10.0))
     with pytest.raises(ValueError, match="shape"):
         O.contour_iou(square_target, np.zeros((5, 2)))
     with pytest.raises(ValueError, match="NaN"):
@@ -466,10 +535,14 @@ def test_contour_objectives_refuse_open_targets_and_bad_renders(square_target):
 def test_contour_distance_is_exact_beside_long_edges_and_crowded_pieces():
     # A point 0.02 px from the middle of a 20 px edge, with short edges 0.4 px away: the short edges'
     # middles are nearer than the long edge's nearest piece's middle, but the long edge is nearer.
-    target = O.make_target((64, 64), outline=np.array([[30.0, 20.0], [30.0, 40.0], [50.0, 40.0], [50.0, 20.0]]))
+    target = make_target((64, 64), outline=np.array([[30.0, 20.0], [30.0, 40.0], [50.0, 40.0], [50.0, 20.0]]))
     long_edge = np.array([[[30.02, 10.0], [30.02, 50.0]]])
     crowd = np.array([[[29.6, 29.0 + k * 0.5], [29.6, 29.5 + k * 0.5]] for k in range(4)])
     far = np.array([[[50.0, 10.0], [50.0, 50.0]], [[20.0, 20.0], [60.0, 20.0]], [[20.0, 40.0], [60.0, 40.0]]])
-    d2, index, t = O._nearest_segments(np.array([[30.0, 30.0]]), np.concatenate([crowd, long_edge, far]))
-    assert index[0] == 4 and d2[0] == pytest.approx(0.02 ** 2) and t[0] == pytest.approx(0.5)
+    contour = np.concatenate([crowd, long_edge, far])
+    points = O.contour_points(target)
+    j = int(np.argmin(np.hypot(*(points - [30.0, 30.0]).T)))
+    assert np.allclose(points[j], [30.0, 30.0])
+    f, index, t, _ = O.contour_residuals(target, contour)
+    assert index[j] == 4 and f[j] ** 2 * len(points) == pytest.approx(0.02 ** 2) and t[j] == pytest.approx(0.5)
     assert O.contour_distance(target, np.concatenate([crowd, long_edge, far])) < 0.02 ** 2 + 1e-12

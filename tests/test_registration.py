@@ -5,7 +5,7 @@ import pytest
 
 from drrreg.fluoroscope import biplane, orthographic_views
 from drrreg.mesh import levels_of_detail, mesh_centroid
-from drrreg.objectives import make_target
+from drrreg.targets import make_target
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.registration import (Problem, RegistrationSettings, points_jacobian, pose_from_x, register,
                                  settings_from_scene)
