@@ -2,7 +2,7 @@
 
 The stages, each a module that knows only those below it: `pose` ->
 `fluoroscope` -> `mesh` -> `render` (with `gl`, `raycast`, `contour`) ->
-`features` -> `objectives` -> `optimize` -> `registration` -> `scene`, `cli`.
+`features` -> `targets` -> `objectives` -> `optimize` -> `registration` -> `scene`, `cli`.
 
 >>> import drrreg
 >>> result = drrreg.register_scene("scene.json")   # doctest: +SKIP

@@ -93,6 +93,7 @@ from scipy.spatial import cKDTree
 
 from . import features as F
 from .contour import cut_at_crossings, cut_into_pieces, winding_number
+from .errors import InputError
 from .targets import (BORDER_COVERAGE, OUTLINE_LEVEL, ViewTarget, check_image, sobel_gradients,
                       zero_mean_unit)
 
@@ -103,6 +104,7 @@ __all__ = [
     "PENALTY_OFFSET",
     "LOSSES",
     "evaluate",
+    "check_objectives",
     "distance",
     "symmetric_distance",
     "contour_distance",
@@ -126,13 +128,12 @@ PENALTY_OFFSET = 2.0
 LOSSES = ("squared", "huber", "truncated")
 _PATH_EPS_MM = 1e-6  # path length above which a pixel counts as bone
 _SHIFT = np.array([1.234e-7, 2.718e-7])  # px, generic: off every line of the outlines' edges
-_NEEDS = ("silhouette", "image")
 
 
 # --------------------------------------------------------------------------
 # the record of one objective, and the penalty step they share
 # --------------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False)
 class _Seen:
     """A render checked against the target: what the metric and the penalty step need."""
 
@@ -187,11 +188,17 @@ class Objective:
         parameters = list(inspect.signature(self.function).parameters.values())[2:]
         return {p.name: p.default for p in parameters}
 
-    def __call__(self, target: ViewTarget, render, **options) -> float:
+    def check_options(self, options: dict) -> None:
+        """Raise `drrreg.errors.InputError` for keys of `options` that are not the objective's `options`."""
+        if options.keys() <= self.options.keys():
+            return
         unknown = sorted(set(options) - set(self.options))
-        if unknown:
-            raise ValueError(f"objective {self.name!r} has no option(s) {unknown}; its options: "
-                             f"{', '.join(self.options) or 'none'}")
+        raise InputError(f"objective {self.name!r} has no option(s) {unknown}; its options: "
+                         f"{', '.join(self.options) or 'none'}")
+
+    def __call__(self, target: ViewTarget, render, **options) -> float:
+        """The metric of `render`, or the penalty where it leaves the view: the one place penalties are applied."""
+        self.check_options(options)
         options = {**self.options, **options}
         _require(target, self)
         bound = float(self.bound(target, **options))
@@ -377,6 +384,10 @@ def symmetric_distance(target: ViewTarget, coverage) -> float:
     ``2 (w^2 + h^2)``.
     """
     return OBJECTIVES["symmetric_distance"](target, coverage)
+
+
+def _symmetric_bound(target: ViewTarget) -> float:
+    return 2 * _distance_bound(target)
 
 
 def _symmetric_distance(target: ViewTarget, seen: _Seen) -> float:
@@ -830,8 +841,8 @@ def _gradient_correlation(target: ViewTarget, seen: _Seen) -> float:
 # --------------------------------------------------------------------------
 OBJECTIVES = {o.name: o for o in (
     Objective("distance", distance, "coverage", "silhouette", _distance_bound, _distance),
-    Objective("symmetric_distance", symmetric_distance, "coverage", "silhouette",
-              lambda target: 2 * _distance_bound(target), _symmetric_distance),
+    Objective("symmetric_distance", symmetric_distance, "coverage", "silhouette", _symmetric_bound,
+              _symmetric_distance),
     Objective("contour_distance", contour_distance, "contour", "silhouette", _distance_bound, _contour_distance),
     Objective("area", area, "coverage", "silhouette", _area_bound, _area),
     Objective("iou", iou_loss, "coverage", "silhouette", _unit_bound, _iou),
@@ -845,6 +856,51 @@ OBJECTIVES = {o.name: o for o in (
               _gradient_correlation),
 )}
 """Objective name -> its `Objective` record."""
+
+
+def check_objectives(weights: dict, options: dict | None = None) -> None:
+    """Check objective weights and options against `OBJECTIVES` before anything is rendered.
+
+    Parameters
+    ----------
+    weights : dict[str, float]
+        Objective name -> weight.
+    options : dict[str, dict], optional
+        Objective name -> keyword options (`Objective.options`).
+
+    Raises
+    ------
+    drrreg.errors.InputError
+        Unknown objective names or options (the message lists the known
+        ones), or weights that are not finite numbers.
+
+    Examples
+    --------
+    >>> check_objectives({"distance": 1.0}, {"distance": {"loss": "huber"}})
+    >>> check_objectives({"distanse": 1.0})
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: unknown objective(s) ['distanse']; known objectives: distance, ...
+    """
+    unknown = sorted(set(weights) - set(OBJECTIVES))
+    if unknown:
+        raise InputError(f"unknown objective(s) {unknown}; known objectives: {', '.join(OBJECTIVES)}")
+    options = {} if options is None else options
+    if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
+        raise InputError(f"options must map objective names to keyword options, "
+                         f"e.g. {{'area': {{'normalise': False}}}}, got {options!r}")
+    unknown = sorted(set(options) - set(OBJECTIVES))
+    if unknown:
+        raise InputError(f"options for unknown objective(s) {unknown}; known objectives: {', '.join(OBJECTIVES)}")
+    for name, kwargs in options.items():
+        OBJECTIVES[name].check_options(kwargs)
+    for name, wt in weights.items():
+        try:
+            finite = math.isfinite(float(wt))
+        except (TypeError, ValueError):
+            finite = False
+        if not finite:
+            raise InputError(f"weight of {name!r} must be a finite number, got {wt!r}")
 
 
 def evaluate(weights: dict, targets: dict, renders: dict, options: dict | None = None):
@@ -875,19 +931,11 @@ def evaluate(weights: dict, targets: dict, renders: dict, options: dict | None =
     Raises
     ------
     ValueError
-        Unknown objective names (the message lists the known ones), non-finite
+        Unknown objective names or options (`check_objectives`), non-finite
         weights, or missing views or render kinds.
     """
-    unknown = sorted(set(weights) - set(OBJECTIVES))
-    if unknown:
-        raise ValueError(f"unknown objective(s) {unknown}; known objectives: {', '.join(OBJECTIVES)}")
+    check_objectives(weights, options)
     options = options or {}
-    unknown = sorted(set(options) - set(OBJECTIVES))
-    if unknown:
-        raise ValueError(f"options for unknown objective(s) {unknown}; known objectives: {', '.join(OBJECTIVES)}")
-    for name, wt in weights.items():
-        if not math.isfinite(float(wt)):
-            raise ValueError(f"weight of {name!r} must be finite, got {wt!r}")
     if not targets:
         raise ValueError("no target views to evaluate")
     total = 0.0

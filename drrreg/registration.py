@@ -161,10 +161,13 @@ class RegistrationSettings:
         if self.local_algorithm == LEAST_SQUARES and not contour_only:
             raise ValueError(f"local algorithm {LEAST_SQUARES!r} refines contour_distance alone; the refinement "
                              f"objective is {self.refine_objective}: choose an LN_ algorithm")
-        for name, weights in (("objective", self.objective), ("refine_objective", self.refine_objective)):
-            unknown = sorted(set(weights) - set(obj.OBJECTIVES))
-            if unknown:
-                raise ValueError(f"{name}: unknown objective(s) {unknown}: use {', '.join(obj.OBJECTIVES)}")
+        for name, weights, options in (("objective", self.objective, None),
+                                       ("refine_objective", self.refine_objective, None),
+                                       ("objective_options", {}, self.objective_options)):
+            try:
+                obj.check_objectives(weights, options)
+            except ValueError as exc:
+                raise type(exc)(f"{name}: {exc}") from None
         if self.global_algorithm is not None and self.global_algorithm not in GLOBAL_ALGORITHMS:
             raise ValueError(f"unknown global algorithm {self.global_algorithm!r}: use one of {', '.join(GLOBAL_ALGORITHMS)}")
         if self.local_algorithm is not None and self.local_algorithm not in LOCAL_ALGORITHMS:

@@ -7,6 +7,7 @@ import pytest
 
 from drrreg import features as F
 from drrreg import objectives as O
+from drrreg.errors import InputError
 from drrreg.render import KINDS
 from drrreg.targets import make_target
 
@@ -546,3 +547,17 @@ def test_contour_distance_is_exact_beside_long_edges_and_crowded_pieces():
     f, index, t, _ = O.contour_residuals(target, contour)
     assert index[j] == 4 and f[j] ** 2 * len(points) == pytest.approx(0.02 ** 2) and t[j] == pytest.approx(0.5)
     assert O.contour_distance(target, np.concatenate([crowd, long_edge, far])) < 0.02 ** 2 + 1e-12
+
+
+def test_check_objectives_names_what_to_fix():
+    O.check_objectives({"distance": 1.0, "ncc": 0.5}, {"distance": {"loss": "huber", "scale_px": 2.0}})
+    with pytest.raises(InputError, match=r"unknown objective\(s\) \['areas'\]; known objectives: distance"):
+        O.check_objectives({"areas": 1.0})
+    with pytest.raises(InputError, match="options for unknown objective"):
+        O.check_objectives({"area": 1.0}, {"areas": {}})
+    with pytest.raises(InputError, match=r"'contour_distance' has no option\(s\) \['scale'\]; its options: loss, sc"):
+        O.check_objectives({}, {"contour_distance": {"scale": 2.0}})
+    with pytest.raises(InputError, match="keyword options"):
+        O.check_objectives({}, {"area": False})
+    with pytest.raises(InputError, match="finite number"):
+        O.check_objectives({"iou": "one"})

@@ -122,6 +122,7 @@ def test_mismatched_targets_are_refused(renderer, case):
     ({"rotation_range_deg": 0}, "positive"),
     ({"translation_range_mm": [1, -1, 1]}, "positive"),
     ({"objective": {"areas": 1}}, "unknown objective"),
+    ({"objective_options": {"area": {"normalize": False}}}, "objective_options: objective 'area' has no option"),
     ({"global_algorithm": "GA"}, "unknown global algorithm"),
     ({"local_algorithm": "LN_FOO"}, "unknown local algorithm"),
     ({"global_algorithm": None, "local_algorithm": None}, "global or a local"),
