@@ -2,7 +2,7 @@
 
 The stages, each a module that knows only those below it: `pose` ->
 `fluoroscope` -> `mesh` -> `render` (with `gl`, `raycast`, `contour`) ->
-`features` -> `objectives` -> `optimize` -> `registration` -> `track`, `study`, `batch`, `cli`;
+`features` -> `targets` -> `objectives` -> `optimize` -> `registration` -> `track`, `study`, `batch`, `cli`;
 every file format in `drrreg.io`.
 
 >>> import drrreg

@@ -44,6 +44,7 @@ from .optimize import (
     minimize,
 )
 from .pose import check_rigid, pose_parameters, rigid
+from .targets import make_target
 
 __all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
            "points_jacobian",
@@ -162,10 +163,13 @@ class RegistrationSettings:
         if self.local_algorithm == LEAST_SQUARES and not contour_only:
             raise ValueError(f"local algorithm {LEAST_SQUARES!r} refines contour_distance alone; the refinement "
                              f"objective is {self.refine_objective}: choose an LN_ algorithm")
-        for name, weights in (("objective", self.objective), ("refine_objective", self.refine_objective)):
-            unknown = sorted(set(weights) - set(obj.OBJECTIVES))
-            if unknown:
-                raise ValueError(f"{name}: unknown objective(s) {unknown}: use {', '.join(obj.OBJECTIVES)}")
+        for name, weights, options in (("objective", self.objective, None),
+                                       ("refine_objective", self.refine_objective, None),
+                                       ("objective_options", {}, self.objective_options)):
+            try:
+                obj.check_objectives(weights, options)
+            except ValueError as exc:
+                raise type(exc)(f"{name}: {exc}") from None
         if self.global_algorithm is not None and self.global_algorithm not in GLOBAL_ALGORITHMS:
             raise ValueError(f"unknown global algorithm {self.global_algorithm!r}: use one of {', '.join(GLOBAL_ALGORITHMS)}")
         if self.local_algorithm is not None and self.local_algorithm not in LOCAL_ALGORITHMS:
@@ -270,7 +274,7 @@ class Problem:
         self.renderer, self.mesh, self.fluoroscopes, self.targets = renderer, mesh, fluoroscopes, targets
         self.weights, self.options = weights, options or {}
         self.initial, self.pivot = initial_world_from_mesh, pivot_mm
-        self.kinds = sorted({obj.RENDER_KIND[name] for name, w in weights.items() if w})
+        self.kinds = sorted({obj.OBJECTIVES[name].render_kind for name, w in weights.items() if w})
         self._coverage_kind = "coverage" if antialias else "silhouette"
         self._contour = contour_model(mesh) if {"contour", "outline"} & set(self.kinds) else None
         sizes = {f.image_size_px for f in fluoroscopes.values()}
@@ -334,7 +338,7 @@ class Problem:
             target = self.targets[name]
             segments, ends = projected_contour(self._contour, fluoro, pose, world_points=True)
             if len(segments) == 0:
-                count = len(obj._contour_points(target))
+                count = len(obj.contour_points(target))
                 penalty = obj.contour_distance(target, segments, **kwargs)
                 fs.append(np.full(count, math.sqrt(weight * penalty / max(count, 1))))
                 jacobians.append(np.zeros((count, len(x))))
@@ -471,7 +475,7 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
     fluoroscopes : dict[str, fluoroscope]
         The views.
     targets : dict[str, ViewTarget]
-        Per view, from `drrreg.objectives.make_target` (same names and image sizes).
+        Per view, from `drrreg.targets.make_target` (same names and image sizes).
     initial_world_from_mesh : (4, 4) array_like
         Centre of the search.
     pivot_mm : (3,) array_like, optional
@@ -648,7 +652,7 @@ def targets_from_scene(scene, polarity: str = "dark") -> dict:
             data = read_view_targets(view)
             if "image" in data:
                 data["polarity"] = polarity
-            targets[name] = obj.make_target(view.fluoroscope.image_size_px, **data)
+            targets[name] = make_target(view.fluoroscope.image_size_px, **data)
         except (OSError, ValueError) as exc:
             raise InputError(f"{scene.path}: view {name!r}: {exc}") from None
     return targets
@@ -660,7 +664,7 @@ def register_scene(scene, renderer=None, progress=None, **overrides) -> Registra
     Keyword overrides replace settings of the scene file (e.g. ``seed=3``).
     """
     settings = settings_from_options(scene.registration_options, str(scene.path), **overrides)
-    needs_image = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
+    needs_image = any(obj.OBJECTIVES[n].needs == "image" for n in {**settings.objective, **settings.refine_objective})
     targets = targets_from_scene(scene, polarity=scene.settings.get("polarity", "dark"))
     for name, target in targets.items():
         if target.has_silhouette is False and not needs_image:

@@ -222,7 +222,7 @@ def load_sequence(path) -> Sequence:
         raise SceneError(f"{where}: tracking.fallback_threshold: give it for the objective "
                          f"{settings.refine_objective} (the default {THRESHOLD_PER_VIEW} px^2 per view is for "
                          "contour_distance)")
-    intensity = any(obj.RENDER_KIND[n] == "path_length" for n in {**settings.objective, **settings.refine_objective})
+    intensity = any(obj.OBJECTIVES[n].needs == "image" for n in {**settings.objective, **settings.refine_objective})
     if file.frame_type == "image" and not intensity:
         raise SceneError(f"{where}: frame_type 'image' (grey frames) needs the intensity objectives ('ncc', "
                          "'gradient_correlation'); outline objectives need masks or contours")
@@ -293,7 +293,7 @@ def _read_frame_file(frame_type: str, path: Path) -> dict:
 
 
 def _target(sequence: Sequence, view: str, data: dict, roi):
-    from .objectives import make_target
+    from .targets import make_target
 
     return make_target(sequence.fluoroscopes[view].image_size_px, roi=roi, polarity=sequence.polarity, **data)
 

@@ -6,7 +6,7 @@ import pytest
 from drrreg.fluoroscope import biplane, orthographic_views
 from drrreg.io.scene import SceneError, registration_options
 from drrreg.mesh import levels_of_detail, mesh_centroid
-from drrreg.objectives import make_target
+from drrreg.targets import make_target
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.registration import (Problem, RegistrationSettings, points_jacobian, pose_from_x, register,
                                  settings_from_options)
@@ -123,6 +123,7 @@ def test_mismatched_targets_are_refused(renderer, case):
     ({"rotation_range_deg": 0}, "positive"),
     ({"translation_range_mm": [1, -1, 1]}, "positive"),
     ({"objective": {"areas": 1}}, "unknown objective"),
+    ({"objective_options": {"area": {"normalize": False}}}, "objective_options: objective 'area' has no option"),
     ({"global_algorithm": "GA"}, "unknown global algorithm"),
     ({"local_algorithm": "LN_FOO"}, "unknown local algorithm"),
     ({"global_algorithm": None, "local_algorithm": None}, "global or a local"),
