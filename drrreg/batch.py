@@ -1,113 +1,186 @@
 """Many registrations and trackings at once: a local process pool, or a Dask cluster.
 
-A manifest is a JSON list of scene files (registered as ``drrreg register``
-does) and sequence files (tracked as ``drrreg track`` does, see
-`drrreg.track`), relative to the manifest's folder::
+`run_batch` runs every entry of a manifest (`drrreg.io.manifest`: scene and
+sequence files): a scene is registered as ``drrreg register`` does, its result
+written to ``OUT/NAME.json``; a sequence is tracked as ``drrreg track`` does,
+its poses written to ``OUT/NAME.csv``.  ``OUT/batch.json`` lists every entry
+with its status, rewritten as each one finishes.  Rerunning resumes: scenes
+whose result exists are kept, sequences continue where they stopped.
 
-    ["case1/scene.json", "case2/scene.json", "walk/sequence.json"]
+`run_jobs` is the runner underneath, for any task (the study's registrations
+too).  Every worker makes its state (a renderer, a mesh and its targets) once
+and keeps it for its life:
 
-A file with a "bones" key is a sequence, any other a scene.  Each entry's
-output goes to ``OUT/NAME.json`` (a scene's result, as ``drrreg register``
-writes it) or ``OUT/NAME.csv`` (a sequence's poses), NAME being the entry's
-path relative to the manifest's folder without its suffix, folders joined by
-``__`` (``case1__scene.json``).  ``OUT/batch.json`` lists every entry with
-its status, rewritten as each one finishes.  Rerunning resumes: scenes whose
-result exists are kept, sequences continue where they stopped.
-
-Scheduler ``"local"``: a pool of spawned processes, each with one
-`drrreg.render.Renderer` made by its initializer.  Any other value is the
-address of a Dask scheduler (``dask.distributed.Client(address)``, e.g.
-``tcp://10.0.0.5:8786``); each worker thread makes one renderer on its first
-task and keeps it.  Workers must have drrreg installed, and see the manifest's
-files and OUT at the same paths (a shared file system), since they read the
-inputs and write the outputs themselves.
+- scheduler ``"local"``: a pool of spawned processes, each making its state in
+  its initializer.  Workers die with the process that started them, however
+  it ends (SIGKILL included): nothing keeps running, or writing, after it.
+- ``"inline"``: this process, one job after another (one state).
+- any other value is the address of a Dask scheduler
+  (``dask.distributed.Client(address)``, e.g. ``tcp://10.0.0.5:8786``); each
+  worker thread makes its state on its first task and keeps it.  Workers must
+  have drrreg installed, and see the input files and outputs at the same paths
+  (a shared file system), since they read the inputs and write the outputs
+  themselves.
 """
 
 from __future__ import annotations
 
-import json
+import ctypes
 import os
+import pickle
+import signal
+import socket
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
+from multiprocessing import get_context
 from pathlib import Path
 
-__all__ = ["Job", "read_manifest", "run_job", "run_batch", "worker_renderer"]
+from .errors import InputError
+from .io.files import write_json
+from .io.manifest import Job, read_manifest
+from .registration import register_scene
+from .track import FLAGS, load_sequence, track
+
+__all__ = ["run_jobs", "run_job", "run_batch"]
 
 _LOCAL = threading.local()
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-@dataclass(frozen=True)
-class Job:
-    """One manifest entry: absolute paths of its input and output, and its kind ("scene" or "sequence")."""
+def _worker_state(setup, setup_args: tuple):
+    """This thread's ``setup(*setup_args)``, made on first use and kept for the process's life."""
+    states = _LOCAL.__dict__.setdefault("states", {})
+    key = pickle.dumps((setup, setup_args))
+    if key not in states:
+        states[key] = setup(*setup_args)
+    return states[key]
 
-    path: str
-    kind: str
-    out: str
+
+def _call(task, setup, setup_args: tuple, job):
+    return task(_worker_state(setup, setup_args), job)
 
 
-def _kind(path: Path, where: str) -> str:
+def _watch_parent(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(0.5)
+    os._exit(1)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """End this process as soon as its parent has gone, however the parent ended."""
+    if sys.platform.startswith("linux"):
+        # the kernel sends SIGKILL when the parent's thread that started this process ends
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    else:
+        threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+    if os.getppid() != parent_pid:  # the parent ended before the signal was set up
+        os._exit(1)
+
+
+def _init_local(parent_pid: int, setup, setup_args: tuple) -> None:
+    _die_with_parent(parent_pid)
+    _worker_state(setup, setup_args)
+
+
+def _local(task, jobs, setup, setup_args, workers: int):
+    """(job, result or exception) as each job finishes in a pool of spawned processes."""
+    # spawn, not fork: a forked GL context is not usable in the child
+    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_local,
+                               initargs=(os.getpid(), setup, setup_args))
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{where}: cannot read {path}: {exc}") from None
-    if not isinstance(doc, dict):
-        raise ValueError(f"{where}: {path} is neither a scene nor a sequence file (not a JSON object)")
-    return "sequence" if "bones" in doc else "scene"
+        futures = {pool.submit(_call, task, setup, setup_args, job): job for job in jobs}
+        for future in as_completed(futures):
+            yield futures[future], future.exception() or future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
-def read_manifest(manifest, out_dir) -> list[Job]:
-    """The jobs of a manifest file.
+def _inline(task, jobs, state):
+    """(job, result or exception) of each job, run one after another in this process."""
+    for job in jobs:
+        try:
+            outcome = task(state, job)
+        except Exception as exc:  # reported to the caller, as a worker's failure is
+            outcome = exc
+        yield job, outcome
+
+
+def _dask(task, jobs, setup, setup_args, address: str):
+    """(job, result or exception) as each job finishes on the Dask cluster at `address`."""
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise InputError("a scheduler address needs Dask: pip install 'dask[distributed]' (or use --scheduler "
+                         "local)") from None
+    try:
+        client = Client(address, timeout=30)
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"cannot reach the Dask scheduler at {address!r}: {exc}") from None
+    with client:
+        futures = {client.submit(_call, task, setup, setup_args, job, pure=False): job for job in jobs}
+        for future in as_completed(futures):
+            yield futures[future], future.exception() or future.result()
+
+
+def run_jobs(task, jobs, setup, setup_args: tuple = (), scheduler: str = "local", workers: int | None = None,
+             state=None):
+    """Run ``task(state, job)`` for every job in workers that each keep one state.
+
+    Parameters
+    ----------
+    task : callable
+        ``task(state, job) -> result``; a module-level function (it is pickled).
+    jobs : sequence
+        Picklable job descriptions.
+    setup : callable
+        ``setup(*setup_args) -> state``: what a worker makes once and keeps
+        (a renderer, say); module-level, picklable arguments.
+    scheduler : str
+        "local" (spawned processes), "inline" (this process) or a Dask
+        scheduler address.
+    workers : int, optional
+        Processes of the local pool (default: the CPU count, at most the number of jobs).
+    state : optional
+        The state of "inline" (default: ``setup(*setup_args)``).
+
+    Returns
+    -------
+    iterator of (job, result or exception)
+        In the order jobs finish; a failed job yields its exception and the
+        others go on (a local worker that died yields
+        `concurrent.futures.process.BrokenProcessPool`).  Closing the iterator
+        early cancels the jobs not started.
 
     Raises
     ------
-    ValueError
-        If the manifest is not a JSON list of file paths, names a file twice
-        or a file that is missing or not a JSON object (naming the entry).
+    drrreg.errors.InputError
+        A bad number of workers, or a Dask scheduler that cannot be reached.
     """
-    manifest = Path(manifest).expanduser().resolve()
-    try:
-        entries = json.loads(manifest.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{manifest}: manifest not found") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{manifest}: not valid JSON: {exc}") from None
-    if not isinstance(entries, list) or not entries or not all(isinstance(e, str) and e for e in entries):
-        raise ValueError(f"{manifest}: a manifest is a non-empty JSON list of scene or sequence file paths, "
-                         'e.g. ["case1/scene.json", "walk/sequence.json"]')
-    out_dir = Path(out_dir).expanduser().resolve()
-    jobs, names = [], {}
-    for i, entry in enumerate(entries):
-        where = f"{manifest}: entry {i} ({entry!r})"
-        path = (manifest.parent / Path(entry).expanduser()).resolve()
-        if not path.is_file():
-            raise ValueError(f"{where}: file not found: {path}")
-        try:
-            rel = path.relative_to(manifest.parent)
-        except ValueError:
-            rel = path.relative_to(path.anchor)
-        name = "__".join(rel.with_suffix("").parts)
-        if name in names:
-            raise ValueError(f"{where}: the same file as entry {names[name]}; list each file once")
-        names[name] = i
-        kind = _kind(path, where)
-        jobs.append(Job(str(path), kind, str(out_dir / f"{name}{'.csv' if kind == 'sequence' else '.json'}")))
-    return jobs
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InputError(f"the number of local workers (--jobs) must be a whole number >= 1, got {workers!r}")
+    jobs = list(jobs)
+    if not jobs:
+        return _inline(task, jobs, state)  # nothing to run: no worker, no state
+    if scheduler == "local":
+        return _local(task, jobs, setup, setup_args, min(workers or os.cpu_count() or 1, len(jobs)))
+    if scheduler == "inline":
+        return _inline(task, jobs, setup(*setup_args) if state is None else state)
+    return _dask(task, jobs, setup, setup_args, scheduler)
 
 
-def worker_renderer(platform: str | None = None):
-    """This thread's `drrreg.render.Renderer`, made on first use and kept for the process's life."""
-    renderer = getattr(_LOCAL, "renderer", None)
-    if renderer is None:
-        from .render import Renderer
+def _renderer(platform: str | None):
+    from .render import Renderer  # GL: imported where used
 
-        renderer = _LOCAL.renderer = Renderer(platform)
-    return renderer
+    return Renderer(platform)
 
 
-def run_job(job: Job, platform: str | None = None) -> dict:
-    """Register a scene or track a sequence with this worker's renderer; writes the output file.
+def run_job(renderer, job: Job) -> dict:
+    """Register a scene or track a sequence with `renderer`; writes the output file.
 
     Returns
     -------
@@ -116,60 +189,19 @@ def run_job(job: Job, platform: str | None = None) -> dict:
         already there), ``seconds``, ``worker`` (host:pid) and a summary:
         objective and evaluations of a scene; frames and flags of a sequence.
     """
-    import socket
-
     start = time.perf_counter()
     info = {**asdict(job), "worker": f"{socket.gethostname()}:{os.getpid()}"}
     if job.kind == "scene":
         if Path(job.out).exists():
             return {**info, "status": "kept", "seconds": 0.0}
-        from .registration import register_scene
-        from .scene import write_json
-
-        result = register_scene(job.path, worker_renderer(platform))
+        result = register_scene(job.path, renderer)
         write_json(job.out, {"scene": job.path, **result.to_dict()})
         summary = {"objective": result.objective, "evaluations": result.evaluations}
     else:
-        from .track import FLAGS, load_sequence, track
-
-        result = track(load_sequence(job.path), job.out, worker_renderer(platform))
+        result = track(load_sequence(job.path), job.out, renderer)
         summary = {"frames": len({r["frame"] for r in result.rows}), "computed": result.computed,
                    **{flag: len(result.frames_with(flag)) for flag in FLAGS}}
     return {**info, "status": "done", "seconds": time.perf_counter() - start, **summary}
-
-
-def _init_worker(platform) -> None:
-    worker_renderer(platform)
-
-
-def _local(jobs, workers: int, platform):
-    """(job, result or exception) as each job finishes in a pool of spawned processes."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from multiprocessing import get_context
-
-    # spawn, not fork: a forked GL context is not usable in the child
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                             initargs=(platform,)) as pool:
-        futures = {pool.submit(run_job, job, platform): job for job in jobs}
-        for future in as_completed(futures):
-            yield futures[future], future.exception() or future.result()
-
-
-def _dask(jobs, address: str, platform):
-    """(job, result or exception) as each job finishes on the Dask cluster at `address`."""
-    try:
-        from dask.distributed import Client, as_completed
-    except ImportError:
-        raise ValueError("a scheduler address needs Dask: pip install 'dask[distributed]' (or use --scheduler "
-                         "local)") from None
-    try:
-        client = Client(address, timeout=30)
-    except (OSError, TimeoutError) as exc:
-        raise ValueError(f"cannot reach the Dask scheduler at {address!r}: {exc}") from None
-    with client:
-        futures = {client.submit(run_job, job, platform, pure=False): job for job in jobs}
-        for future in as_completed(futures):
-            yield futures[future], future.exception() or future.result()
 
 
 def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None = None, platform: str | None = None,
@@ -179,10 +211,11 @@ def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None =
     Parameters
     ----------
     manifest : path
+        See `drrreg.io.manifest`.
     out_dir : path
         Created; receives the outputs and ``batch.json``.
     scheduler : str
-        "local" or a Dask scheduler address.
+        "local" or a Dask scheduler address (see `run_jobs`).
     workers : int, optional
         Processes of the local pool (default: the CPU count, at most the number of jobs).
     platform : {"egl", "osmesa"}, optional
@@ -197,19 +230,11 @@ def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None =
         entries in manifest order, each with its status ("done", "kept" or
         "error" with the message).
     """
-    from .scene import write_json
-
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"the number of local workers (--jobs) must be a whole number >= 1, got {workers!r}")
     start = time.perf_counter()
     jobs = read_manifest(manifest, out_dir)
+    finished = run_jobs(run_job, jobs, _renderer, (platform,), scheduler, workers)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if scheduler == "local":
-        workers = min(workers or os.cpu_count() or 1, len(jobs))
-        finished = _local(jobs, workers, platform)
-    else:
-        finished = _dask(jobs, scheduler, platform)
     entries = {job.path: {**asdict(job), "status": "pending"} for job in jobs}
     summary = {"manifest": str(Path(manifest).resolve()), "scheduler": scheduler, "seconds": 0.0,
                "entries": list(entries.values())}

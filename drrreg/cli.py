@@ -251,7 +251,7 @@ def cmd_study(args) -> int:
     cases = thesis_cases(args.poses, args.ranges, args.objectives, args.planes, args.projection)
     settings = StudySettings() if args.size is None else StudySettings(image_size_px=args.size)
     result = run_study(args.out, cases, args.runs, args.mesh, settings, args.jobs, args.platform,
-                       progress=not args.quiet)
+                       progress=not args.quiet, scheduler=args.scheduler)
     selected = {(c.projection, c.planes, c.objective, c.range_deg_mm, c.pose) for c in cases}
     rows = [r for r in result.summary if (r["projection"], r["planes"], r["study_objective"],
                                           float(r["range_deg_mm"]), r["pose"]) in selected]
@@ -419,7 +419,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh", default=str(DATA_DIR / "humerus_phantom.stl"),
                    help="bone mesh, centred at its centroid (default: the bundled humerus phantom)")
     p.add_argument("--size", type=int, help="image size in pixels (default: 256; the field of view stays 420 mm)")
-    p.add_argument("--jobs", type=int, default=2, help="worker processes (default: %(default)s)")
+    p.add_argument("--jobs", type=int, default=2, help="local worker processes (default: %(default)s)")
+    p.add_argument("--scheduler", default="local",
+                   help="'local' (a process pool, default) or a Dask scheduler address such as tcp://host:8786 "
+                        "(workers need drrreg and the mesh at the same path)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     p.set_defaults(func=cmd_study)

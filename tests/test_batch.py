@@ -1,13 +1,23 @@
-"""Batches of scenes and sequences: the local process pool and a Dask cluster give the same results."""
+"""Batches of scenes and sequences: the local process pool and a Dask cluster give the same results; the runner's
+workers end with their parent."""
 
 import json
+import operator
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from drrreg.batch import read_manifest, run_batch
+import drrreg
+from drrreg.batch import run_batch, run_jobs
 from drrreg.cli import main
 from drrreg.fluoroscope import biplane
+from drrreg.io.manifest import read_manifest
 from drrreg.mesh import mesh_centroid
 from drrreg.pose import world_from_mesh
 from drrreg.synthetic import write_case
@@ -108,3 +118,75 @@ def test_bad_manifests_say_what_to_fix(manifest, tmp_path, content, fragment):
     with pytest.raises(ValueError, match="bad_manifest.json") as info:
         read_manifest(path, tmp_path)
     assert fragment in str(info.value)
+
+
+SLEEPER = """
+import os
+import time
+from pathlib import Path
+
+
+def setup():
+    return "state"
+
+
+def task(state, path):
+    Path(path).write_text(f"{os.getpid()} {state}")
+    time.sleep(120)
+"""
+
+PARENT = """
+import sys
+
+import sleeper
+from drrreg.batch import run_jobs
+
+if __name__ == "__main__":
+    for _ in run_jobs(sleeper.task, sys.argv[1:], sleeper.setup, workers=2):
+        pass
+"""
+
+
+def _running(pid: int) -> bool:
+    """Whether a process exists and has not ended (a zombie, not yet reaped, has ended)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads process states from /proc (Linux)")
+def test_local_workers_die_when_their_parent_is_killed(tmp_path):
+    (tmp_path / "sleeper.py").write_text(SLEEPER)
+    (tmp_path / "parent.py").write_text(PARENT)
+    pid_files = [tmp_path / f"worker{i}.txt" for i in range(2)]
+    root = str(Path(drrreg.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), root])}
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "parent.py"), *map(str, pid_files)], env=env)
+    workers = []
+    try:
+        deadline = time.monotonic() + 120
+        while not all(p.exists() and p.read_text().endswith("state") for p in pid_files):
+            assert parent.poll() is None, "the parent ended before its workers started"
+            assert time.monotonic() < deadline, "the workers did not start"
+            time.sleep(0.2)
+        workers = [int(p.read_text().split()[0]) for p in pid_files]
+        assert len(set(workers)) == 2 and all(map(_running, workers))  # each sleeping in its own process
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        deadline = time.monotonic() + 10
+        while any(map(_running, workers)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [pid for pid in workers if _running(pid)], "workers outlived their killed parent"
+    finally:
+        parent.kill()
+        for pid in workers:
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_inline_jobs_share_one_state_and_a_failure_does_not_stop_the_others():
+    outcomes = list(run_jobs(operator.truediv, [3, 0, 4], float, (12,), "inline"))  # state: float(12)
+    assert [job for job, _ in outcomes] == [3, 0, 4]
+    assert outcomes[0][1] == 4.0 and isinstance(outcomes[1][1], ZeroDivisionError) and outcomes[2][1] == 3.0

@@ -66,7 +66,7 @@ def test_tiny_study_writes_runs_errors_report_and_figures(tiny):
 
 def test_runs_record_every_attempt(tiny):
     for run in study.read_runs(tiny[0] / "runs.csv"):
-        attempts = study._attempts(run["attempts"])
+        attempts = study.parse_attempts(run["attempts"])
         assert len(attempts) == run["restarts"] + 1
         value, x = min(attempts, key=lambda a: a[0])
         assert value == pytest.approx(run["objective_value"], rel=1e-5)
@@ -76,23 +76,23 @@ def test_runs_record_every_attempt(tiny):
 
 def test_attempts_in_other_minima_are_tabled_and_profiled(tiny, renderer, tmp_path):
     runs = study.read_runs(tiny[0] / "runs.csv")
-    assert study._minima_lines(runs) == []
-    assert study._ambiguity_figure(tmp_path / "none.png", runs, TINY, study.DEFAULT_MESH, renderer) is None
+    assert study.minima_lines(runs) == []
+    assert study.ambiguity_figure(tmp_path / "none.png", runs, TINY, study.DEFAULT_MESH, renderer) is None
     # a restart that left a minimum 8 deg away, with 100 times the objective
-    value = study._attempts(runs[0]["attempts"])[0][0]
+    value = study.parse_attempts(runs[0]["attempts"])[0][0]
     runs[0] = {**runs[0], "restarts": 1, "attempts": f"{100 * value:.6g}:8,0,0,0,0,0 {runs[0]['attempts']}"}
-    _header, _rule, row = study._minima_lines(runs)
+    _header, _rule, row = study.minima_lines(runs)
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[:8] == ["distances (distance)", "dual", "orthographic", "±5", "2", "3", "1", f"{100 * value:.3g}"]
     assert cells[-1] == "0"  # no run ended there
-    path = study._ambiguity_figure(tmp_path / "ambiguity.png", runs, TINY, study.DEFAULT_MESH, renderer)
+    path = study.ambiguity_figure(tmp_path / "ambiguity.png", runs, TINY, study.DEFAULT_MESH, renderer)
     assert path.stat().st_size > 1000
 
 
 def test_orthographic_depth_is_compared_with_a_uniform_draw_and_the_bounds():
     runs = [{"planes": "single", "projection": "orthographic", "range_deg_mm": 5.0, "objective": "distance",
              "e_y_mm": y} for y in (5.0, -5.0, 1.0, -2.0)]
-    (line,) = study._uniform_check(runs)
+    (line,) = study.uniform_check(runs)
     assert "mean |Δy| over 4 runs = 3.25 mm" in line and "R/2 = 2.50" in line
     assert "50% of the runs end on a bound" in line and "gives 3.75 mm" in line  # 0.5 * 5 + 0.5 * 2.5
 
@@ -103,7 +103,7 @@ def test_rerun_computes_nothing(copy_of_tiny, renderer, monkeypatch):
     def fail(*args):
         raise AssertionError("a finished run was computed again")
 
-    monkeypatch.setattr(study._Worker, "run", fail)
+    monkeypatch.setattr(study.StudyWorker, "run", fail)
     result = study.run_study(copy_of_tiny, study.thesis_cases(**CASES), runs=2, settings=TINY, jobs=1,
                              renderer=renderer, progress=False)
     assert (result.computed, result.skipped) == (0, 2)
@@ -116,13 +116,13 @@ def test_interrupted_study_computes_only_the_missing_runs(copy_of_tiny, renderer
     header, first, _ = path.read_text().splitlines(keepends=True)
     path.write_text(header + first)  # as if stopped after the first run
     seeds = []
-    real = study._Worker.run
+    real = study.StudyWorker.run
 
     def counted(self, case, seed):
         seeds.append(seed)
         return real(self, case, seed)
 
-    monkeypatch.setattr(study._Worker, "run", counted)
+    monkeypatch.setattr(study.StudyWorker, "run", counted)
     result = study.run_study(copy_of_tiny, study.thesis_cases(**CASES), runs=2, settings=TINY, jobs=1,
                              renderer=renderer, progress=False)
     assert seeds == [1] and (result.computed, result.skipped) == (1, 1)
