@@ -21,11 +21,16 @@ and keeps it for its life:
   have drrreg installed, and see the input files and outputs at the same paths
   (a shared file system), since they read the inputs and write the outputs
   themselves.
+
+`lock_folder` keeps a second run (of either) out of an output folder while one
+writes into it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import fcntl
 import os
 import pickle
 import signal
@@ -38,13 +43,13 @@ from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, OutputError
 from .io.files import write_json
 from .io.manifest import Job, read_manifest
 from .registration import register_scene
 from .track import FLAGS, load_sequence, track
 
-__all__ = ["run_jobs", "run_job", "run_batch"]
+__all__ = ["run_jobs", "run_job", "run_batch", "lock_folder"]
 
 _LOCAL = threading.local()
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -173,6 +178,41 @@ def run_jobs(task, jobs, setup, setup_args: tuple = (), scheduler: str = "local"
     return _dask(task, jobs, setup, setup_args, scheduler)
 
 
+@contextlib.contextmanager
+def lock_folder(folder):
+    """Hold an exclusive lock on an output folder (created) while a run writes into it.
+
+    The lock ends with the process, however it ends: a killed run leaves none.
+
+    Raises
+    ------
+    drrreg.errors.OutputError
+        If another run holds the folder.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> with lock_folder(tempfile.mkdtemp()) as folder:  # doctest: +ELLIPSIS
+    ...     with lock_folder(folder):
+    ...         pass
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.OutputError: ...: another drrreg run is writing into this folder; ...
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder, os.O_RDONLY)  # not inherited by the workers
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise OutputError(f"{folder}: another drrreg run is writing into this folder; wait for it to end or "
+                              "choose another output folder") from None
+        yield folder
+    finally:
+        os.close(fd)
+
+
 def _renderer(platform: str | None):
     from .render import Renderer  # GL: imported where used
 
@@ -213,7 +253,7 @@ def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None =
     manifest : path
         See `drrreg.io.manifest`.
     out_dir : path
-        Created; receives the outputs and ``batch.json``.
+        Created; receives the outputs and ``batch.json``; locked (`lock_folder`) while the batch runs.
     scheduler : str
         "local" or a Dask scheduler address (see `run_jobs`).
     workers : int, optional
@@ -229,23 +269,29 @@ def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None =
         What ``batch.json`` holds: manifest, scheduler, seconds and the
         entries in manifest order, each with its status ("done", "kept" or
         "error" with the message).
+
+    Raises
+    ------
+    drrreg.errors.InputError
+        A bad manifest or number of workers.
+    drrreg.errors.OutputError
+        Another run is writing into `out_dir`.
     """
     start = time.perf_counter()
     jobs = read_manifest(manifest, out_dir)
     finished = run_jobs(run_job, jobs, _renderer, (platform,), scheduler, workers)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    entries = {job.path: {**asdict(job), "status": "pending"} for job in jobs}
-    summary = {"manifest": str(Path(manifest).resolve()), "scheduler": scheduler, "seconds": 0.0,
-               "entries": list(entries.values())}
-    write_json(out / "batch.json", summary)
-    for job, outcome in finished:
-        if isinstance(outcome, BaseException):
-            print(f"drrreg: error: {job.path}: {outcome}", file=sys.stderr)
-            outcome = {**asdict(job), "status": "error", "error": f"{type(outcome).__name__}: {outcome}"}
-        entries[job.path] = outcome
-        summary.update(entries=list(entries.values()), seconds=time.perf_counter() - start)
+    with lock_folder(out_dir) as out:
+        entries = {job.path: {**asdict(job), "status": "pending"} for job in jobs}
+        summary = {"manifest": str(Path(manifest).resolve()), "scheduler": scheduler, "seconds": 0.0,
+                   "entries": list(entries.values())}
         write_json(out / "batch.json", summary)
-        if progress is not None:
-            progress(outcome)
+        for job, outcome in finished:
+            if isinstance(outcome, BaseException):
+                print(f"drrreg: error: {job.path}: {outcome}", file=sys.stderr)
+                outcome = {**asdict(job), "status": "error", "error": f"{type(outcome).__name__}: {outcome}"}
+            entries[job.path] = outcome
+            summary.update(entries=list(entries.values()), seconds=time.perf_counter() - start)
+            write_json(out / "batch.json", summary)
+            if progress is not None:
+                progress(outcome)
     return summary

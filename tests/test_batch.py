@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 import drrreg
-from drrreg.batch import run_batch, run_jobs
+from drrreg.batch import lock_folder, run_batch, run_jobs
 from drrreg.cli import main
+from drrreg.errors import OutputError
 from drrreg.fluoroscope import biplane
 from drrreg.io.manifest import read_manifest
 from drrreg.mesh import mesh_centroid
@@ -190,3 +191,13 @@ def test_inline_jobs_share_one_state_and_a_failure_does_not_stop_the_others():
     outcomes = list(run_jobs(operator.truediv, [3, 0, 4], float, (12,), "inline"))  # state: float(12)
     assert [job for job, _ in outcomes] == [3, 0, 4]
     assert outcomes[0][1] == 4.0 and isinstance(outcomes[1][1], ZeroDivisionError) and outcomes[2][1] == 3.0
+
+
+def test_a_second_batch_into_a_folder_in_use_is_refused_before_any_work(manifest, tmp_path, capsys):
+    out = tmp_path / "out"
+    with lock_folder(out):
+        assert main(["batch", str(manifest), "--out", str(out), "--quiet"]) == 2
+        assert "another drrreg run is writing into this folder" in capsys.readouterr().err
+        assert list(out.iterdir()) == []
+    with lock_folder(out):  # released with the run that held it
+        pass

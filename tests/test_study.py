@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from drrreg import study
+from drrreg.batch import lock_folder
 from drrreg.cli import main
+from drrreg.errors import OutputError
 from drrreg.pose import angles_from_rotation, rotation_from_angles
 
 TINY = study.StudySettings(image_size_px=128, model_faces=1500, target_supersample=4,
@@ -171,6 +173,14 @@ def test_bad_number_in_runs_csv_names_the_line(copy_of_tiny, renderer):
     path.write_text("".join(lines[:2]) + ",".join(fields))
     with pytest.raises(ValueError, match=r"runs.csv, line 3: bad number"):
         study.read_runs(path)
+
+
+def test_a_second_study_in_a_folder_in_use_is_refused(copy_of_tiny, renderer):
+    before = (copy_of_tiny / "runs.csv").read_bytes()
+    with lock_folder(copy_of_tiny), pytest.raises(OutputError, match="another drrreg run"):
+        study.run_study(copy_of_tiny, study.thesis_cases(**CASES), runs=3, settings=TINY, jobs=1,
+                        renderer=renderer, progress=False)
+    assert (copy_of_tiny / "runs.csv").read_bytes() == before
 
 
 def test_runs_of_other_settings_are_refused(copy_of_tiny, renderer):

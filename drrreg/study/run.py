@@ -8,7 +8,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..batch import run_jobs
+from ..batch import lock_folder, run_jobs
 from ..errors import InputError
 from .protocol import DEFAULT_MESH, Case, StudySettings, StudyWorker, read_thesis_poses, run_case, study_mesh
 from .report import write_report
@@ -48,7 +48,7 @@ def run_study(out, cases: list[Case], runs: int = 20, mesh_path=DEFAULT_MESH, se
     Parameters
     ----------
     out : path
-        Output folder (created).
+        Output folder (created; locked while the study runs).
     cases : list of Case
         From `thesis_cases`.
     runs : int
@@ -79,20 +79,26 @@ def run_study(out, cases: list[Case], runs: int = 20, mesh_path=DEFAULT_MESH, se
     drrreg.errors.InputError
         Bad arguments, or a ``runs.csv`` that is malformed or was made with
         other settings or another mesh.
+    drrreg.errors.OutputError
+        Another study is running in `out` (`drrreg.batch.lock_folder`).
     ChildProcessError
         A worker process died (the finished runs are kept).
     """
-    from tqdm import tqdm
-
-    from ..render import Renderer  # GL: imported where used
-
     if int(runs) != runs or runs < 1:
         raise InputError(f"runs must be a positive integer, got {runs!r}")
     if int(jobs) != jobs or jobs < 1:
         raise InputError(f"jobs must be a positive integer, got {jobs!r}")
     settings = settings or StudySettings()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with lock_folder(out):
+        return _run_locked(Path(out), cases, runs, mesh_path, settings, jobs, platform, renderer, progress, scheduler)
+
+
+def _run_locked(out: Path, cases, runs, mesh_path, settings, jobs, platform, renderer, progress,
+                scheduler) -> StudyResult:
+    from tqdm import tqdm
+
+    from ..render import Renderer  # GL: imported where used
+
     runs_path = out / "runs.csv"
     setup = setup_id(study_mesh(mesh_path, settings.model_faces), settings)
     pose_names = list(read_thesis_poses())
