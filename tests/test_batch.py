@@ -201,3 +201,19 @@ def test_a_second_batch_into_a_folder_in_use_is_refused_before_any_work(manifest
         assert list(out.iterdir()) == []
     with lock_folder(out):  # released with the run that held it
         pass
+
+
+def test_files_whose_output_names_would_collide_get_distinct_outputs(manifest, tmp_path):
+    scene = (manifest.parent / "case0" / "scene.json").read_text()
+    for rel in ("a__b/scene.json", "a/b__scene.json"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(scene)
+    listing = tmp_path / "manifest.json"
+    listing.write_text(json.dumps(["a__b/scene.json", "a/b__scene.json", "case/scene.json"]))
+    (tmp_path / "case").mkdir()
+    (tmp_path / "case" / "scene.json").write_text(scene)
+    names = [Path(job.out).name for job in read_manifest(listing, tmp_path / "out")]
+    assert len(set(names)) == 3 and names[0].startswith("a__b__scene-") and names[1].startswith("a__b__scene-")
+    assert names[2] == "case__scene.json"  # a name no other file has is unchanged
+    listing.write_text(json.dumps(["a/b__scene.json", "a__b/scene.json"]))  # the order does not change the names
+    assert sorted(Path(job.out).name for job in read_manifest(listing, tmp_path / "out")) == sorted(names[:2])

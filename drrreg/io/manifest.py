@@ -10,10 +10,14 @@ A file with a "bones" key is a sequence, any other a scene.  Each entry's
 output goes to ``OUT/NAME.json`` (a scene's result) or ``OUT/NAME.csv`` (a
 sequence's poses), NAME being the entry's path relative to the manifest's
 folder without its suffix, folders joined by ``__`` (``case1__scene.json``).
+Where two files would get one NAME (``a__b/scene.json`` and ``a/b__scene.json``),
+each gets a short hash of its relative path appended (``a__b__scene-1c2d3e4f``),
+whatever their order in the manifest.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,20 +75,24 @@ def read_manifest(manifest, out_dir) -> list[Job]:
         raise InputError(f"{manifest}: a manifest is a non-empty JSON list of scene or sequence file paths, "
                          'e.g. ["case1/scene.json", "walk/sequence.json"]')
     out_dir = Path(out_dir).expanduser().resolve()
-    jobs, names = [], {}
+    found, seen = [], {}
     for i, entry in enumerate(entries):
         where = f"{manifest}: entry {i} ({entry!r})"
         path = (manifest.parent / Path(entry).expanduser()).resolve()
         if not path.is_file():
             raise InputError(f"{where}: file not found: {path}")
+        if path in seen:
+            raise InputError(f"{where}: the same file as entry {seen[path]}; list each file once")
+        seen[path] = i
         try:
             rel = path.relative_to(manifest.parent)
         except ValueError:
             rel = path.relative_to(path.anchor)
-        name = "__".join(rel.with_suffix("").parts)
-        if name in names:
-            raise InputError(f"{where}: the same file as entry {names[name]}; list each file once")
-        names[name] = i
-        kind = _kind(path, where)
+        found.append((path, rel, "__".join(rel.with_suffix("").parts), _kind(path, where)))
+    taken = [name for _, _, name, _ in found]
+    jobs = []
+    for path, rel, name, kind in found:
+        if taken.count(name) > 1:
+            name = f"{name}-{hashlib.sha1(rel.as_posix().encode()).hexdigest()[:8]}"
         jobs.append(Job(str(path), kind, str(out_dir / f"{name}{'.csv' if kind == 'sequence' else '.json'}")))
     return jobs
