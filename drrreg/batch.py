@@ -94,7 +94,8 @@ def _init_local(parent_pid: int, setup, setup_args: tuple) -> None:
 
 def _local(task, jobs, setup, setup_args, workers: int):
     """(job, result or exception) as each job finishes in a pool of spawned processes."""
-    # spawn, not fork: a forked GL context is not usable in the child
+    # spawn, not fork: a forked GL context is not usable in the child; submit() starts the workers in this
+    # thread, whose end (with the process) their parent-death signal follows
     pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_local,
                                initargs=(os.getpid(), setup, setup_args))
     try:
