@@ -313,6 +313,24 @@ def cmd_batch(args) -> int:
     return 1 if failed else 0
 
 
+def cmd_mesh(args) -> int:
+    from .io.files import check_writable, write_atomic
+    from .io.volumes import read_volume
+    from .volume import hu_to_attenuation, mesh_from_volume
+
+    out = check_writable(args.out)
+    volume = read_volume(args.volume, voxel_size_mm=args.voxel_size, origin_mm=args.origin, flip=args.flip,
+                         frame=args.frame, rescale=args.rescale)
+    if args.threshold <= -1000:
+        raise UsageError(f"--threshold {args.threshold:g} HU is at or below air (-1000 HU): give a bone threshold "
+                         "such as 200")
+    mesh = mesh_from_volume(volume, float(hu_to_attenuation(args.threshold)), max_faces=args.faces)
+    with write_atomic(out, "wb") as f:
+        f.write(mesh.export(file_type="stl"))
+    print(f"{len(mesh.faces)} faces, {mesh.volume / 1000:.3g} cm^3, in the volume's mm frame -> {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drrreg",
@@ -454,6 +472,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no line per finished entry")
     platform_option(p)
     p.set_defaults(func=cmd_batch)
+
+    p = sub.add_parser("mesh", help="a bone mesh (STL) from a CT volume: the surface at a CT-number threshold",
+                       description="Read VOLUME (a DICOM series folder, NIfTI, NRRD or TIFF stack; see "
+                                   "drrreg.io.volumes for each format's mm frame), take the surface where it crosses "
+                                   "--threshold (marching cubes), keep the largest piece, optionally decimate it, and "
+                                   "write a watertight binary STL in the volume's mm frame, so the mesh shares the "
+                                   "volume's poses.")
+    p.add_argument("volume", help="volume file or DICOM series folder")
+    p.add_argument("--threshold", type=float, required=True, metavar="HU",
+                   help="CT number (HU, after --rescale) of the bone surface, e.g. 200")
+    p.add_argument("--voxel-size", type=float, nargs=3, metavar=("SX", "SY", "SZ"),
+                   help="voxel size along columns, rows, slices, mm (TIFF stacks)")
+    p.add_argument("--origin", type=float, nargs=3, metavar=("X", "Y", "Z"), help="added to every position, mm (TIFF)")
+    p.add_argument("--flip", type=int, nargs=3, choices=(0, 1), metavar=("FX", "FY", "FZ"),
+                   help="Autoscoper's VolumeFlip (TIFF)")
+    p.add_argument("--frame", help="autoscoper (default) or index for TIFF; lps (default) or ras for the others")
+    p.add_argument("--rescale", type=float, nargs=2, metavar=("SLOPE", "INTERCEPT"),
+                   help="stored values to HU (default: 1 -1024 for TIFF, 1 0 otherwise)")
+    p.add_argument("--faces", type=int, metavar="N", help="decimate to at most N faces")
+    p.add_argument("--out", required=True, help="STL file (written atomically)")
+    p.set_defaults(func=cmd_mesh)
     return parser
 
 
