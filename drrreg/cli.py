@@ -318,12 +318,12 @@ def cmd_mesh(args) -> int:
     from .io.volumes import read_volume
     from .volume import hu_to_attenuation, mesh_from_volume
 
-    out = check_writable(args.out)
-    volume = read_volume(args.volume, voxel_size_mm=args.voxel_size, origin_mm=args.origin, flip=args.flip,
-                         frame=args.frame, rescale=args.rescale)
     if args.threshold <= -1000:
         raise UsageError(f"--threshold {args.threshold:g} HU is at or below air (-1000 HU): give a bone threshold "
                          "such as 200")
+    out = check_writable(args.out)
+    volume = read_volume(args.volume, voxel_size_mm=args.voxel_size, origin_mm=args.origin, flip=args.flip,
+                         frame=args.frame, rescale=args.rescale)
     mesh = mesh_from_volume(volume, float(hu_to_attenuation(args.threshold)), max_faces=args.faces)
     with write_atomic(out, "wb") as f:
         f.write(mesh.export(file_type="stl"))
@@ -476,9 +476,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("mesh", help="a bone mesh (STL) from a CT volume: the surface at a CT-number threshold",
                        description="Read VOLUME (a DICOM series folder, NIfTI, NRRD or TIFF stack; see "
                                    "drrreg.io.volumes for each format's mm frame), take the surface where it crosses "
-                                   "--threshold (marching cubes), keep the largest piece, optionally decimate it, and "
-                                   "write a watertight binary STL in the volume's mm frame, so the mesh shares the "
-                                   "volume's poses.")
+                                   "--threshold (marching cubes), keep the largest piece, optionally re-mesh it on a "
+                                   "coarser grid to at most --faces faces, and write a watertight binary STL in the "
+                                   "volume's mm frame, so the mesh shares the volume's poses.")
     p.add_argument("volume", help="volume file or DICOM series folder")
     p.add_argument("--threshold", type=float, required=True, metavar="HU",
                    help="CT number (HU, after --rescale) of the bone surface, e.g. 200")
@@ -490,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", help="autoscoper (default) or index for TIFF; lps (default) or ras for the others")
     p.add_argument("--rescale", type=float, nargs=2, metavar=("SLOPE", "INTERCEPT"),
                    help="stored values to HU (default: 1 -1024 for TIFF, 1 0 otherwise)")
-    p.add_argument("--faces", type=int, metavar="N", help="decimate to at most N faces")
+    p.add_argument("--faces", type=int, metavar="N", help="at most N faces (the surface of a coarser grid)")
     p.add_argument("--out", required=True, help="STL file (written atomically)")
     p.set_defaults(func=cmd_mesh)
     return parser

@@ -47,6 +47,8 @@ from functools import cached_property
 
 import numpy as np
 import trimesh
+from scipy.ndimage import map_coordinates
+from skimage.measure import marching_cubes
 
 from .errors import InputError
 from .mesh import validate_mesh
@@ -271,7 +273,9 @@ class Volume:
     @cached_property
     def voxel_from_mesh(self) -> np.ndarray:
         """Inverse of `mesh_from_voxel`: mm -> voxel indices (i, j, k)."""
-        return np.linalg.inv(self.mesh_from_voxel)
+        inverse = np.linalg.inv(self.mesh_from_voxel)
+        inverse.setflags(write=False)
+        return inverse
 
     @property
     def corners_mm(self) -> np.ndarray:
@@ -299,7 +303,9 @@ class Volume:
             raise InputError(f"{self.name}: the volume is empty (all attenuation 0): it has no centroid")
         k, j, i = (np.tensordot(mu.sum(axis=tuple(a for a in range(3) if a != axis)), np.arange(n), 1) / total
                    for axis, n in enumerate(mu.shape))
-        return self.mesh_from_voxel[:3, :3] @ np.array([i, j, k]) + self.mesh_from_voxel[:3, 3]
+        centroid = self.mesh_from_voxel[:3, :3] @ np.array([i, j, k]) + self.mesh_from_voxel[:3, 3]
+        centroid.setflags(write=False)
+        return centroid
 
     @cached_property
     def content_hash(self) -> str:
@@ -322,8 +328,6 @@ class Volume:
         >>> v.sample([[0.5, 0.5, 0.5], [1.4, 0, 0], [1.6, 0, 0]]).tolist()
         [1.0, 1.0, 0.0]
         """
-        from scipy.ndimage import map_coordinates
-
         points = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
         ijk = points @ self.voxel_from_mesh[:3, :3].T + self.voxel_from_mesh[:3, 3]
         n = np.array(self.shape[::-1], dtype=np.float64)
@@ -397,15 +401,19 @@ def _inside_mesh(mesh, mesh_from_voxel, shape, where: str) -> np.ndarray:
         raise InputError(f"{where}: the mask mesh must be a closed (watertight) trimesh.Trimesh in the volume's mm "
                          "frame")
     matrix = _checked_matrix(mesh_from_voxel, where)
-    nk, nj, ni = shape
-    k, j, i = np.meshgrid(np.arange(nk), np.arange(nj), np.arange(ni), indexing="ij")
-    centres = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1) @ matrix[:3, :3].T + matrix[:3, 3]
-    lo, hi = mesh.bounds
-    keep = np.all((centres >= lo) & (centres <= hi), axis=1)
-    keep[keep] = mesh.contains(centres[keep])
+    # only the voxels in the mesh's bounding box (in index space) are tested
+    ijk = mesh.vertices @ np.linalg.inv(matrix)[:3, :3].T + np.linalg.inv(matrix)[:3, 3]
+    n = np.array(shape[::-1])
+    lo = np.clip(np.floor(ijk.min(axis=0)).astype(int), 0, n)
+    hi = np.clip(np.ceil(ijk.max(axis=0)).astype(int) + 1, 0, n)
+    keep = np.zeros(shape, bool)
+    if np.all(hi > lo):
+        k, j, i = np.meshgrid(*(np.arange(a, b) for a, b in zip(lo[::-1], hi[::-1])), indexing="ij")
+        centres = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1) @ matrix[:3, :3].T + matrix[:3, 3]
+        keep[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]] = mesh.contains(centres).reshape(k.shape)
     if not keep.any():
         raise InputError(f"{where}: no voxel centre lies inside the mask mesh; is the mesh in the volume's mm frame?")
-    return keep.reshape(shape)
+    return keep
 
 
 # --------------------------------------------------------------------------
@@ -475,8 +483,6 @@ def mesh_from_volume(volume: Volume, threshold: float, max_faces: int | None = N
 
 def _surface(values: np.ndarray, mesh_from_voxel: np.ndarray, level: float, top: float, name: str):
     """Marching cubes of ``values`` [k, j, i] at ``level``, mapped to mm: the largest piece, outward, checked."""
-    from skimage.measure import marching_cubes
-
     padded = np.pad(values.astype(np.float64), 1, mode="constant", constant_values=0.0)
     # A voxel at (or within rounding of) the level puts marching-cubes vertices on its grid point: degenerate,
     # non-manifold triangles.  Pushing such voxels 0.1% of the range off the level keeps every vertex at least

@@ -100,7 +100,7 @@ def test_from_values_converts_ct_numbers():
     assert hu_to_attenuation(-1500) == 0
 
 
-def test_from_values_masks_by_label_and_by_mesh():
+def test_from_values_masks_by_label_and_by_mesh(tmp_path):
     values = np.full((6, 6, 6), 1000.0)
     labels = np.zeros((6, 6, 6), int)
     labels[:3] = 1
@@ -113,6 +113,16 @@ def test_from_values_masks_by_label_and_by_mesh():
     expected = np.zeros((6, 6, 6), bool)
     expected[2:4, 2:4, 2:4] = True
     np.testing.assert_array_equal(inside, expected)
+    # the same through read_volume, the mesh as a mask file; a mesh elsewhere selects nothing
+    tifffile = pytest.importorskip("tifffile")
+    tifffile.imwrite(tmp_path / "ct.tif", np.full((6, 6, 6), 2024, np.uint16), photometric="minisblack")
+    box.export(tmp_path / "box.stl")
+    v = read_volume(tmp_path / "ct.tif", voxel_size_mm=(1, 1, 1), frame="index", mask=tmp_path / "box.stl")
+    np.testing.assert_array_equal(v.attenuation_per_mm > 0, expected)
+    box.apply_translation([50, 0, 0])
+    box.export(tmp_path / "far.stl")
+    with pytest.raises(InputError, match="no voxel centre"):
+        read_volume(tmp_path / "ct.tif", voxel_size_mm=(1, 1, 1), frame="index", mask=tmp_path / "far.stl")
 
 
 @pytest.mark.parametrize("kwargs, message", [
