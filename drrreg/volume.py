@@ -463,7 +463,7 @@ def mesh_from_volume(volume: Volume, threshold: float, max_faces: int | None = N
     if max_faces is not None and (int(max_faces) != max_faces or max_faces < 100):
         raise InputError(f"{volume.name}: the face count must be a whole number >= 100, got {max_faces!r}")
     name = f"surface of {volume.name} at {level:.6g}/mm"
-    mesh = _surface(volume.attenuation_per_mm, volume.mesh_from_voxel, level, top, name)
+    mesh = _surface(volume.attenuation_per_mm, np.eye(4), volume, level, name)
     step = 1.0
     while max_faces is not None and len(mesh.faces) > max_faces:
         step *= max(1.05, 0.98 * np.sqrt(len(mesh.faces) / max_faces))  # faces scale as 1 / step^2
@@ -471,28 +471,36 @@ def mesh_from_volume(volume: Volume, threshold: float, max_faces: int | None = N
         # coarse voxel c covers old indices [c s - 1/2, (c + 1) s - 1/2]: its centre is old index s c + (s - 1) / 2
         old_from_coarse = np.diag([step, step, step, 1.0])
         old_from_coarse[:3, 3] = (step - 1.0) / 2.0
-        m = volume.mesh_from_voxel @ old_from_coarse
         k, j, i = np.meshgrid(*(np.arange(c) for c in n[::-1]), indexing="ij")
-        centres = np.stack([i.ravel(), j.ravel(), k.ravel(), np.ones(i.size)], axis=1) @ m.T
+        centres = np.stack([i.ravel(), j.ravel(), k.ravel(), np.ones(i.size)], axis=1) @ (
+            volume.mesh_from_voxel @ old_from_coarse).T
         coarse = volume.sample(centres[:, :3]).reshape(i.shape)
         if coarse.max() <= level:
             raise InputError(f"{volume.name}: no surface is left at {max_faces} faces; allow more faces")
-        mesh = _surface(coarse, m, level, top, name)
+        mesh = _surface(coarse, old_from_coarse, volume, level, name)
     return mesh
 
 
-def _surface(values: np.ndarray, mesh_from_voxel: np.ndarray, level: float, top: float, name: str):
-    """Marching cubes of ``values`` [k, j, i] at ``level``, mapped to mm: the largest piece, outward, checked."""
+def _surface(values: np.ndarray, voxel_from_grid: np.ndarray, volume: Volume, level: float, name: str):
+    """Marching cubes of ``values`` [k, j, i] (a grid on `volume`'s voxel indices) at ``level``, in mm.
+
+    The largest piece, wound outward, checked.
+    """
     padded = np.pad(values.astype(np.float64), 1, mode="constant", constant_values=0.0)
     # A voxel at (or within rounding of) the level puts marching-cubes vertices on its grid point: degenerate,
     # non-manifold triangles.  Pushing such voxels 0.1% of the range off the level keeps every vertex at least
     # 1/1000 of a voxel from a grid point and moves the surface by no more than that.
-    delta = 1e-3 * top
+    delta = 1e-3 * float(volume.attenuation_per_mm.max())
     near = np.abs(padded - level) < delta
     padded[near] = np.where(padded[near] >= level, level + delta, level - delta)
     verts_kji, faces, _, _ = marching_cubes(padded, level=level, allow_degenerate=False)
-    ijk = verts_kji.astype(np.float64)[:, ::-1] - 1.0  # undo the padding; (k, j, i) -> (i, j, k)
-    m = mesh_from_voxel
+    grid = verts_kji.astype(np.float64)[:, ::-1] - 1.0  # undo the padding; (k, j, i) -> (i, j, k)
+    # Where bone reaches the grid's face, the crossing towards the padding's air is where the volume's
+    # attenuation steps to 0: on the face of the box it fills, half a voxel beyond the last centres.
+    n = np.array(values.shape[::-1])
+    grid = np.where(grid < 0, -0.5, np.where(grid > n - 1, n - 0.5, grid))
+    ijk = np.clip(grid @ voxel_from_grid[:3, :3].T + voxel_from_grid[:3, 3], -0.5, np.array(volume.shape[::-1]) - 0.5)
+    m = volume.mesh_from_voxel
     mesh = _largest_piece(trimesh.Trimesh(vertices=ijk @ m[:3, :3].T + m[:3, 3], faces=faces, process=False))
     if mesh.volume < 0:  # mesh_from_voxel mirrors the index axes
         mesh.invert()

@@ -275,25 +275,34 @@ def test_dicom_series_errors(tmp_path, case, message):
     assert str(folder) in str(err.value)
 
 
-def autoscoper_voxel_from_mesh(point_mm, shape, voxel_size_mm, flip):
-    """Autoscoper's lookup, transcribed from its ray caster: mm -> (column, row, page) of the stored stack.
+def autoscoper_voxel_from_mesh(point_mm, stack, voxel_size_mm, flip):
+    """Autoscoper's lookup, transcribed from its source: mm -> (column, row, page) of the stored stack.
 
-    VolumeDescription: box = mm * invScale + invTrans (uncropped: min 0, max n - 1); RayCaster.cl samples
-    the flipped stack at normalized texture coordinates (box.x, 1 - box.y, -box.z), texel centres at
-    (t + 1/2) / n; flipVolume stores source index s at n - 1 - s along a flipped axis.
+    VolumeDescription.cpp flips the stack (source index s stored at n - 1 - s along a flipped axis), crops
+    it to its non-zero voxels (min..max per axis), and sets invScale = 1 / (size * dim), invTrans =
+    (-min_x / dim_x, -(H - max_y - 1) / dim_y, min_z / dim_z); RayCaster.cl samples the cropped texture at
+    normalized coordinates (box.x, 1 - box.y, -box.z) with box = mm * invScale + invTrans, texel centres
+    at (t + 1/2) / dim.
     """
-    nk, nj, ni = shape
-    dims = np.array([ni, nj, nk], float)
-    box = np.asarray(point_mm, float) / (np.asarray(voxel_size_mm) * dims) + np.array([0.0, 0.0, 0.0])
+    nk, nj, ni = stack.shape
+    flipped = stack[::-1 if flip[2] else 1, ::-1 if flip[1] else 1, ::-1 if flip[0] else 1]
+    z, y, x = np.nonzero(flipped)
+    lo, hi = np.array([x.min(), y.min(), z.min()]), np.array([x.max(), y.max(), z.max()])
+    dim = hi - lo + 1
+    inv_scale = 1.0 / (np.asarray(voxel_size_mm) * dim)
+    inv_trans = np.array([-lo[0] / dim[0], -(nj - hi[1] - 1) / dim[1], lo[2] / dim[2]])
+    box = np.asarray(point_mm, float) * inv_scale + inv_trans
     texture = np.array([box[0], 1.0 - box[1], -box[2]])
-    flipped_index = texture * dims - 0.5
-    return np.where(flip, dims - 1 - flipped_index, flipped_index)
+    flipped_index = texture * dim - 0.5 + lo
+    n = np.array([ni, nj, nk])
+    return np.where(flip, n - 1 - flipped_index, flipped_index)
 
 
 @pytest.mark.parametrize("flip", [(0, 0, 0), (1, 0, 0), (0, 1, 1), (1, 1, 1)])
 def test_tiff_stack_in_autoscopers_frame(tmp_path, flip):
     tifffile = pytest.importorskip("tifffile")
-    stack = np.random.default_rng(0).integers(0, 4096, size=(6, 5, 7)).astype(np.uint16)
+    stack = np.zeros((8, 9, 10), np.uint16)
+    stack[2:7, 1:5, 3:9] = np.random.default_rng(0).integers(1, 4096, size=(5, 4, 6))  # Autoscoper crops to it
     tifffile.imwrite(tmp_path / "bone.tif", stack, photometric="minisblack", compression="lzw")
     size = (0.4, 0.5, 0.9)
     values, matrix, rescale = read_volume_values(tmp_path / "bone.tif", voxel_size_mm=size, flip=flip)
@@ -301,9 +310,9 @@ def test_tiff_stack_in_autoscopers_frame(tmp_path, flip):
     assert rescale == (1.0, -1024.0)
     np.testing.assert_allclose(matrix, autoscoper_mesh_from_voxel(stack.shape, size, flip))
     rng = np.random.default_rng(1)
-    for ijk in rng.uniform(-0.5, [6.5, 4.5, 5.5], size=(10, 3)):
+    for ijk in rng.uniform(-0.5, [9.5, 8.5, 7.5], size=(10, 3)):
         point = (matrix @ np.r_[ijk, 1])[:3]
-        np.testing.assert_allclose(autoscoper_voxel_from_mesh(point, stack.shape, size, np.array(flip, bool)), ijk,
+        np.testing.assert_allclose(autoscoper_voxel_from_mesh(point, stack, size, np.array(flip, bool)), ijk,
                                    atol=1e-9)
     assert np.linalg.det(matrix[:3, :3]) * (-1) ** sum(flip) > 0  # right-handed unless an odd number of flips
 
@@ -390,6 +399,10 @@ def test_wrist_volumes_load_in_autoscopers_frame():
         k, j, i = np.nonzero(mu)
         extents = np.ptp(np.stack([i, j, k], 1) * WRIST_VOXEL_MM, axis=0)
         assert extents[2] > 1.5 * max(extents[:2])
+        # drrreg mesh's surface: closed, one piece, within the volume's box
+        mesh = mesh_from_volume(v, float(hu_to_attenuation(200)), max_faces=20000)
+        assert mesh.is_watertight and mesh.body_count == 1 and len(mesh.faces) <= 20000 and mesh.volume > 0
+        assert np.all(mesh.bounds[0] >= v.bounds_mm[0] - 1e-6) and np.all(mesh.bounds[1] <= v.bounds_mm[1] + 1e-6)
 
 
 # --------------------------------------------------------------------------
@@ -498,3 +511,19 @@ def test_cli_mesh_writes_a_closed_stl(tmp_path, capsys):
         np.testing.assert_allclose(mesh.center_mass, volume.centroid_mm, atol=0.1)  # the same frame
     assert main(["mesh", str(tmp_path / "ball.tif"), "--threshold", "300", "--out", str(out)]) == 2
     assert "no spacing" in capsys.readouterr().err
+
+
+def test_bone_reaching_the_volumes_faces_is_closed_on_them():
+    """Attenuation steps to 0 half a voxel beyond the last centres: a full volume's surface is its box.
+
+    Its faces lie on the box's; marching cubes cuts the box's 12 edges by a chamfer of half a voxel
+    (1/8 voxel^2 in section), at most 0.125 * 4 * (6 + 5 + 4) of the 120 voxels' volume.
+    """
+    matrix = oblique_matrix()
+    volume = Volume(np.full((4, 5, 6), 0.03), matrix)
+    mesh = mesh_from_volume(volume, 0.02)
+    assert mesh.is_watertight
+    loss = 1 - mesh.volume / (abs(np.linalg.det(matrix[:3, :3])) * 4 * 5 * 6)
+    assert 0.04 < loss <= 0.125 * 4 * 15 / 120
+    ijk = mesh.vertices @ volume.voxel_from_mesh[:3, :3].T + volume.voxel_from_mesh[:3, 3]
+    np.testing.assert_allclose([ijk.min(axis=0), ijk.max(axis=0)], [[-0.5] * 3, [5.5, 4.5, 3.5]], atol=1e-9)
