@@ -14,7 +14,7 @@ model's mm frame (see `drrreg.volume`).  What that frame is, per format:
 
 DICOM series, NIfTI, NRRD: the patient frame, LPS by default
     DICOM's patient frame (LPS: +x the patient's left, +y posterior, +z
-    head), which is also ITK's and what 3D Slicer writes meshes in, so a
+    head), which is also ITK's and 3D Slicer's default for saved models, so a
     mesh exported from the same CT shares the volume's poses.
     ``frame="ras"`` gives RAS (+x right, +y anterior) instead: x and y negated.
 
@@ -26,7 +26,8 @@ DICOM series, NIfTI, NRRD: the patient frame, LPS by default
       slice (values in HU).  Unevenly spaced, duplicated or differently
       oriented slices are refused, as are series mixed in one folder.
     - NIfTI: nibabel's affine (the sform, else the qform, else the pixdim
-      scaling) maps ``(i, j, k)`` to RAS+ mm; drrreg negates x and y for LPS.
+      scaling of nibabel's base affine) maps ``(i, j, k)`` to RAS+ mm; drrreg
+      negates x and y for LPS.
       scl_slope / scl_inter are applied.
     - NRRD: ``space directions`` (one column per axis, i first) and
       ``space origin``; a ``space`` of right-anterior-superior (or
@@ -52,17 +53,22 @@ TIFF stacks: Autoscoper's volume frame (``frame="autoscoper"``, the default)
     ``VolumeFlip fx fy fz`` reverses the index along i, j or k first
     (``i -> W - 1 - i`` where fx is 1; one flip mirrors the bone).  Autoscoper
     crops the stack to its non-zero voxels without moving this frame, and
-    the pose it tracks (its ``.tra`` rows, ``CoordFrame::from_xyzypr`` of the
-    curves) maps this frame to the calibration's world frame: it is
-    drrreg's ``world_from_mesh`` for a volume read this way.  ``origin_mm``
+    the pose it tracks (``Tracker.cpp``: ``CoordFrame::from_xyzypr`` of the
+    x, y, z, yaw, pitch, roll curves its tracking files store) maps this frame
+    to the cameras' world frame: it is drrreg's ``world_from_mesh`` for a
+    volume read this way (check the files' matrix layout when exchanging).  ``origin_mm``
     is added to every position (default 0).
     ``frame="index"`` instead puts voxel ``(i, j, k)`` (after flips) at
     ``voxel_size_mm * (i, j, k) + origin_mm``.
 
     TIFF stacks store raw values; the default ``rescale`` (1, -1024) reads
     them as 12-bit CT numbers (HU + 1024, 0 to 4095, as DICOM CT with a
-    RescaleIntercept of -1024 stores them, and as Autoscoper's sample stacks
-    hold them), so 0 (the masked-out background of a cropped bone) is air.
+    RescaleIntercept of -1024 stores them), so 0, the masked-out background
+    of a cropped bone, is air.  The wrist sample stacks hold 0 to 4095 in an
+    undocumented encoding; a DRR needs attenuation only up to a common
+    factor, and this default makes it proportional to ``value - 24``: within
+    2.4% of proportional to the stored value (as Autoscoper's own DRR takes
+    it) for bone above 1000.
 """
 
 from __future__ import annotations
@@ -376,9 +382,9 @@ def _flip(x, what: str):
 
 
 def _path(x, base_dir: Path, what: str) -> Path:
-    if not isinstance(x, str) or not x:
+    if not isinstance(x, (str, os.PathLike)) or not os.fspath(x):
         raise InputError(f"{what} must be a file path (a string), got {x!r}")
-    path = Path(x).expanduser()
+    path = Path(os.fspath(x)).expanduser()
     return path if path.is_absolute() else base_dir / path
 
 
