@@ -432,10 +432,11 @@ def mesh_from_volume(volume: Volume, threshold: float, max_faces: int | None = N
     the marrow cavities' or loose specks') is kept, wound outward.
 
     With `max_faces`, the surface is taken on a coarser grid instead (the
-    trilinear volume sampled every ``s`` voxels, ``s`` grown until the surface
-    has at most `max_faces` faces): unlike quadric decimation, which left
-    hundreds of non-manifold edges on the wrist CT's bones, this keeps the
-    surface closed and manifold.
+    trilinear volume sampled every ``s`` voxels, the finest ``s`` found by
+    three bisection steps that gives at most `max_faces` faces): unlike
+    quadric decimation (fast_simplification), which left hundreds of
+    non-manifold edges on the wrist CT's bones, this keeps the surface closed
+    and manifold.
 
     Parameters
     ----------
@@ -464,21 +465,37 @@ def mesh_from_volume(volume: Volume, threshold: float, max_faces: int | None = N
         raise InputError(f"{volume.name}: the face count must be a whole number >= 100, got {max_faces!r}")
     name = f"surface of {volume.name} at {level:.6g}/mm"
     mesh = _surface(volume.attenuation_per_mm, np.eye(4), volume, level, name)
-    step = 1.0
-    while max_faces is not None and len(mesh.faces) > max_faces:
-        step *= max(1.05, 0.98 * np.sqrt(len(mesh.faces) / max_faces))  # faces scale as 1 / step^2
-        n = np.maximum(np.ceil(np.array(volume.shape[::-1]) / step).astype(int), 2)
-        # coarse voxel c covers old indices [c s - 1/2, (c + 1) s - 1/2]: its centre is old index s c + (s - 1) / 2
-        old_from_coarse = np.diag([step, step, step, 1.0])
-        old_from_coarse[:3, 3] = (step - 1.0) / 2.0
-        k, j, i = np.meshgrid(*(np.arange(c) for c in n[::-1]), indexing="ij")
-        centres = np.stack([i.ravel(), j.ravel(), k.ravel(), np.ones(i.size)], axis=1) @ (
-            volume.mesh_from_voxel @ old_from_coarse).T
-        coarse = volume.sample(centres[:, :3]).reshape(i.shape)
-        if coarse.max() <= level:
-            raise InputError(f"{volume.name}: no surface is left at {max_faces} faces; allow more faces")
-        mesh = _surface(coarse, old_from_coarse, volume, level, name)
+    if max_faces is None or len(mesh.faces) <= max_faces:
+        return mesh
+    # Grow the grid step until the surface fits (faces scale about as 1 / step^2, fewer where coarse
+    # sampling smooths the surface), then bisect between the last steps that did not and did fit.
+    fine, step = 1.0, 1.0
+    while len(mesh.faces) > max_faces:
+        fine, step = step, step * max(1.05, 0.98 * np.sqrt(len(mesh.faces) / max_faces))
+        mesh = _coarse_surface(volume, step, level, name, max_faces)
+    for _ in range(3):
+        middle = 0.5 * (fine + step)
+        candidate = _coarse_surface(volume, middle, level, name, max_faces)
+        if len(candidate.faces) <= max_faces:
+            mesh, step = candidate, middle
+        else:
+            fine = middle
     return mesh
+
+
+def _coarse_surface(volume: Volume, step: float, level: float, name: str, max_faces: int) -> trimesh.Trimesh:
+    """The surface of the trilinear volume sampled every ``step`` voxels."""
+    n = np.maximum(np.ceil(np.array(volume.shape[::-1]) / step).astype(int), 2)
+    # coarse voxel c covers old indices [c s - 1/2, (c + 1) s - 1/2]: its centre is old index s c + (s - 1) / 2
+    old_from_coarse = np.diag([step, step, step, 1.0])
+    old_from_coarse[:3, 3] = (step - 1.0) / 2.0
+    k, j, i = np.meshgrid(*(np.arange(c) for c in n[::-1]), indexing="ij")
+    centres = np.stack([i.ravel(), j.ravel(), k.ravel(), np.ones(i.size)], axis=1) @ (
+        volume.mesh_from_voxel @ old_from_coarse).T
+    coarse = volume.sample(centres[:, :3]).reshape(i.shape)
+    if coarse.max() <= level:
+        raise InputError(f"{volume.name}: no surface is left at {max_faces} faces; allow more faces")
+    return _surface(coarse, old_from_coarse, volume, level, name)
 
 
 def _surface(values: np.ndarray, voxel_from_grid: np.ndarray, volume: Volume, level: float, name: str):
