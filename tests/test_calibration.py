@@ -1,6 +1,8 @@
 """Tests of drrreg.calibration: DLT calibration, XMALab DLT and Autoscoper MayaCam files."""
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +23,12 @@ from drrreg.io.cameras import (
     dlt_coefficients,
     fluoroscope_from_dlt,
     read_calibration_points,
+    LENGTH_UNITS_MM,
+    nearest_rotation,
+    read_autoscoper_camera,
     read_mayacam,
+    read_mayacam_distortion,
+    read_vtkcam,
     read_xmalab_dlt,
     write_fluoroscope,
     write_mayacam,
@@ -31,6 +38,8 @@ from drrreg.pose import geodesic_angle_deg
 
 SIZE = (1024, 1024)
 SPACING = 0.35
+# the repository's ../shared, or where $DRRREG_SHARED points (a worktree elsewhere)
+SHARED = Path(os.environ.get("DRRREG_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 
 
 @pytest.fixture
@@ -352,13 +361,131 @@ MAYACAM2 = ("image size\n1024,1024\ncamera matrix\n1000,0,5\n{k21},1000,5\n0,0,1
 
 @pytest.mark.parametrize("text, message", [
     ("1,2,3\n4,5,6\n", "5 lines of 3 numbers"),
-    ("0,0,0\n0,0,0\n0,0,0\n512,512,4000\n0.1,1024,1024\n", "Z .* must be negative"),
+    ("0,0,0\n0,0,0\n0,0,0\n512,512,0\n0.1,1024,1024\n", "Z .* must not be 0"),
+    ("image size\n1024,1024\nlens\n1\n", "unknown MayaCam 2 section 'lens'"),
     ("image size\n1024,1024\n\ncamera matrix\n1,0,0\n0,1,0\n0,0,1\n", "section 'rotation' must have 3"),
     (MAYACAM2.format(k21=3, r33=1), "camera matrix' must be"),
-    (MAYACAM2.format(k21=0, r33=-1), "MayaCam 2 rotation is not rigid"),
+    (MAYACAM2.format(k21=0, r33=-1), "cam.txt: MayaCam 2 'rotation' is not a rotation.*det = -1"),
+    (MAYACAM2.format(k21=0, r33=1.01), "cam.txt: MayaCam 2 'rotation' is not a rotation: max .* = 2.01e-02"),
 ])
 def test_wrong_mayacam_is_refused(tmp_path, text, message):
     path = tmp_path / "cam.txt"
     path.write_text(text)
     with pytest.raises(ValueError, match=message):
         read_mayacam(path)
+
+
+def test_mayacam1_accepts_either_sign_of_z(tmp_path):
+    # Autoscoper's loadMayaCam1 takes |Z| as the focal length: +4000 is the camera of -4000.
+    negative, positive = tmp_path / "n.csv", tmp_path / "p.csv"
+    negative.write_text("0,-1000,0\n90,0,0\n-0.1,1.2,-400\n513,500,-4000\n0.1,1024,1024\n")
+    positive.write_text("0,-1000,0\n90,0,0\n-0.1,1.2,-400\n513,500,4000\n0.1,1024,1024\n")
+    np.testing.assert_allclose(read_mayacam(positive).projection_matrix, read_mayacam(negative).projection_matrix)
+
+
+def xmalab_text(text, variant):
+    """The same MayaCam text as other writers and platforms have it."""
+    if variant == "crlf":
+        return text.replace("\n", "\r\n").encode()
+    if variant == "bom":
+        return b"\xef\xbb\xbf" + text.encode()
+    if variant == "trailing-commas":
+        return "".join(line + ",\n" if line and line[0] in "-0123456789" else line + "\n"
+                       for line in text.splitlines()).encode()
+    return text.encode()
+
+
+@pytest.mark.parametrize("variant", ["plain", "crlf", "bom", "trailing-commas"])
+@pytest.mark.parametrize("version", [1, 2])
+def test_mayacam_as_other_writers_write_it(truth, tmp_path, version, variant, caplog):
+    camera = truth if version == 2 else PerspectiveFluoroscope(1100.0, SPACING, SIZE, (521.3, 497.8),
+                                                               truth.world_from_source)
+    text = write_mayacam(tmp_path / "w.txt", camera, version=version).read_text()
+    undistortion = "\nundistortion\n0.12\n-0.034\n0.001\n-0.002\n0.0005\n0\n0\n0\n"
+    path = tmp_path / f"cam_{variant}.txt"
+    path.write_bytes(xmalab_text(text + undistortion, variant))
+    pts = calibration_cage(27, 150.0)
+    with caplog.at_level("WARNING", logger="drrreg.io.cameras"):
+        f = read_mayacam(path, pixel_spacing_mm=SPACING)
+    np.testing.assert_allclose(f.project(pts), camera.project(pts), atol=1e-6)
+    assert "undistortion" in caplog.text and str(path) in caplog.text and "not applied" in caplog.text
+    np.testing.assert_array_equal(read_mayacam_distortion(path), [0.12, -0.034, 0.001, -0.002, 0.0005, 0, 0, 0])
+    assert read_mayacam_distortion(tmp_path / "w.txt") is None
+
+
+def test_rounded_rotation_is_re_orthonormalised(truth, tmp_path, caplog):
+    R, t = truth.source_from_world[:3, :3], truth.source_from_world[:3, 3]
+    K = truth.pixel_from_camera
+    rounded = np.array([[float(f"{x:.5g}") for x in row] for row in R])
+    assert 1e-7 < np.abs(rounded.T @ rounded - np.eye(3)).max() < 1e-4  # as 5 significant digits leave it
+    path = tmp_path / "rounded.txt"
+    path.write_text("image size\n1024,1024\n\ncamera matrix\n" + csv_rows(K) + "\nrotation\n" + csv_rows(rounded)
+                    + "\ntranslation\n" + csv_rows(t[:, None]))
+    with caplog.at_level("INFO", logger="drrreg.io.cameras"):
+        f = read_mayacam(path, pixel_spacing_mm=SPACING)
+    assert "re-orthonormalised" in caplog.text and str(path) in caplog.text
+    R_read = f.source_from_world[:3, :3]
+    np.testing.assert_allclose(R_read.T @ R_read, np.eye(3), atol=1e-12)
+    assert geodesic_angle_deg(R_read, R) < 1e-3
+    np.testing.assert_allclose(nearest_rotation(R), R, atol=1e-12)
+    with pytest.raises(ValueError, match="M: not a rotation|is not a rotation"):
+        nearest_rotation(R * 1.01, "M")
+
+
+def test_real_autoscoper_calibrations_load():
+    files = sorted((SHARED / "data" / "autoscoper_wrist" / "calibration").glob("*.txt"))
+    if not files:
+        pytest.skip("the shared Autoscoper wrist data is absent")
+    cams = [read_mayacam(path) for path in files]
+    for f in cams:
+        assert f.image_size_px == (1760, 1760) and 5000 < f.source_to_image_mm < 8000
+        # the world origin (the calibration object's) is 0.9-1.2 m in front of each source, inside the image
+        assert 800 < f.source_to_object_mm(np.zeros((1, 3)))[0] < 1300
+        assert np.all((0 <= f.project(np.zeros((1, 3)))) & (f.project(np.zeros((1, 3))) < 1760))
+    # a biplane rig: central rays 110 deg apart that pass within 3 mm of each other
+    (p0, d0), (p1, d1) = ((f.source_position_mm, f.world_from_source[:3, 2]) for f in cams)
+    normal = np.cross(d0, d1)
+    assert abs((p1 - p0) @ normal) / np.linalg.norm(normal) < 3.0
+    assert np.degrees(np.arccos(d0 @ d1)) == pytest.approx(110.0, abs=0.5)
+
+
+VTKCAM_JSON = """{
+  "@schema": "https://autoscoperm.slicer.org/vtk-schema-1.0.json",
+  "version": 1.0,
+  "focal-point": [-8.0, -245.5, -186.65],
+  "camera-position": [104.7, -255.2, -179.7],
+  "view-up": [0.0, 1.0, 0.0],
+  "view-angle": 30.0,
+  "image-width": 1760,
+  "image-height": 1000,
+  "clipping-range": [0.1, 1000],
+}
+"""
+
+
+def test_vtkcam_follows_autoscoper(tmp_path):
+    json_path = tmp_path / "cam.json"
+    json_path.write_text(VTKCAM_JSON)
+    yaml_path = tmp_path / "cam.yaml"  # the key: value lines Autoscoper's own parser reads
+    yaml_path.write_text("# VTKCam\nversion: 1.0\nfocal-point: [-8.0, -245.5, -186.65]\n"
+                         "camera-position: [104.7, -255.2, -179.7]\nview-up: [0.0, 1.0, 0.0]\nview-angle: 30.0\n"
+                         "image-width: 1760\nimage-height: 1000\n")
+    f = read_vtkcam(json_path)
+    g = read_autoscoper_camera(yaml_path)
+    np.testing.assert_allclose(g.projection_matrix, f.projection_matrix)
+    position, focal = np.array([104.7, -255.2, -179.7]), np.array([-8.0, -245.5, -186.65])
+    np.testing.assert_allclose(f.source_position_mm, position)
+    # Autoscoper: fx = w / (2 tan(a/2)), fy = h / (2 tan(a/2)), principal point (w/2, h/2) bottom-up.
+    fx, fy = 1760 / (2 * np.tan(np.radians(15))), 1000 / (2 * np.tan(np.radians(15)))
+    np.testing.assert_allclose(f.focal_length_px, (fx, fy))
+    np.testing.assert_allclose(f.project([focal]), [[880.0, 499.0]], atol=1e-9)
+    # World +y (view-up) is up in the image: smaller v.
+    assert f.project([focal + [0, 10, 0]])[0, 1] < 499.0
+    assert read_vtkcam(json_path, length_unit_mm=LENGTH_UNITS_MM["cm"]).source_position_mm[0] == pytest.approx(1047)
+    for text, message in [(VTKCAM_JSON.replace('"version": 1.0', '"version": 2.0'), "version.*not supported"),
+                          (VTKCAM_JSON.replace('"view-up": [0.0, 1.0, 0.0],', ''), "lacks view-up"),
+                          (VTKCAM_JSON.replace('[0.0, 1.0, 0.0]', '[-112.7, 9.7, -6.95]'), "parallel"),
+                          (VTKCAM_JSON.replace('30.0', '"wide"'), "view-angle")]:
+        json_path.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            read_vtkcam(json_path)

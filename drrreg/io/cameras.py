@@ -73,18 +73,33 @@ Autoscoper MayaCam files
     its own axes z, then y, then x (``R = Rz(rz) Ry(ry) Rx(rx)``, world from
     camera); the image plane position (ignored, Autoscoper recomputes it);
     ``u0, v0, Z``: the principal point, 1-based with v0 counted from the
-    bottom, and ``Z = -f`` (f in pixels, one for both axes); and ``scale,
-    width, height`` (a size of 0 means 1024).  In drrreg terms ``cx = u0 - 1``,
-    ``cy = height - v0``, ``fx = fy = -Z`` and ``world_from_source = [R
-    diag(1, -1, -1) | position]``.
+    bottom, and ``Z = -f`` (f in pixels, one for both axes; Autoscoper takes
+    ``|Z|``, so a positive Z is read too); and ``scale, width, height`` (a
+    size of 0 means 1024).  In drrreg terms ``cx = u0 - 1``, ``cy = height -
+    v0``, ``fx = fy = |Z|`` and ``world_from_source = [R diag(1, -1, -1) |
+    position]``.
+
+    XMALab follows either version with a blank line, ``undistortion`` and
+    the 8 coefficients of OpenCV's lens model when the camera has one
+    (Autoscoper reads only the first 17 lines and ignores it): drrreg warns
+    that it is not applied, and `read_mayacam_distortion` returns it.
 
     Lengths are in the units of the calibration object (Autoscoper's
-    loadMayaCam1 says centimetres): `length_unit_mm` converts (10 for cm).
+    loadMayaCam1 says centimetres, the files in use are in mm):
+    `length_unit_mm` converts (10 for cm; `LENGTH_UNITS_MM`).
+
+Autoscoper VTKCam files
+    `read_vtkcam`: a VTK camera (position, focal point, view up, view angle,
+    image size), as ``Camera::loadVTKCamera`` reads it.
+    `read_autoscoper_camera` picks VTKCam or MayaCam as Autoscoper does.
 """
 
 from __future__ import annotations
 
 import csv
+import json
+import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -92,17 +107,26 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
 from ..fluoroscope import PerspectiveFluoroscope
-from ..pose import check_rigid, invert_rigid, rigid
+from ..pose import invert_rigid, rigid
 from .files import write_json, write_text
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "DLT_ORIGINS",
+    "LENGTH_UNITS_MM",
     "POINT_COLUMNS",
+    "ROTATION_TOLERANCE",
+    "VTKCAM_SUFFIXES",
     "dlt_coefficients",
     "fluoroscope_from_camera_matrix",
     "fluoroscope_from_dlt",
+    "nearest_rotation",
+    "read_autoscoper_camera",
     "read_calibration_points",
     "read_mayacam",
+    "read_mayacam_distortion",
+    "read_vtkcam",
     "read_xmalab_dlt",
     "write_fluoroscope",
     "write_mayacam",
@@ -113,6 +137,8 @@ __all__ = [
 POINT_COLUMNS = ("X", "Y", "Z", "u", "v")
 #: Image origins of DLT coefficients' 1-based pixel coordinates (XMALab's first).
 DLT_ORIGINS = ("bottom-left", "top-left")
+#: mm per length unit of a calibration file, by the unit's name (``length_unit_mm``).
+LENGTH_UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
 
 # --------------------------------------------------------------------------
@@ -264,17 +290,35 @@ def dlt_coefficients(fluoroscope: PerspectiveFluoroscope, origin: str = "bottom-
     return (P / P[2, 3]).ravel()[:11]
 
 
-def _read_numbers(path, what: str) -> list[list[float]]:
-    """Non-blank lines of comma-separated numbers (Autoscoper's and XMALab's text files)."""
+def _text_lines(path) -> tuple[Path, list[str]]:
+    """The lines of a text file as Autoscoper and XMALab write them: UTF-8 with or without a byte-order mark,
+    LF, CRLF or CR line ends."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"no such file: {str(p)!r}")
+    try:
+        return p, p.read_text(encoding="utf-8-sig").splitlines()
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{p}: not a text file ({exc})") from None
+
+
+def _numbers(text: str) -> list[float]:
+    """Comma-separated numbers of one line; empty trailing cells (a trailing comma) are dropped."""
+    cells = [c.strip() for c in text.split(",")]
+    while cells and not cells[-1]:
+        cells.pop()
+    return [float(c) for c in cells]
+
+
+def _read_numbers(path, what: str) -> list[list[float]]:
+    """Non-blank lines of comma-separated numbers (Autoscoper's and XMALab's text files)."""
+    p, lines = _text_lines(path)
     rows = []
-    for lineno, line in enumerate(p.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
-            rows.append([float(c) for c in line.split(",")])
+            rows.append(_numbers(line))
         except ValueError:
             raise InputError(f"{p}: line {lineno}: {what}: not comma-separated numbers: {line.strip()!r}") from None
     return rows
@@ -320,7 +364,7 @@ def write_xmalab_dlt(path, fluoroscopes, origin: str = "bottom-left", length_uni
 
 
 # --------------------------------------------------------------------------
-# Autoscoper MayaCam
+# Autoscoper MayaCam and VTKCam
 # --------------------------------------------------------------------------
 
 
@@ -328,10 +372,54 @@ def write_xmalab_dlt(path, fluoroscopes, origin: str = "bottom-left", length_uni
 _MAYACAM1_FROM_SOURCE = np.diag([1.0, -1.0, -1.0])
 _MAYACAM1_DEFAULT_SIZE = 1024
 _MAYACAM2_SECTIONS = {"image size": 1, "camera matrix": 3, "rotation": 3, "translation": 3}
+_UNDISTORTION = "undistortion"
+#: Largest max |R^T R - I| of a printed rotation that is re-orthonormalised rather than refused.
+ROTATION_TOLERANCE = 1e-3
+#: Suffixes Autoscoper reads as VTKCam files (it checks ".yaml"; the documentation's example is JSON).
+VTKCAM_SUFFIXES = (".yaml", ".yml", ".json")
+
+
+def nearest_rotation(R, where: str = "rotation") -> np.ndarray:
+    """The rotation nearest to `R` (SVD: ``U V^T``), for rotations printed with few digits.
+
+    A rotation printed with 5-6 significant digits is orthonormal to about
+    1e-5; it is replaced by the nearest rotation and the size of the
+    correction is logged.  A matrix further than `ROTATION_TOLERANCE` from a
+    rotation (max ``|R^T R - I|``), or a reflection, is refused.
+
+    Examples
+    --------
+    >>> R = np.round(Rotation.from_euler("z", 30, degrees=True).as_matrix(), 5)
+    >>> np.abs(nearest_rotation(R).T @ nearest_rotation(R) - np.eye(3)).max() < 1e-12
+    True
+    """
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise InputError(f"{where} must be a 3x3 matrix of finite numbers, got {np.asarray(R).tolist()}")
+    error = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if error > ROTATION_TOLERANCE or det < 0:
+        raise InputError(f"{where} is not a rotation: max |R^T R - I| = {error:.2e} (at most {ROTATION_TOLERANCE:g} "
+                         f"is corrected as rounding), det = {det:.6f}; check the file's rows")
+    U, _, Vt = np.linalg.svd(R)
+    nearest = U @ Vt
+    correction = float(np.abs(nearest - R).max())
+    if correction > 1e-9:
+        logger.info("%s: re-orthonormalised (max |R^T R - I| = %.2e, largest element change %.2e)",
+                    where, error, correction)
+    return nearest
 
 
 def read_mayacam(path, pixel_spacing_mm: float = 1.0, length_unit_mm: float = 1.0) -> PerspectiveFluoroscope:
     """A fluoroscope from an Autoscoper MayaCam file, version 1 or 2 (told apart as Autoscoper does).
+
+    Read as Autoscoper and XMALab write them: UTF-8 with or without a
+    byte-order mark, any line ends, trailing commas, blank lines; MayaCam 1
+    with either sign of Z (Autoscoper takes ``|Z|``); rotations printed with
+    few digits are re-orthonormalised (`nearest_rotation`).  An
+    ``undistortion`` section (XMALab writes one after either version when the
+    camera has a lens model) is not applied: a warning says so, and
+    `read_mayacam_distortion` returns its coefficients.
 
     Parameters
     ----------
@@ -346,69 +434,204 @@ def read_mayacam(path, pixel_spacing_mm: float = 1.0, length_unit_mm: float = 1.
     InputError
         For a malformed file (the message names file and line or section).
     """
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"no such file: {str(p)!r}")
-    lines = p.read_text().splitlines()
+    p, lines = _text_lines(path)
+    unit = _unit(length_unit_mm)
+    version, sections = _mayacam_sections(p, lines)
+    if sections.get(_UNDISTORTION):
+        logger.warning("%s: the 'undistortion' section (OpenCV lens-model coefficients %s) is not applied: use "
+                       "undistorted images (Autoscoper ignores it too) or read_mayacam_distortion",
+                       p, ", ".join(f"{c:g}" for c in _flat(sections[_UNDISTORTION])))
     try:
-        if lines and lines[0].strip().lower() == "image size":
-            return _read_mayacam2(lines, pixel_spacing_mm, _unit(length_unit_mm))
-        return _read_mayacam1(p, pixel_spacing_mm, _unit(length_unit_mm))
+        if version == 2:
+            return _mayacam2(p, sections, pixel_spacing_mm, unit)
+        return _mayacam1(p, sections["lines"], pixel_spacing_mm, unit)
     except ValueError as exc:
         msg = str(exc)
         raise InputError(msg if msg.startswith(str(p)) else f"{p}: {msg}") from None
 
 
-def _read_mayacam1(path: Path, spacing: float, unit: float) -> PerspectiveFluoroscope:
-    rows = _read_numbers(path, "MayaCam 1")
-    if len(rows) != 5 or any(len(r) != 3 for r in rows):
-        raise InputError("MayaCam 1 must have 5 lines of 3 numbers (position; rotation deg; image plane; "
-                         f"u0, v0, Z; scale, width, height), got {[len(r) for r in rows]} numbers per line")
-    position, (rx, ry, rz), _, (u0, v0, z), (_, w, h) = rows
-    size = (w or _MAYACAM1_DEFAULT_SIZE, h or _MAYACAM1_DEFAULT_SIZE)
-    if not z < 0:
-        raise InputError(f"MayaCam 1 line 4: Z (the third value) is minus the focal length in pixels and must be "
-                         f"negative, got {z:g}")
-    world_from_camera = Rotation.from_euler("ZYX", [rz, ry, rx], degrees=True).as_matrix()
-    pose = rigid(world_from_camera @ _MAYACAM1_FROM_SOURCE, unit * np.asarray(position))
-    return PerspectiveFluoroscope(-z * spacing, spacing, size, (u0 - 1.0, size[1] - v0), pose)
+def read_mayacam_distortion(path) -> np.ndarray | None:
+    """The lens-model coefficients of a MayaCam file's ``undistortion`` section, or None without one.
+
+    XMALab writes the 8 coefficients of OpenCV's camera model,
+    ``(k1, k2, p1, p2, k3, k4, k5, k6)``, one per line after the title
+    ``undistortion``: they map ideal to distorted pixel positions with the
+    file's camera matrix ``K`` (OpenCV's pixels, drrreg's), so
+    ``cv2.undistort(image, K, coefficients)`` gives the image the fluoroscope
+    of `read_mayacam` sees.  Numbers are returned as written (any count).
+    """
+    p, lines = _text_lines(path)
+    _, sections = _mayacam_sections(p, lines)
+    rows = sections.get(_UNDISTORTION)
+    return None if not rows else np.array(_flat(rows))
 
 
-def _mayacam2_sections(lines: list[str]) -> dict[str, list[list[float]]]:
-    sections, name = {}, None
+def _flat(rows) -> list[float]:
+    return [x for row in rows for x in row]
+
+
+def _mayacam_sections(p: Path, lines: list[str]) -> tuple[int, dict]:
+    """(version, sections) of a MayaCam file: titled sections of number rows (version 1: untitled "lines")."""
+    first = next((line.strip() for line in lines if line.strip()), "")
+    version = 2 if first.lower() == "image size" else 1
+    known = set(_MAYACAM2_SECTIONS) | {_UNDISTORTION} if version == 2 else {_UNDISTORTION}
+    sections, name = {"lines": []} if version == 1 else {}, "lines" if version == 1 else None
     for lineno, line in enumerate(lines, start=1):
         text = line.strip()
         if not text:
             continue
-        if text.lower() in _MAYACAM2_SECTIONS:
-            name = text.lower()
+        title = text.rstrip(",").strip().lower()
+        if not title[:1].isdigit() and title[:1] not in "+-.":
+            if title not in known:
+                raise InputError(f"{p}: line {lineno}: unknown MayaCam {version} section {text!r} "
+                                 f"(expected {', '.join(sorted(known))})")
+            name = title
             sections[name] = []
             continue
         if name is None:
-            raise InputError(f"line {lineno}: expected a section title ({', '.join(_MAYACAM2_SECTIONS)})")
+            raise InputError(f"{p}: line {lineno}: expected a section title ({', '.join(_MAYACAM2_SECTIONS)})")
         try:
-            sections[name].append([float(c) for c in text.split(",")])
+            sections[name].append(_numbers(text))
         except ValueError:
-            raise InputError(f"line {lineno}: not comma-separated numbers: {text!r}") from None
+            raise InputError(f"{p}: line {lineno}: MayaCam {version} section {name!r}: not comma-separated "
+                             f"numbers: {text!r}") from None
+    return version, sections
+
+
+def _mayacam1(p: Path, rows: list[list[float]], spacing: float, unit: float) -> PerspectiveFluoroscope:
+    if len(rows) != 5 or any(len(r) != 3 for r in rows):
+        raise InputError(f"{p}: MayaCam 1 must have 5 lines of 3 numbers (position; rotation deg; image plane; "
+                         f"u0, v0, Z; scale, width, height), got {[len(r) for r in rows]} numbers per line")
+    position, (rx, ry, rz), _, (u0, v0, z), (_, w, h) = rows
+    size = (w or _MAYACAM1_DEFAULT_SIZE, h or _MAYACAM1_DEFAULT_SIZE)
+    if z == 0:
+        raise InputError(f"{p}: MayaCam 1 line 4: Z (the third value, the focal length in pixels, usually "
+                         "negative) must not be 0")
+    world_from_camera = Rotation.from_euler("ZYX", [rz, ry, rx], degrees=True).as_matrix()
+    pose = rigid(world_from_camera @ _MAYACAM1_FROM_SOURCE, unit * np.asarray(position))
+    return PerspectiveFluoroscope(abs(z) * spacing, spacing, size, (u0 - 1.0, size[1] - v0), pose)
+
+
+def _mayacam2(p: Path, s: dict, spacing: float, unit: float) -> PerspectiveFluoroscope:
     for name, n in _MAYACAM2_SECTIONS.items():
-        if len(sections.get(name, [])) != n:
-            raise InputError(f"MayaCam 2 section {name!r} must have {n} line(s) of numbers, "
-                             f"got {len(sections.get(name, []))}")
-    return sections
-
-
-def _read_mayacam2(lines: list[str], spacing: float, unit: float) -> PerspectiveFluoroscope:
-    s = _mayacam2_sections(lines)
-    K = np.array(s["camera matrix"])
-    t = np.array(s["translation"])
+        if len(s.get(name, [])) != n:
+            raise InputError(f"{p}: MayaCam 2 section {name!r} must have {n} line(s) of numbers, "
+                             f"got {len(s.get(name, []))}")
     if len(s["image size"][0]) != 2:
-        raise InputError("MayaCam 2 'image size' must be one line 'width,height'")
-    if K.shape != (3, 3) or not np.allclose(K[1:, :2], [[0.0, K[1, 1]], [0.0, 0.0]]) or K[2, 2] != 1.0:
-        raise InputError(f"MayaCam 2 'camera matrix' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
-    if t.shape != (3, 1):
-        raise InputError("MayaCam 2 'translation' must be three lines of one number")
-    source_from_world = check_rigid(rigid(np.array(s["rotation"]), unit * t[:, 0]), "MayaCam 2 rotation")
+        raise InputError(f"{p}: MayaCam 2 'image size' must be one line 'width,height'")
+    if any(len(r) != 3 for r in s["camera matrix"] + s["rotation"]) or any(len(r) != 1 for r in s["translation"]):
+        raise InputError(f"{p}: MayaCam 2 'camera matrix' and 'rotation' need 3 rows of 3 numbers, "
+                         "'translation' 3 lines of one number")
+    K = np.array(s["camera matrix"])
+    t = np.array(s["translation"])[:, 0]
+    if not np.allclose(K[1:, :2], [[0.0, K[1, 1]], [0.0, 0.0]]) or K[2, 2] != 1.0:
+        raise InputError(f"{p}: MayaCam 2 'camera matrix' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+                         f"got {K.tolist()}")
+    R = nearest_rotation(np.array(s["rotation"]), f"{p}: MayaCam 2 'rotation'")
+    source_from_world = rigid(R, unit * t)
     return fluoroscope_from_camera_matrix(K, invert_rigid(source_from_world), tuple(s["image size"][0]), spacing)
+
+
+def read_vtkcam(path, pixel_spacing_mm: float = 1.0, length_unit_mm: float = 1.0) -> PerspectiveFluoroscope:
+    """A fluoroscope from an Autoscoper VTKCam 1.0 file (deprecated, still in use).
+
+    The file (``.yaml`` for Autoscoper, JSON in its documentation) holds
+    ``version`` (1.0), ``focal-point``, ``camera-position``, ``view-up``
+    (world, length units), ``view-angle`` (deg), ``image-width`` and
+    ``image-height`` (px); ``clipping-range`` and ``@schema`` are ignored.
+    JSON (a trailing comma allowed) and Autoscoper's ``key: value`` lines are
+    both read.  As Autoscoper's ``Camera::loadVTKCamera``
+    (libautoscoper/src/Camera.cpp): the camera looks from the position to the
+    focal point, its x axis is ``forward x view-up`` (normalised), ``fx =
+    width / (2 tan(angle / 2))``, ``fy = height / (2 tan(angle / 2))``, and
+    the principal point is ``(width / 2, height / 2)`` in Autoscoper's
+    bottom-up pixels, that is ``(width / 2, height / 2 - 1)`` in drrreg's.
+    (A VTK camera proper centres it at ``((width - 1) / 2, (height - 1) / 2)``
+    and applies the angle to the height only: the two agree for square
+    images to half a pixel.)
+
+    Parameters
+    ----------
+    path : path
+    pixel_spacing_mm : float
+        Nominal pixel spacing along u: sets SID in mm (1 leaves it in pixels).
+    length_unit_mm : float
+        mm per length unit of the file (10 for cm).
+    """
+    p, lines = _text_lines(path)
+    values = _vtkcam_values(p, lines)
+    required = ("version", "focal-point", "camera-position", "view-up", "view-angle", "image-width", "image-height")
+    missing = [k for k in required if k not in values]
+    if missing:
+        raise InputError(f"{p}: VTKCam file lacks {', '.join(missing)} (it needs {', '.join(required)})")
+
+    def numbers(key, n):
+        v = np.atleast_1d(np.asarray(values[key], dtype=object)).ravel()
+        try:
+            v = np.array([float(x) for x in v])
+        except (TypeError, ValueError):
+            raise InputError(f"{p}: VTKCam {key!r} must be {n} number(s), got {values[key]!r}") from None
+        if v.shape != (n,) or not np.all(np.isfinite(v)):
+            raise InputError(f"{p}: VTKCam {key!r} must be {n} finite number(s), got {values[key]!r}")
+        return v if n > 1 else float(v[0])
+
+    if numbers("version", 1) != 1.0:
+        raise InputError(f"{p}: VTKCam 'version' {values['version']!r} is not supported (Autoscoper reads 1.0)")
+    unit = _unit(length_unit_mm)
+    position, focal, up = (unit * numbers(k, 3) for k in ("camera-position", "focal-point", "view-up"))
+    angle, w, h = numbers("view-angle", 1), numbers("image-width", 1), numbers("image-height", 1)
+    if not 0 < angle < 180:
+        raise InputError(f"{p}: VTKCam 'view-angle' must be in (0, 180) degrees, got {angle:g}")
+    forward = focal - position
+    if np.linalg.norm(forward) == 0:
+        raise InputError(f"{p}: VTKCam 'camera-position' and 'focal-point' coincide")
+    forward /= np.linalg.norm(forward)
+    side = np.cross(forward, up)
+    if np.linalg.norm(side) < 1e-9 * max(np.linalg.norm(up), 1e-300):
+        raise InputError(f"{p}: VTKCam 'view-up' {values['view-up']!r} is parallel to the viewing direction")
+    side /= np.linalg.norm(side)
+    camera_up = np.cross(side, forward)
+    world_from_source = rigid(np.column_stack([side, -camera_up, forward]), position)
+    focal_px = 1.0 / (2.0 * np.tan(np.radians(angle) / 2.0))
+    K = np.array([[w * focal_px, 0.0, w / 2.0], [0.0, h * focal_px, h / 2.0 - 1.0], [0.0, 0.0, 1.0]])
+    return fluoroscope_from_camera_matrix(K, world_from_source, (w, h), pixel_spacing_mm)
+
+
+def _vtkcam_values(p: Path, lines: list[str]) -> dict:
+    text = "\n".join(lines)
+    try:  # JSON, as the documentation's example (with its trailing comma)
+        doc = json.loads(re.sub(r",\s*([}\]])", r"\1", text))
+        if isinstance(doc, dict):
+            return doc
+    except json.JSONDecodeError:
+        pass
+    values = {}
+    for lineno, line in enumerate(lines, start=1):  # Autoscoper's parser: "key: value" lines, "#" comments
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#") or stripped in "{}":
+            continue
+        key, sep, value = stripped.partition(":")
+        if not sep:
+            raise InputError(f"{p}: line {lineno}: expected 'key: value', got {stripped!r}")
+        key = key.strip().strip("\"'")
+        value = value.strip().rstrip(",").strip()
+        if key.startswith("@") or key == "clipping-range":
+            continue
+        try:
+            values[key] = [float(x) for x in value.strip("[]").replace(",", " ").split()] if "[" in value \
+                else float(value.strip("\"'"))
+        except ValueError:
+            raise InputError(f"{p}: line {lineno}: VTKCam {key!r}: not a number or [x, y, z]: {value!r}") from None
+    return values
+
+
+def read_autoscoper_camera(path, pixel_spacing_mm: float = 1.0, length_unit_mm: float = 1.0) -> PerspectiveFluoroscope:
+    """A fluoroscope from any camera file Autoscoper reads: VTKCam (by suffix, `VTKCAM_SUFFIXES`), else MayaCam 1 or 2.
+
+    See `read_vtkcam` and `read_mayacam`.
+    """
+    reader = read_vtkcam if Path(path).suffix.lower() in VTKCAM_SUFFIXES else read_mayacam
+    return reader(path, pixel_spacing_mm, length_unit_mm)
 
 
 def write_mayacam(path, fluoroscope: PerspectiveFluoroscope, version: int = 2, length_unit_mm: float = 1.0) -> Path:
