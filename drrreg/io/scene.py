@@ -26,7 +26,7 @@ to its fields; `registration_options` reads them).
 
 The fluoroscope forms are those of `drrreg.fluoroscope.fluoroscope_from_dict`,
 plus ``{"dicom": "a.dcm"}``: the geometry of a DICOM image's tags
-(`drrreg.io.dicom.read_dicom_fluoroscopy`).
+(`drrreg.io.dicom.read_dicom_geometry`: the header alone).
 Every error is a `SceneError` naming the file and the key to fix.
 """
 
@@ -42,7 +42,7 @@ from ..errors import InputError
 from ..fluoroscope import fluoroscope_from_dict
 from ..mesh import load_mesh, mesh_centroid
 from ..pose import check_rigid, world_from_mesh
-from .dicom import read_dicom_fluoroscopy
+from .dicom import read_dicom_geometry
 
 __all__ = ["SceneError", "View", "Scene", "load_scene", "scene_dict", "resolve_path", "parse_views",
            "parse_initial_pose", "registration_options", "SETTINGS_KEYS"]
@@ -168,7 +168,7 @@ def parse_initial_pose(spec, pivot, where: str) -> np.ndarray:
 def _fluoroscope(spec, base: Path, where: str):
     if isinstance(spec, dict) and "dicom" in spec:
         path = resolve_path(base, spec["dicom"], f"{where}.dicom")
-        dicom = read_dicom_fluoroscopy(path)
+        dicom = read_dicom_geometry(path)
         if dicom.fluoroscope is None:
             raise SceneError(f"{where}.dicom: {path} lacks the geometry tags {', '.join(dicom.missing)}; "
                              "give the fluoroscope explicitly or calibrate it")
