@@ -200,25 +200,79 @@ def cmd_calibrate(args) -> int:
     from .io import cameras
 
     out = Path(args.out)
+    sizes = [tuple(s) for s in args.image_size or []]
+    unit = cameras.LENGTH_UNITS_MM[args.length_unit]
     if args.format == "dlt":
-        if args.image_size is None:
-            raise UsageError("calibration needs --image-size W H")
-        fluoro, report = calibration.calibrate_dlt_file(args.file, tuple(args.image_size), args.pixel_spacing)
+        if len(sizes) != 1:
+            raise UsageError("calibration needs one --image-size W H")
+        fluoro, report = calibration.calibrate_dlt_file(args.file, sizes[0], args.pixel_spacing)
         cameras.write_fluoroscope(out, fluoro, report)
         print(f"calibrated from {report['points_csv']}: reprojection RMS {report['rms_reprojection_px']:.3f} px, "
               f"SID {report['source_to_image']:.2f} {report['source_to_image_unit']}, principal point "
               f"({fluoro.principal_point_px[0]:.1f}, {fluoro.principal_point_px[1]:.1f}) px -> {out}")
         return 0
+    spacing = args.pixel_spacing or 1.0
     if args.format == "xmalab":
-        if args.image_size is None:
-            raise UsageError("XMALab DLT coefficients need --image-size W H")
-        fluoros = cameras.read_xmalab_dlt(args.file, tuple(args.image_size), args.pixel_spacing or 1.0)
+        if not sizes:
+            raise UsageError("XMALab DLT coefficients need --image-size W H (once for all cameras, or once per "
+                             "camera in column order)")
+        fluoros = cameras.read_xmalab_dlt(args.file, sizes[0] if len(sizes) == 1 else sizes, spacing, args.origin,
+                                          unit)
     else:
-        fluoros = [cameras.read_mayacam(args.file, args.pixel_spacing or 1.0)]
+        if sizes:
+            raise UsageError("--image-size is for dlt and xmalab: MayaCam and VTKCam files give the image size")
+        reader = cameras.read_vtkcam if args.format == "vtkcam" else cameras.read_autoscoper_camera
+        fluoros = [reader(args.file, spacing, unit)]
     names = [f"{out.stem}_{i}{out.suffix}" for i in range(len(fluoros))] if len(fluoros) > 1 else [out.name]
+    sid_unit = "mm" if args.pixel_spacing else "px"
     for name, fluoro in zip(names, fluoros):
-        cameras.write_fluoroscope(out.with_name(name), fluoro, {"source": str(args.file), "format": args.format})
+        report = {"source": str(args.file), "format": args.format, "length_unit": args.length_unit,
+                  "source_to_image": fluoro.source_to_image_mm, "source_to_image_unit": sid_unit}
+        if args.format == "xmalab":
+            report["origin"] = args.origin
+        if not args.pixel_spacing:
+            report["notes"] = ["--pixel-spacing was not given: source_to_image_mm is SID in pixels (the "
+                               "fluoroscope's pixel spacing is 1 along u)"]
+        cameras.write_fluoroscope(out.with_name(name), fluoro, report)
     print(f"imported {len(fluoros)} fluoroscope(s) from {args.file}: {', '.join(names)}")
+    if not args.pixel_spacing:
+        print("no --pixel-spacing: source_to_image_mm is SID in pixels (pixel spacing 1); give the detector's "
+              "pixel spacing for SID in mm")
+    return 0
+
+
+def cmd_import_autoscoper(args) -> int:
+    from .io.autoscoper import autoscoper_scene
+    from .io.cameras import LENGTH_UNITS_MM
+    from .io.files import write_json
+
+    scene = autoscoper_scene(args.trial, args.frame, args.pixel_spacing, LENGTH_UNITS_MM[args.length_unit])
+    write_json(args.out, scene)
+    print(f"imported {args.trial} (frame {args.frame}): {len(scene['views'])} view(s), "
+          f"{len(scene['bones'])} volume(s) -> {args.out}")
+    for note in scene["notes"]:
+        print(note)
+    return 0
+
+
+def cmd_export_tra(args) -> int:
+    from .io.autoscoper import write_tra
+    from .track import POSE_COLUMNS, read_poses
+
+    rows = read_poses(args.poses)
+    bones = sorted({r["bone"] for r in rows})
+    if args.bone is None and len(bones) > 1:
+        raise UsageError(f"{args.poses} holds several bones ({', '.join(bones)}): choose one with --bone")
+    bone = args.bone or (bones[0] if bones else None)
+    chosen = {r["frame"]: np.array([r[c] for c in POSE_COLUMNS]).reshape(4, 4) for r in rows if r["bone"] == bone}
+    if not chosen:
+        raise UsageError(f"{args.poses} has no poses of bone {bone!r} (bones: {', '.join(bones) or 'none'})")
+    if min(chosen) < 0:
+        raise UsageError(f"{args.poses}: negative frame numbers cannot be Autoscoper frame indices")
+    poses = [chosen.get(i) for i in range(max(chosen) + 1)]
+    write_tra(args.out, poses, delimiter="," if args.delimiter == "comma" else " ")
+    print(f"wrote {sum(p is not None and not np.isnan(p).any() for p in poses)} pose(s) of {bone} "
+          f"(frames 0-{len(poses) - 1}, NaN where none) -> {args.out}")
     return 0
 
 
@@ -366,13 +420,44 @@ def build_parser() -> argparse.ArgumentParser:
                                    "decompose it into SID, principal point, pixel aspect and pose. xmalab / "
                                    "mayacam: import those tools' camera files. Writes the scene's fluoroscope form "
                                    "as JSON with the calibration report.")
-    p.add_argument("format", choices=["dlt", "xmalab", "mayacam"])
-    p.add_argument("file", help="markers CSV (dlt), XMALab DLT coefficients, or a MayaCam file")
-    p.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), help="image width and height, px")
+    p.add_argument("format", choices=["dlt", "xmalab", "mayacam", "vtkcam"])
+    p.add_argument("file", help="markers CSV (dlt), XMALab DLT coefficients, a MayaCam or a VTKCam file")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), action="append",
+                   help="image width and height, px (dlt, xmalab); for xmalab once for all cameras or once per "
+                        "camera, in column order")
     p.add_argument("--pixel-spacing", type=float, metavar="MM",
-                   help="nominal detector pixel spacing along u, mm (gives SID in mm)")
+                   help="nominal detector pixel spacing along u, mm (gives SID in mm; without it SID is in pixels)")
+    p.add_argument("--length-unit", choices=["mm", "cm", "m"], default="mm",
+                   help="length unit of the xmalab / mayacam / vtkcam file's world (default: %(default)s; "
+                        "MayaCam 1's documentation says cm, the files in use are mm)")
+    p.add_argument("--origin", choices=["bottom-left", "top-left"], default="bottom-left",
+                   help="image origin of the DLT coefficients' 1-based pixels (xmalab; default: %(default)s, "
+                        "XMALab's)")
     p.add_argument("--out", required=True, help="fluoroscope JSON (one per camera: NAME_0.json, ...)")
     p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("import-autoscoper", help="a drrreg scene from an Autoscoper trial (.cfg)",
+                       description="Read an Autoscoper trial configuration (cameras, frame folders, volumes, "
+                                   "voxel sizes, flips) and write a scene JSON: one view per camera at one frame, "
+                                   "one bone per volume (its volume object).")
+    p.add_argument("trial", help="Autoscoper trial configuration (.cfg)")
+    p.add_argument("--frame", type=int, default=0, help="frame index (0-based, sorted TIFF names; default 0)")
+    p.add_argument("--pixel-spacing", type=float, metavar="MM",
+                   help="nominal detector pixel spacing, mm (gives SID in mm; without it SID is in pixels)")
+    p.add_argument("--length-unit", choices=["mm", "cm", "m"], default="mm",
+                   help="length unit of the camera files (default: %(default)s)")
+    p.add_argument("--out", required=True, help="scene JSON to write")
+    p.set_defaults(func=cmd_import_autoscoper)
+
+    p = sub.add_parser("export-tra", help="poses of one bone as an Autoscoper .tra file",
+                       description="Write the poses of a track CSV (world_from_mesh, the model in Autoscoper's "
+                                   "volume frame) as Autoscoper's tracking file: one line per frame 0..last, the "
+                                   "4x4 matrix row by row, NaN where a frame has no pose.")
+    p.add_argument("poses", help="track CSV (drrreg track's output)")
+    p.add_argument("--bone", help="the bone to export (needed when the CSV holds several)")
+    p.add_argument("--delimiter", choices=["comma", "space"], default="comma", help="(default: %(default)s)")
+    p.add_argument("--out", required=True, help=".tra file to write")
+    p.set_defaults(func=cmd_export_tra)
 
     p = sub.add_parser("segment", help="outline a bone in a fluoroscopic image inside a region of interest",
                        description="Segment the bone inside the ROI (morphological Chan-Vese, geodesic active "
