@@ -205,6 +205,8 @@ def cmd_calibrate(args) -> int:
     if args.format == "dlt":
         if len(sizes) != 1:
             raise UsageError("calibration needs one --image-size W H")
+        if args.length_unit != "mm":
+            raise UsageError("--length-unit is for imported camera files: a markers CSV is in mm")
         fluoro, report = calibration.calibrate_dlt_file(args.file, sizes[0], args.pixel_spacing)
         cameras.write_fluoroscope(out, fluoro, report)
         print(f"calibrated from {report['points_csv']}: reprojection RMS {report['rms_reprojection_px']:.3f} px, "

@@ -13,9 +13,12 @@ defined once:
   files of a view (`read_image`, `read_mask`, `read_soft_mask`,
   `read_outline_csv`, `write_outline_csv`, `read_target_file`,
   `read_view_targets`).
-- `drrreg.io.cameras`: XMALab DLT, Autoscoper MayaCam, calibration points and
-  calibrated fluoroscopes.
-- `drrreg.io.dicom`: DICOM images and their geometry tags.
+- `drrreg.io.cameras`: XMALab DLT, Autoscoper MayaCam and VTKCam, calibration
+  points and calibrated fluoroscopes.
+- `drrreg.io.autoscoper`: Autoscoper trials (``.cfg``) as scene dictionaries,
+  and its ``.tra`` pose files.
+- `drrreg.io.dicom`: DICOM images and their geometry tags (header alone:
+  `read_dicom_geometry`).
 
 The modules are imported by name (``from drrreg.io.scene import load_scene``):
 this package imports none of them, so the lowest stages can write through

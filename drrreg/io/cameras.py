@@ -168,7 +168,7 @@ def read_calibration_points(path) -> tuple[np.ndarray, np.ndarray]:
         raise FileNotFoundError(f"no such file: {str(p)!r}")
     rows = []
     header = None
-    with open(p, newline="") as fh:
+    with open(p, newline="", encoding="utf-8-sig") as fh:
         for lineno, row in enumerate(csv.reader(fh), start=1):
             cells = [c.strip() for c in row]
             if not any(cells):
@@ -390,7 +390,7 @@ def nearest_rotation(R, where: str = "rotation") -> np.ndarray:
     Examples
     --------
     >>> R = np.round(Rotation.from_euler("z", 30, degrees=True).as_matrix(), 5)
-    >>> np.abs(nearest_rotation(R).T @ nearest_rotation(R) - np.eye(3)).max() < 1e-12
+    >>> bool(np.abs(nearest_rotation(R).T @ nearest_rotation(R) - np.eye(3)).max() < 1e-12)
     True
     """
     R = np.asarray(R, dtype=float)
