@@ -14,6 +14,7 @@ from drrreg.io.autoscoper import (
     AutoscoperVolume,
     autoscoper_frames,
     autoscoper_scene,
+    autoscoper_sequence,
     read_autoscoper_trial,
     read_tra,
     write_tra,
@@ -80,6 +81,11 @@ def test_scene_from_a_trial(trial_dir):
     assert "SID in pixels" in autoscoper_scene(trial_dir / "trial.cfg")["notes"][0]
     with pytest.raises(ValueError, match="frame 3 out of range.*3 frames"):
         autoscoper_scene(trial_dir / "trial.cfg", frame=3)
+    sequence = autoscoper_sequence(trial_dir / "trial.cfg", pixel_spacing_mm=0.2)
+    assert sequence["frame_type"] == "image" and sequence["bones"] == scene["bones"]
+    assert sequence["views"][1]["frames"] == [str(trial_dir / "Radiographs" / "cam02" / f"cam02.{k:04d}.tif")
+                                              for k in range(3)]
+    assert sequence["views"][0]["fluoroscope"] == scene["views"][0]["fluoroscope"]
 
 
 @pytest.mark.parametrize("text, message", [

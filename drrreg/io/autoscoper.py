@@ -31,7 +31,9 @@ Trial files
     per camera (the fluoroscope and the image of one frame) and one bone per
     volume, ``{"name", "volume": {"path", "voxel_size_mm", "flip"}}`` (the
     ``"volume"`` object of `drrreg.io.volumes.volume_from_dict`, read in
-    Autoscoper's volume frame).
+    Autoscoper's volume frame).  `autoscoper_sequence` gives the whole trial
+    as a `drrreg.io.sequence` document: each view's ``"frames"`` the list of
+    its TIFF files, so drrreg's frame numbers are Autoscoper's frame indices.
 
 Tracking results
     Autoscoper's ``save_tracking_results`` (autoscoper/src/ui/
@@ -72,7 +74,7 @@ from .cameras import read_autoscoper_camera
 from .files import write_text
 
 __all__ = ["TRA_DELIMITERS", "AutoscoperTrial", "AutoscoperVolume", "autoscoper_frames", "autoscoper_scene",
-           "read_autoscoper_trial", "read_tra", "write_tra"]
+           "autoscoper_sequence", "read_autoscoper_trial", "read_tra", "write_tra"]
 
 logger = logging.getLogger(__name__)
 
@@ -265,27 +267,51 @@ def autoscoper_scene(trial, frame: int = 0, pixel_spacing_mm: float | None = Non
         ``{"views": [{"name", "image", "fluoroscope"}], "bones": [{"name",
         "volume"}], "autoscoper": {...}, "notes": [...]}``; paths absolute.
     """
-    if not isinstance(trial, AutoscoperTrial):
-        trial = read_autoscoper_trial(trial)
-    views = []
-    for camera, folder in zip(trial.cameras, trial.camera_root_dirs):
-        frames = autoscoper_frames(folder)
+    trial, views, bones = _views_and_bones(trial, pixel_spacing_mm, length_unit_mm)
+    for view in views:
+        frames = view.pop("frames")
         if not 0 <= frame < len(frames):
-            raise InputError(f"{trial.path}: frame {frame} out of range: {folder} has {len(frames)} frames")
-        fluoro = read_autoscoper_camera(camera, 1.0 if pixel_spacing_mm is None else pixel_spacing_mm,
-                                        length_unit_mm)
-        views.append({"name": camera.stem, "image": str(frames[frame]), "fluoroscope": fluoro.to_dict()})
-    names = [v["name"] for v in views]
-    if len(set(names)) != len(names):
-        for i, v in enumerate(views):
-            v["name"] = f"{v['name']}_{i}"
-    bones = [{"name": v.path.name.split(".")[0], "volume": v.to_dict()} for v in trial.volumes]
-    notes = [] if pixel_spacing_mm is not None else [
-        "no pixel spacing was given: each fluoroscope's source_to_image_mm is SID in pixels (pixel_spacing_mm 1)"]
+            raise InputError(f"{trial.path}: frame {frame} out of range: {Path(frames[0]).parent} has "
+                             f"{len(frames)} frames")
+        view["image"] = frames[frame]
+    notes = [] if pixel_spacing_mm is not None else [_PIXELS_NOTE]
     return {"views": views, "bones": bones, "notes": notes,
             "autoscoper": {"trial": str(trial.path), "frame": frame,
                            "render_resolution_px": list(trial.render_resolution_px),
                            "optimization_offsets": list(trial.optimization_offsets)}}
+
+
+def autoscoper_sequence(trial, pixel_spacing_mm: float | None = None, length_unit_mm: float = 1.0) -> dict:
+    """A `drrreg.io.sequence` document of a whole Autoscoper trial.
+
+    ``{"bones": [{"name", "volume"}], "views": [{"name", "fluoroscope",
+    "frames": [paths]}], "frame_type": "image"}``: frame ``i`` of every view
+    is Autoscoper's frame ``i``.  Parameters as `autoscoper_scene`; without
+    `pixel_spacing_mm`, SID is in pixels (a warning is logged).
+    """
+    trial, views, bones = _views_and_bones(trial, pixel_spacing_mm, length_unit_mm)
+    if pixel_spacing_mm is None:
+        logger.warning("%s: %s", trial.path, _PIXELS_NOTE)
+    return {"bones": bones, "views": views, "frame_type": "image"}
+
+
+_PIXELS_NOTE = "no pixel spacing was given: each fluoroscope's source_to_image_mm is SID in pixels (pixel_spacing_mm 1)"
+
+
+def _views_and_bones(trial, pixel_spacing_mm, length_unit_mm):
+    if not isinstance(trial, AutoscoperTrial):
+        trial = read_autoscoper_trial(trial)
+    views = []
+    for camera, folder in zip(trial.cameras, trial.camera_root_dirs):
+        fluoro = read_autoscoper_camera(camera, 1.0 if pixel_spacing_mm is None else pixel_spacing_mm,
+                                        length_unit_mm)
+        views.append({"name": camera.stem, "fluoroscope": fluoro.to_dict(),
+                      "frames": [str(f) for f in autoscoper_frames(folder)]})
+    if len({v["name"] for v in views}) != len(views):
+        for i, v in enumerate(views):
+            v["name"] = f"{v['name']}_{i}"
+    bones = [{"name": v.path.name.split(".")[0], "volume": v.to_dict()} for v in trial.volumes]
+    return trial, views, bones
 
 
 def write_tra(path, world_from_mesh, volume_from_mesh=None, delimiter: str = ",", rows: bool = True,

@@ -473,7 +473,7 @@ def _flat(rows) -> list[float]:
 def _mayacam_sections(p: Path, lines: list[str]) -> tuple[int, dict]:
     """(version, sections) of a MayaCam file: titled sections of number rows (version 1: untitled "lines")."""
     first = next((line.strip() for line in lines if line.strip()), "")
-    version = 2 if first.lower() == "image size" else 1
+    version = 2 if first.rstrip(",").strip().lower() == "image size" else 1
     known = set(_MAYACAM2_SECTIONS) | {_UNDISTORTION} if version == 2 else {_UNDISTORTION}
     sections, name = {"lines": []} if version == 1 else {}, "lines" if version == 1 else None
     for lineno, line in enumerate(lines, start=1):
