@@ -419,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="a fluoroscope from a calibration object, XMALab DLT or Autoscoper MayaCam",
                        description="dlt: fit P to markers of a 3D calibration object (CSV columns X,Y,Z,u,v; mm, "
                                    "pixels; >= 6 non-coplanar points) by DLT and reprojection-error refinement, "
-                                   "decompose it into SID, principal point, pixel aspect and pose. xmalab / "
+                                   "decompose it into SID, principal point, pixel aspect and pose. xmalab / vtkcam / "
                                    "mayacam: import those tools' camera files. Writes the scene's fluoroscope form "
                                    "as JSON with the calibration report.")
     p.add_argument("format", choices=["dlt", "xmalab", "mayacam", "vtkcam"])

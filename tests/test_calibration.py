@@ -392,10 +392,12 @@ def xmalab_text(text, variant):
     if variant == "trailing-commas":
         return "".join(line + ",\n" if line and line[0] in "-0123456789" else line + "\n"
                        for line in text.splitlines()).encode()
+    if variant == "spreadsheet":  # saved from a spreadsheet: every row padded to 3 cells, blank rows too
+        return "".join(line + "," * (2 - line.count(",")) + "\r\n" for line in text.splitlines()).encode()
     return text.encode()
 
 
-@pytest.mark.parametrize("variant", ["plain", "crlf", "bom", "trailing-commas"])
+@pytest.mark.parametrize("variant", ["plain", "crlf", "bom", "trailing-commas", "spreadsheet"])
 @pytest.mark.parametrize("version", [1, 2])
 def test_mayacam_as_other_writers_write_it(truth, tmp_path, version, variant, caplog):
     camera = truth if version == 2 else PerspectiveFluoroscope(1100.0, SPACING, SIZE, (521.3, 497.8),
@@ -489,3 +491,12 @@ def test_vtkcam_follows_autoscoper(tmp_path):
         json_path.write_text(text)
         with pytest.raises(ValueError, match=message):
             read_vtkcam(json_path)
+
+
+@pytest.mark.parametrize("variant", ["crlf", "bom", "spreadsheet"])
+def test_xmalab_dlt_as_other_writers_write_it(truth, tmp_path, variant):
+    plain = write_xmalab_dlt(tmp_path / "dlt.csv", [truth])
+    path = tmp_path / f"dlt_{variant}.csv"
+    path.write_bytes(xmalab_text(plain.read_text(), variant))
+    pts = calibration_cage(27, 150.0)
+    np.testing.assert_allclose(read_xmalab_dlt(path, SIZE)[0].project(pts), truth.project(pts), atol=1e-6)

@@ -315,7 +315,7 @@ def _read_numbers(path, what: str) -> list[list[float]]:
     p, lines = _text_lines(path)
     rows = []
     for lineno, line in enumerate(lines, start=1):
-        if not line.strip():
+        if not line.strip(", \t"):
             continue
         try:
             rows.append(_numbers(line))
@@ -472,15 +472,15 @@ def _flat(rows) -> list[float]:
 
 def _mayacam_sections(p: Path, lines: list[str]) -> tuple[int, dict]:
     """(version, sections) of a MayaCam file: titled sections of number rows (version 1: untitled "lines")."""
-    first = next((line.strip() for line in lines if line.strip()), "")
-    version = 2 if first.rstrip(",").strip().lower() == "image size" else 1
+    first = next((line.strip(", \t") for line in lines if line.strip(", \t")), "")
+    version = 2 if first.lower() == "image size" else 1
     known = set(_MAYACAM2_SECTIONS) | {_UNDISTORTION} if version == 2 else {_UNDISTORTION}
     sections, name = {"lines": []} if version == 1 else {}, "lines" if version == 1 else None
     for lineno, line in enumerate(lines, start=1):
         text = line.strip()
-        if not text:
+        if not text.strip(", \t"):  # blank, or only the commas of a spreadsheet's empty cells
             continue
-        title = text.rstrip(",").strip().lower()
+        title = text.rstrip(", \t").lower()
         if not title[:1].isdigit() and title[:1] not in "+-.":
             if title not in known:
                 raise InputError(f"{p}: line {lineno}: unknown MayaCam {version} section {text!r} "
