@@ -19,6 +19,8 @@ name                     render        value (0 at a perfect match)
 ``contour_inertia``      outline       ``inertia`` of the exact outline
 ``ncc``                  path_length   ``1 - NCC`` with the grey image, in [0, 2]
 ``gradient_correlation`` path_length   ``1 - GC`` (Penney et al. 1998), in [0, 2]
+``local_ncc``            path_length   ``1 - `` patch-wise NCC, in [0, 2]
+``mutual_information``   path_length   ``2 - NMI`` (normalised mutual information), in [0, 1]
 =======================  ============  =====================================================
 
 Each is registered in `OBJECTIVES` as an `Objective` record: its metric, the
@@ -92,6 +94,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import features as F
+from . import similarity
 from .contour import cut_at_crossings, cut_into_pieces, winding_number
 from .errors import InputError
 from .targets import (BORDER_COVERAGE, OUTLINE_LEVEL, ViewTarget, check_image, sobel_gradients,
@@ -120,6 +123,8 @@ __all__ = [
     "contour_inertia",
     "ncc",
     "gradient_correlation",
+    "local_ncc",
+    "mutual_information",
 ]
 
 RENDER_KINDS = ("coverage", "path_length", "contour", "outline")
@@ -836,6 +841,50 @@ def _gradient_correlation(target: ViewTarget, seen: _Seen) -> float:
     return _correlation_loss([(it.gu_n, it.samples(gu[it.grad_inner])), (it.gv_n, it.samples(gv[it.grad_inner]))])
 
 
+def local_ncc(target: ViewTarget, path_length, patch_px=(15.0,)) -> float:
+    """``1 - LNCC``: patch-wise NCC of the grey image and the signed DRR, inside the ROI; in [0, 2].
+
+    `drrreg.similarity.local_ncc` over the ROI's box, the ROI as weights, at
+    each of `patch_px` (Gaussian windows, px) averaged.  Unlike `ncc` it asks
+    only that each neighbourhood's edges line up, so soft tissue, other bones
+    and a smooth background trend that the model lacks spoil it far less.
+    Penalties as `ncc`.
+    """
+    return OBJECTIVES["local_ncc"](target, path_length, patch_px=patch_px)
+
+
+def _local_ncc(target: ViewTarget, seen: _Seen, patch_px) -> float:
+    it = target.intensity
+    drr = seen.data[it.box] * target.path_length_sign
+    return 1.0 - similarity.local_ncc(target.image[it.box], drr, patch_px, it.inner)
+
+
+def mutual_information(target: ViewTarget, path_length, bins: int = 32) -> float:
+    """``2 - NMI``: normalised mutual information of the grey image and the DRR, inside the ROI; in [0, 1].
+
+    `drrreg.similarity.mutual_information` (partial-volume binning, `bins`
+    per image): it needs no linear relation between the image's grey levels
+    and the line integral (raw intensities, unknown polarity or gamma).
+    Penalties as `ncc`.
+    """
+    return OBJECTIVES["mutual_information"](target, path_length, bins=bins)
+
+
+def _mutual_information(target: ViewTarget, seen: _Seen, bins) -> float:
+    it = target.intensity
+    return 2.0 - similarity.mutual_information(target.image[it.box], seen.data[it.box], it.inner, bins)
+
+
+def _unit_image_bound(target: ViewTarget, **_) -> float:
+    if target.intensity.image_n is None:
+        raise ValueError("the target image is constant inside the ROI: intensity objectives are undefined")
+    return 1.0
+
+
+def _lncc_bound(target: ViewTarget, **_) -> float:
+    return 2.0 * _unit_image_bound(target)
+
+
 # --------------------------------------------------------------------------
 # registry and weighted sum
 # --------------------------------------------------------------------------
@@ -854,6 +903,9 @@ OBJECTIVES = {o.name: o for o in (
     Objective("ncc", ncc, "path_length", "image", _ncc_bound, _ncc),
     Objective("gradient_correlation", gradient_correlation, "path_length", "image", _gradient_bound,
               _gradient_correlation),
+    Objective("local_ncc", local_ncc, "path_length", "image", _lncc_bound, _local_ncc),
+    Objective("mutual_information", mutual_information, "path_length", "image", _unit_image_bound,
+              _mutual_information),
 )}
 """Objective name -> its `Objective` record."""
 

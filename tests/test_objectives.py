@@ -15,6 +15,8 @@ SIZE = (128, 120)  # width, height
 CX, CY, A, B, THETA = 60.3, 62.8, 34.0, 19.0, 20.0  # target ellipse: centre, semi-axes (px), angle (deg)
 COVERAGE_OBJECTIVES = [n for n, o in O.OBJECTIVES.items() if o.render_kind == "coverage"]
 INTENSITY_OBJECTIVES = [n for n, o in O.OBJECTIVES.items() if o.render_kind == "path_length"]
+# correlations: 0 at a perfect match, 2 at the wrong polarity (mutual information is neither)
+CORRELATION_OBJECTIVES = [n for n in INTENSITY_OBJECTIVES if n != "mutual_information"]
 
 
 # --------------------------------------------------------------------------
@@ -240,7 +242,7 @@ def drr():
     ("dark", lambda pl: 1000.0 - 5.0 * pl),
     ("bright", lambda pl: 20.0 + 3.0 * pl),
 ])
-@pytest.mark.parametrize("name", INTENSITY_OBJECTIVES)
+@pytest.mark.parametrize("name", CORRELATION_OBJECTIVES)
 def test_intensity_objectives(name, polarity, image_of, drr):
     fn = O.OBJECTIVES[name]
     t = make_target(SIZE, image=image_of(drr), polarity=polarity)
@@ -253,6 +255,24 @@ def test_intensity_objectives(name, polarity, image_of, drr):
     assert fn(make_target(SIZE, image=image_of(drr), polarity=other), drr) > 1.99
     # empty render: finite penalty above any loss
     assert fn(t, np.zeros_like(drr)) > 2
+
+
+@pytest.mark.parametrize("image_of", [lambda pl: 1000.0 - 5.0 * pl, lambda pl: 4000.0 * np.exp(-0.02 * pl),
+                                      lambda pl: np.sqrt(1.0 + pl)])
+def test_mutual_information_needs_no_linear_relation(image_of, drr):
+    t = make_target(SIZE, image=image_of(drr), polarity="dark")
+    values = [O.mutual_information(t, ellipsoid_path_length(du=d)) for d in (0, 1, 2, 4, 8, 16)]
+    assert np.all(np.diff(values) > 0), values     # lowest at the truth, whatever the grey-level map
+    assert all(0 <= v <= 1 for v in values)
+    assert O.mutual_information(t, np.zeros_like(drr)) > 2
+
+
+def test_local_ncc_ignores_a_smooth_background_that_spoils_ncc(drr):
+    v, u = np.mgrid[:SIZE[1], :SIZE[0]]
+    image = 1000.0 - 5.0 * drr + 3000.0 * ((u - SIZE[0] / 2) / SIZE[0]) ** 2   # a soft-tissue-like bowl
+    t = make_target(SIZE, image=image, polarity="dark")
+    assert O.local_ncc(t, drr, patch_px=9) < 0.1 < 0.5 < O.ncc(t, drr)
+    assert O.local_ncc(t, drr, patch_px=9) < O.local_ncc(t, ellipsoid_path_length(du=2), patch_px=9)
 
 
 def test_ncc_of_attenuation_image_is_small(drr):
