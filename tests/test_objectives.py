@@ -7,6 +7,7 @@ import pytest
 
 from drrreg import features as F
 from drrreg import objectives as O
+from drrreg import similarity
 from drrreg.errors import InputError
 from drrreg.render import KINDS
 from drrreg.targets import make_target
@@ -292,10 +293,13 @@ def test_roi_restricts_the_comparison(name, drr):
     box = (0, 0, 105, SIZE[1] - 1)  # u_min, v_min, u_max, v_max: columns 0..105
     roi_mask = np.zeros((SIZE[1], SIZE[0]), bool)
     roi_mask[:, :106] = True
+    clean = fn(make_target(SIZE, image=image, roi=box), drr)
+    assert clean < (1e-5 if name in CORRELATION_OBJECTIVES else 0.3)
     for roi in (box, roi_mask):
         t = make_target(SIZE, image=spoilt, roi=roi)
-        assert fn(t, drr) < 1e-5
-    assert fn(make_target(SIZE, image=spoilt), drr) > 1e-3
+        assert fn(t, drr) == pytest.approx(clean, abs=1e-9)
+    if name != "local_ncc":  # it weights patches by the DRR's structure: noise where the DRR is flat is ignored anyway
+        assert fn(make_target(SIZE, image=spoilt), drr) > clean + 1e-3
     # the render outside the ROI is ignored too
     changed = drr.copy()
     changed[:, 115:] = 7.0
@@ -309,8 +313,9 @@ def test_intensity_penalty_with_a_silhouette_target(drr, truth):
     leaving = ellipsoid_path_length(du=-45)
     for name in INTENSITY_OBJECTIVES:
         fn = O.OBJECTIVES[name]
-        assert fn(t, leaving) > 2 * O.PENALTY_OFFSET
-        assert fn(t, ellipsoid_path_length(du=-20)) < 2
+        bound = fn.bound(t, **fn.options)
+        assert fn(t, leaving) > bound * O.PENALTY_OFFSET
+        assert fn(t, ellipsoid_path_length(du=-20)) < bound
 
 
 # --------------------------------------------------------------------------
@@ -351,7 +356,7 @@ PUBLIC = {"iou": "iou_loss", "dice": "dice_loss"}  # objective name -> public fu
 def test_registry_records_are_consistent():
     assert set(O.OBJECTIVES) == {"distance", "symmetric_distance", "contour_distance", "area", "iou", "dice",
                                  "inertia", "contour_area", "contour_iou", "contour_inertia", "ncc",
-                                 "gradient_correlation"}
+                                 "gradient_correlation", "local_ncc", "mutual_information"}
     for name, o in O.OBJECTIVES.items():
         assert o.name == name
         assert getattr(O, PUBLIC.get(name, name)) is o.function
@@ -392,8 +397,13 @@ def penalty_cases(truth, drr, square_target):
                      np.zeros_like(truth), coverage_out,
                      lambda name: 1 - np.minimum(coverage_out, ellipse.coverage).sum() / ellipse.area_px),
         "path_length": (grey, [ellipsoid_path_length(du=d) for d in (0, 2, 8, -20)], np.zeros_like(drr), path_out,
-                        lambda name: (1 - np.corrcoef(image.ravel(), -path_out.ravel())[0, 1]) / 2 if name == "ncc"
-                        else _gradient_loss(image, path_out) / 2),
+                        lambda name: {
+                            "ncc": lambda: (1 - np.corrcoef(image.ravel(), -path_out.ravel())[0, 1]) / 2,
+                            "gradient_correlation": lambda: _gradient_loss(image, path_out) / 2,
+                            # the similarity measures have their own tests against hand-made images
+                            "local_ncc": lambda: (1 - similarity.local_ncc(image, -path_out, 15.0)) / 2,
+                            "mutual_information": lambda: 2 - similarity.mutual_information(image, path_out),
+                        }[name]()),
         "outline": (square_target, [square_outline(16.0 + d, 16.0 - d / 2, 32.0 * s) for d in (0, 0.5, 3)
                                     for s in (0.8, 1, 1.1)], np.zeros((0, 2, 2)),
                     square_outline(-10.0, 16.0, 32.0), lambda name: 1 - 6 * 32 / 1024),  # overlap 6 x 32 px
