@@ -28,12 +28,8 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from drrreg.distortion import (
-    RadialDistortion,
-    bead_plate_image,
-    calibrate_from_grid_image,
-    undistortion_error_px,
-)
+from drrreg.distortion import RadialDistortion, calibrate_from_grid_image, undistortion_error_px
+from drrreg.synthetic import bead_plate_image
 
 DISTORTIONS = {  # name -> (k1, k2, s)
     "none": (0.0, 0.0, 0.0),

@@ -1,6 +1,6 @@
 """Registration of in-vivo-like images: segmentation, overlap, calibration, magnification.
 
-Simulated shoulder fluoroscopy (drrreg.simulate: humerus under the scapula in a
+Simulated shoulder fluoroscopy (drrreg.synthetic: humerus under the scapula in a
 soft-tissue body, quantum noise, blur, 8 bits, 1024 px at 0.3 mm) is segmented
 inside a user-like ROI box (morphological Chan-Vese).  The global search uses
 the segmented outline (robust, truncated distance); the refinement compares
@@ -44,7 +44,7 @@ def _case(renderer, humerus, scapula, seed: int):
     from drrreg.objectives import make_target
     from drrreg.pose import world_from_mesh
     from drrreg.segmentation import roi_from_box, segment_bone
-    from drrreg.simulate import simulate_fluoroscopy
+    from drrreg.synthetic import simulate_fluoroscopy
 
     rng = np.random.default_rng(seed)
     # The phantoms share a frame: the scapula where it belongs, the arm a little rotated about its centroid.

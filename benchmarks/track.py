@@ -98,7 +98,8 @@ def run(args, out: Path) -> int:
     from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
     from drrreg.pose import world_from_mesh
     from drrreg.render import Renderer
-    from drrreg.track import POSE_COLUMNS, load_sequence, smooth_poses, track, write_synthetic_sequence
+    from drrreg.synthetic import write_synthetic_sequence
+    from drrreg.track import POSE_COLUMNS, load_sequence, smooth_poses, track
 
     out.mkdir(parents=True, exist_ok=True)
     full = load_mesh(ROOT / "data" / "humerus_phantom.stl")

@@ -10,8 +10,8 @@ from drrreg.cli import main
 from drrreg.fluoroscope import biplane
 from drrreg.mesh import mesh_centroid
 from drrreg.pose import world_from_mesh
-from drrreg.synthetic import write_case
-from drrreg.track import COLUMNS, write_synthetic_sequence
+from drrreg.synthetic import write_case, write_synthetic_sequence
+from drrreg.track import COLUMNS
 
 from conftest import decimated_file
 

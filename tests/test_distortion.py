@@ -8,22 +8,22 @@ import pytest
 from scipy.signal import find_peaks
 from scipy.spatial import cKDTree
 
-import drrreg.distortion
+import drrreg.distortion.models
+import drrreg.distortion.resampling
 from drrreg.distortion import (
     PolynomialDistortion,
     RadialDistortion,
-    bead_plate_image,
     calibrate_from_grid_image,
     detect_beads,
     distort_image,
     fit_distortion,
-    line_grid_image,
     match_grid,
     remap_tables,
     undistort_image,
     undistort_points,
     undistortion_error_px,
 )
+from drrreg.synthetic import bead_plate_image, line_grid_image
 
 
 def rms(x):
@@ -47,8 +47,9 @@ def lattice(n, pitch, centre):
     return idx, idx * pitch + centre
 
 
-def test_docstring_examples():
-    result = doctest.testmod(drrreg.distortion, optionflags=doctest.NORMALIZE_WHITESPACE)
+@pytest.mark.parametrize("module", [drrreg.distortion.models, drrreg.distortion.resampling], ids=lambda m: m.__name__)
+def test_docstring_examples(module):
+    result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0 and result.attempted > 0
 
 

@@ -7,7 +7,7 @@ from drrreg.fluoroscope import single_plane
 from drrreg.phantoms import load_phantom
 from drrreg.pose import world_from_mesh
 from drrreg.segmentation import roi_from_box, roi_from_polygon, segment_bone
-from drrreg.simulate import nominal_geometry, simulate_fluoroscopy
+from drrreg.synthetic import nominal_geometry, simulate_fluoroscopy
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ from drrreg.fluoroscope import biplane
 from drrreg.mesh import load_mesh, mesh_centroid
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.scene import SceneError
-from drrreg.track import (COLUMNS, DOF_COLUMNS, POSE_COLUMNS, load_sequence, predict_pose, read_poses,
-                          smooth_poses, track, write_synthetic_sequence)
+from drrreg.synthetic import write_synthetic_sequence
+from drrreg.track import COLUMNS, DOF_COLUMNS, POSE_COLUMNS, load_sequence, predict_pose, read_poses, smooth_poses, track
 
 from conftest import DATA, decimated_file
 

@@ -22,7 +22,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
+
+from ..distortion import distort_image
 
 __all__ = ["SimulatedImage", "soft_tissue_body", "simulate_fluoroscopy", "nominal_geometry"]
 
@@ -109,8 +112,6 @@ def simulate_fluoroscopy(renderer, mesh, world_from_mesh, true_fluoroscope, othe
     -------
     SimulatedImage
     """
-    import cv2
-
     rng = np.random.default_rng(seed)
     pose = np.asarray(world_from_mesh, dtype=float)
     if body is None:
@@ -131,8 +132,6 @@ def simulate_fluoroscopy(renderer, mesh, world_from_mesh, true_fluoroscope, othe
     quanta = rng.poisson(np.clip(transmitted, 0, None) * photons_per_pixel) / photons_per_pixel
     image = cv2.GaussianBlur(quanta.astype(np.float32), (0, 0), blur_sigma_px) if blur_sigma_px > 0 else quanta
     if distortion is not None:
-        from .distortion import distort_image
-
         image = distort_image(image.astype(np.float32), distortion)
         bone = distort_image(bone.astype(np.float32), distortion) >= 0.5
     # Display chain: log-like contrast, then 8 bits.

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from .features import outline_contours, write_outline_csv
-from .render import beer_lambert
-from .scene import scene_dict, write_json
+from ..features import outline_contours, write_outline_csv
+from ..render import beer_lambert
+from ..scene import scene_dict, write_json
 
 __all__ = ["TARGET_KINDS", "write_case"]
 
@@ -47,8 +48,6 @@ def write_case(out_dir, mesh_path, mesh, fluoroscopes: dict, true_world_from_mes
     -------
     Path of the scene file.  It also holds ``"truth": {"world_from_mesh": ...}``.
     """
-    import cv2
-
     if target not in TARGET_KINDS:
         raise ValueError(f"target must be one of {', '.join(TARGET_KINDS)}, got {target!r}")
     out = Path(out_dir)
