@@ -18,21 +18,46 @@ Modules
 `drrreg.synthetic.plates`
     `bead_plate_image`, `line_grid_image`: calibration images seen through a
     known distortion.
+`drrreg.synthetic.ct`
+    `phantom_ct`: a CT volume of a phantom bone in soft tissue, with another
+    bone and ribs (`PhantomCT`: the volume and each voxel's structure);
+    `target_model`: the target bone's volume and mesh as a user would make
+    them from that CT.
 """
 
 from .cases import TARGET_KINDS, write_case
+from .ct import (
+    MU_CANCELLOUS_PER_MM,
+    MU_CORTICAL_PER_MM,
+    MU_FAT_PER_MM,
+    MU_MARROW_PER_MM,
+    MU_MUSCLE_PER_MM,
+    STRUCTURES,
+    PhantomCT,
+    phantom_ct,
+    target_model,
+)
 from .fluoroscopy import SimulatedImage, nominal_geometry, simulate_fluoroscopy, soft_tissue_body
 from .plates import bead_plate_image, line_grid_image
 from .sequences import write_synthetic_sequence
 
 __all__ = [
+    "MU_CANCELLOUS_PER_MM",
+    "MU_CORTICAL_PER_MM",
+    "MU_FAT_PER_MM",
+    "MU_MARROW_PER_MM",
+    "MU_MUSCLE_PER_MM",
+    "STRUCTURES",
+    "PhantomCT",
     "SimulatedImage",
     "TARGET_KINDS",
     "bead_plate_image",
     "line_grid_image",
     "nominal_geometry",
+    "phantom_ct",
     "simulate_fluoroscopy",
     "soft_tissue_body",
+    "target_model",
     "write_case",
     "write_synthetic_sequence",
 ]
