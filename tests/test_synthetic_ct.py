@@ -55,6 +55,8 @@ def test_volume_layout(ct):
     np.testing.assert_allclose(np.diag(ct.volume.mesh_from_voxel)[:3], SPACING_MM)
     assert ct.structures == ("air", "soft_tissue", "rib", "humerus", "scapula") and ct.target == "humerus"
     assert np.all(a >= 0) and a.max() <= MU_CORTICAL_PER_MM * 1.001
+    faces = [a[0], a[-1], a[:, 0], a[:, -1], a[:, :, 0], a[:, :, -1]]
+    assert max(face.max() for face in faces) == 0.0  # air all around: the skin is not cut by the volume's box
 
 
 def test_structures_where_the_meshes_put_them(ct, humerus):

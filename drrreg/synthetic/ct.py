@@ -9,8 +9,8 @@ frame:
   a weaker marrow with a low-amplitude trabecular texture;
 * the *other* phantom, built the same way where the phantoms place it
   (articulated: the glenoid over the humeral head);
-* a few rib-like tubes (cortical wall, marrow core) crossing the target bone
-  in the antero-posterior view;
+* a few rib-like tubes (cortical wall, marrow core), one above the other,
+  crossing the target bone in the antero-posterior view;
 * a soft-tissue envelope around all of them (muscle under a layer of fat), a
   smooth blob with a seeded uneven thickness, in air.
 
@@ -90,7 +90,7 @@ _FAT_MM = 4.0
 _ENVELOPE_SPACING_MM = 4.0  # grid of the envelope's distance field, before smooth upsampling
 _ENVELOPE_ROUGHNESS_MM = 4.0  # standard deviation of the envelope's thickness
 _ENVELOPE_WAVELENGTH_MM = 40.0
-_ENVELOPE_CLOSING_MM = 25.0
+_ENVELOPE_CLOSING_MM = 40.0
 _DEPTH_SIGMA_MM = 2.0  # blur that measures the depth below the surface (to about 2 sigma)
 _SUPERSAMPLE = 2  # scan lines per voxel side across the rays, for the bones' partial volume
 _NUDGES = (0.0, 1e-6, -3e-6)  # shifts of a set of rays, voxels, should one graze an edge
@@ -295,12 +295,12 @@ class _Rib:
 
 
 def _ribs(target_mesh, side: float, n_ribs: int, bounds_mm, rng) -> list[_Rib]:
-    """Ribs crossing the target on the ``side`` (+/-1: +/-Y) of it along its long axis, sloping at random.
+    """Ribs crossing the target on its ``side`` (+/-1: +/-Y), one above the other (along +Z), sloping at random.
 
     Each rib runs 50 to 80 mm each way from where it crosses, but not beyond
     ``bounds_mm`` (the bones' box), so that it does not enlarge the volume.
     """
-    centre, axis, _ = _long_axis(target_mesh)
+    centre, axis = target_mesh.center_mass, np.array([0.0, 0.0, 1.0])  # the phantoms' superior axis
     ribs = []
     for s in (np.arange(n_ribs) - (n_ribs - 1) / 2.0) * _RIB_PITCH_MM + rng.uniform(-6.0, 6.0, n_ribs):
         # Sloping like ribs: about x, so that they curve in the antero-posterior view, and about y.
@@ -416,7 +416,7 @@ def phantom_ct(target: str = "humerus", spacing_mm: float = 0.75, seed: int = 0,
         reverse), where the phantoms' frame puts it.
     n_ribs : int
         Rib-like tubes, 0 to 6, crossing the target about 32 mm apart along
-        its long axis.
+        the superior axis (+Z).
     soft_tissue_mm : float
         Mean distance from the bones and ribs to the skin, 5 to 60 mm.
 
