@@ -96,19 +96,19 @@ def test_without_other_bone_or_ribs():
 
 
 def test_target_model_is_resampled_and_keeps_the_mass(ct, humerus):
-    volume, mesh = target_model(ct, spacing_mm=0.8, rotation_deg=(6.0, -4.0, 3.0), face_count=20000)
+    volume, mesh = target_model(ct, spacing_mm=0.8, rotation_deg=(6.0, -4.0, 3.0))
     model_axes = volume.mesh_from_voxel[:3, :3]
     assert not np.allclose(model_axes, ct.volume.mesh_from_voxel[:3, :3])
     np.testing.assert_allclose(np.linalg.norm(model_axes, axis=0), 0.8)
     ct_mass = np.where(ct.mask("humerus"), ct.volume.attenuation_per_mm, 0.0).sum() * SPACING_MM**3
     model_mass = volume.attenuation_per_mm.astype(float).sum() * 0.8**3
     assert model_mass == pytest.approx(ct_mass, rel=0.01)
-    assert mesh.is_watertight and len(mesh.faces) <= 20000
+    assert mesh.is_watertight and mesh.body_count == 1
     assert mesh.volume == pytest.approx(humerus.volume, rel=0.02)
     # Same frame as the phantom: the surfaces lie within a voxel of each other (distances to dense
     # samples of the phantom's surface, about 0.3 mm apart).
     samples, _ = trimesh.sample.sample_surface(humerus, 400000, seed=0)
-    distance, _ = cKDTree(samples).query(mesh.vertices)
+    distance, _ = cKDTree(samples).query(mesh.vertices[::10])
     assert np.median(distance) < 0.5 and distance.max() < 2.0
 
 

@@ -45,7 +45,6 @@ from scipy import ndimage, special
 from skimage.measure import marching_cubes
 
 from ..errors import InputError
-from ..mesh import levels_of_detail
 from ..phantoms import load_phantom
 from ..pose import rotation_from_angles
 from ..volume import Volume
@@ -425,7 +424,7 @@ def phantom_ct(target: str = "humerus", spacing_mm: float = 0.75, seed: int = 0,
     PhantomCT
         The volume spans the envelope, with air around it: for the humerus
         with the scapula about 215 x 140 x 390 mm (28 million voxels at
-        0.75 mm, 2 to 4 s), for the humerus alone 130 x 110 x 360 mm.
+        0.75 mm, about 4 s), for the humerus alone 130 x 110 x 360 mm (2 s).
     """
     if target not in _BONES:
         raise InputError(f"unknown target {target!r}: use 'humerus' or 'scapula'")
@@ -462,15 +461,14 @@ def phantom_ct(target: str = "humerus", spacing_mm: float = 0.75, seed: int = 0,
     return PhantomCT(Volume(attenuation, mesh_from_voxel, name=f"{target} phantom CT"), labels, STRUCTURES, target)
 
 
-def target_model(ct: PhantomCT, spacing_mm: float = 0.8, rotation_deg=(6.0, -4.0, 3.0),
-                 face_count: int | None = 40000) -> tuple[Volume, trimesh.Trimesh]:
+def target_model(ct: PhantomCT, spacing_mm: float = 0.8, rotation_deg=(6.0, -4.0, 3.0)) -> tuple[Volume, trimesh.Trimesh]:
     """The models of the target bone a user would make from the CT: a volume and a mesh.
 
     The bone is segmented (the attenuation of the voxels labelled as the
     target, 0 elsewhere), then resampled by trilinear interpolation to a grid
     of another spacing whose axes are rotated from the CT's, and its mesh is
     the 0.5 level of the resampled segmentation by marching cubes
-    (`skimage.measure.marching_cubes`), decimated.  Neither model shares the
+    (`skimage.measure.marching_cubes`).  Neither model shares the
     CT's voxels; both are in the CT's (the phantoms') mm frame, so the poses
     that move the CT move them.
 
@@ -482,9 +480,6 @@ def target_model(ct: PhantomCT, spacing_mm: float = 0.8, rotation_deg=(6.0, -4.0
     rotation_deg : (3,) float
         Rotation of the model grid's axes from the CT's, degrees (``"xyz"``
         convention of `drrreg.pose.rotation_from_angles`).
-    face_count : int or None
-        Faces of the mesh after decimation (`drrreg.mesh.levels_of_detail`);
-        None keeps marching cubes' faces.
 
     Returns
     -------
@@ -492,7 +487,8 @@ def target_model(ct: PhantomCT, spacing_mm: float = 0.8, rotation_deg=(6.0, -4.0
         The segmented bone; its total attenuation (``sum * spacing^3``)
         matches the CT's segmentation to within about 0.1%.
     mesh : trimesh.Trimesh
-        Watertight, outward wound.
+        Watertight, outward wound, with marching cubes' faces (about 140000
+        for the humerus at 0.8 mm): `drrreg.mesh.levels_of_detail` decimates it.
     """
     spacing = _check(spacing_mm, "spacing_mm", 0.3, 3.0)
     rotation = rotation_from_angles(rotation_deg, "xyz")
@@ -531,6 +527,4 @@ def target_model(ct: PhantomCT, spacing_mm: float = 0.8, rotation_deg=(6.0, -4.0
     mesh = trimesh.Trimesh(verts_mm, faces, process=True)
     if mesh.volume < 0:
         mesh.invert()
-    if face_count is not None:
-        mesh = levels_of_detail(mesh, [face_count], name=f"{ct.target} model mesh")[0]
     return Volume(attenuation, mesh_from_voxel, name=f"{ct.target} model"), mesh
