@@ -21,8 +21,8 @@ from drrreg.fluoroscope import biplane
 from drrreg.io.manifest import read_manifest
 from drrreg.mesh import mesh_centroid
 from drrreg.pose import world_from_mesh
-from drrreg.synthetic import write_case
-from drrreg.track import COLUMNS, write_synthetic_sequence
+from drrreg.synthetic import write_case, write_synthetic_sequence
+from drrreg.track import COLUMNS
 
 from conftest import decimated_file
 

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from .features import outline_contours
-from .io.files import write_json
-from .io.images import write_outline_csv
-from .io.scene import scene_dict
-from .render import beer_lambert
+from ..features import outline_contours
+from ..io.files import write_json
+from ..io.images import write_outline_csv
+from ..io.scene import scene_dict
+from ..render import beer_lambert
 
 __all__ = ["TARGET_KINDS", "write_case"]
 
@@ -49,8 +50,6 @@ def write_case(out_dir, mesh_path, mesh, fluoroscopes: dict, true_world_from_mes
     -------
     Path of the scene file.  It also holds ``"truth": {"world_from_mesh": ...}``.
     """
-    import cv2
-
     if target not in TARGET_KINDS:
         raise ValueError(f"target must be one of {', '.join(TARGET_KINDS)}, got {target!r}")
     out = Path(out_dir)
