@@ -42,6 +42,7 @@ from scipy.spatial import cKDTree
 
 from . import features as F
 from .contour import SegmentRows
+from .preparation import Preparation, prepare_image
 
 __all__ = [
     "ViewTarget",
@@ -214,7 +215,7 @@ class ViewTarget:
 
 
 def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, polarity: str = "dark",
-                open_sides=None) -> ViewTarget:
+                open_sides=None, preparation: Preparation | None = None, exclude=None) -> ViewTarget:
     """Precompute what the objectives need for one view.
 
     Parameters
@@ -242,6 +243,13 @@ def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, po
     open_sides : iterable of {"left", "right", "top", "bottom"}, optional
         Image sides the bone may cross; by default those the target or its
         ROI touches (all four for a target with only a grey image).
+    preparation : drrreg.preparation.Preparation, optional
+        Prepare `image` first (log, polarity, background flattening, contrast
+        normalisation: `drrreg.preparation.prepare_image`); the prepared image
+        is bone bright, so `polarity` is then that of the preparation's raw image.
+    exclude : (h, w) bool array_like, optional
+        Pixels of `image` that no model explains (collimator, text, markers,
+        other bones): left out of the ROI.
 
     Returns
     -------
@@ -289,6 +297,17 @@ def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, po
         if not np.all(np.isfinite(img)):
             raise ValueError("image contains NaN or infinite values")
     roi_mask = _roi_mask(roi, size)
+    excluded = None if exclude is None else check_image(exclude, size, "exclusion mask").astype(bool)
+    if excluded is not None:
+        roi_mask = ~excluded if roi_mask is None else roi_mask & ~excluded
+    if preparation is not None:
+        if img is None:
+            raise ValueError("a preparation needs a grey image")
+        img, valid = prepare_image(img, preparation, excluded)
+        polarity = "bright"
+        roi_mask = valid if roi_mask is None else roi_mask & valid
+    if roi_mask is not None and not roi_mask.any():
+        raise ValueError("the ROI is empty (after exclusions): nothing to compare")
     if open_sides is None:
         # A segmentation may stop short of the border its ROI reaches: the bone may go on there.
         sides = _touched_sides(cov) | (_touched_sides(roi_mask) if roi_mask is not None else set())

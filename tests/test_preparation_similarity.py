@@ -116,3 +116,20 @@ def test_similarity_refuses_mismatched_images():
         local_ncc(np.zeros((8, 8)), np.zeros((8, 8)), patch_px=1)
     with pytest.raises(InputError, match="positive weight"):
         mutual_information(np.ones((4, 4)), np.ones((4, 4)), weights=np.zeros((4, 4)))
+
+
+def test_target_with_preparation_and_exclusion_compares_prepared_pixels():
+    from drrreg import objectives as O
+    from drrreg.targets import make_target
+
+    drr = 0.05 * _bone()
+    raw = 230.0 * np.exp(-drr)
+    raw[:, :8] = 0.0                                  # collimator: no model explains it
+    exclude = np.zeros(raw.shape, bool)
+    exclude[:, :8] = True
+    size = raw.shape[::-1]
+    target = make_target(size, image=raw, preparation=Preparation(log=True), exclude=exclude)
+    assert target.polarity == "bright" and not target.roi[:, :8].any()
+    assert O.ncc(target, drr) < 1e-6                  # log turns intensity back into the line integral
+    plain = make_target(size, image=raw, polarity="dark")
+    assert O.ncc(plain, drr) > 0.01                   # the collimator and the exponential spoil it
