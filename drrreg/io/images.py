@@ -240,13 +240,14 @@ def read_view_targets(view) -> dict:
     ----------
     view : drrreg.io.scene.View
         Its ``mask``, ``contour`` or ``image`` path (the first given, in that
-        order) and its optional ``roi`` mask.
+        order), its optional ``roi`` mask file, ``exclude`` mask file and
+        ``preparation``.
 
     Returns
     -------
     dict
-        ``"roi"`` (bool array or None) and one of ``"mask"``, ``"outline"``
-        or ``"image"``.
+        ``"roi"`` (bool array or None), one of ``"mask"``, ``"outline"``
+        or ``"image"``, and ``"exclude"`` / ``"preparation"`` where given.
 
     Raises
     ------
@@ -255,9 +256,15 @@ def read_view_targets(view) -> dict:
     FileNotFoundError
         A missing file.
     """
-    roi = None if view.roi is None else read_mask(view.roi)
+    # a ROI made from the bone's projection (a `drrreg.io.scene.RoiSpec`) is the registration's to make
+    roi = read_mask(view.roi) if isinstance(view.roi, (str, os.PathLike)) else None
+    extra = {}
+    if getattr(view, "exclude", None) is not None:
+        extra["exclude"] = read_mask(view.exclude)
+    if getattr(view, "preparation", None) is not None:
+        extra["preparation"] = view.preparation
     for kind in ("mask", "contour", "image"):
         path = getattr(view, kind)
         if path is not None:
-            return {"roi": roi, **read_target_file(kind, path)}
+            return {"roi": roi, **read_target_file(kind, path), **extra}
     raise InputError("no target: give 'image', 'mask' or 'contour'")

@@ -1,4 +1,4 @@
-"""Scene files: the mesh, the fluoroscope views with their images, the initial pose.
+"""Scene files: the bones, the fluoroscope views with their images, the initial poses.
 
 A scene is a JSON file (YAML too, when PyYAML is installed)::
 
@@ -9,7 +9,11 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
       "views": [
         {"name": "A",
          "image": "a.png",                   # grey-level image, or "mask": ..., or "contour": "a.csv"
-         "roi": "a_roi.png",                 # optional region of interest (mask)
+         "roi": "a_roi.png",                 # optional region of interest: a mask, or
+                                             #   {"margin_px": 20} / {"margin_mm": 5, "follow": true}:
+                                             #   the bone's projection at the initial pose, dilated
+         "preparation": {"log": true},       # optional, image targets: see drrreg.preparation
+         "exclude": "a_collimator.png",      # optional mask of pixels no model explains
          "fluoroscope": {"projection": "perspective", "source_to_image_mm": 1000.0,
                          "pixel_spacing_mm": [0.3, 0.3], "image_size_px": [512, 512],
                          "principal_point_px": [255.5, 255.5], "world_from_source": 4x4}}
@@ -19,6 +23,24 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
          #     "convention": "thesis", "pivot": "centroid" | [x, y, z]}
       "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration
     }
+
+Several bones, or a CT volume as a bone, replace ``mesh`` and
+``initial_pose`` by a ``bones`` list::
+
+      "bones": [
+        {"name": "radius", "volume": {"path": "rad.tif", "voxel_size_mm": [0.39625, 0.39625, 0.625]},
+         "initial_pose": {...}},
+        {"name": "ulna", "mesh": "ulna.stl", "shell": {"thickness_mm": 1.5},
+         "initial_pose": {...}, "register": false}          # drawn in the DRR, kept fixed
+      ],
+      "passes": 1                             # rounds of registering the bones one after another
+
+Each bone has a ``mesh`` and / or a ``volume`` (`drrreg.io.volumes.volume_from_dict`;
+a volume's mesh is made by marching cubes when an outline objective needs
+one), an optional cortical ``shell`` (`drrreg.model.CorticalShell`; ``true``
+for its defaults) for a mesh-only bone's DRR, its ``initial_pose``, and
+``register`` (default true).  Bones are registered in the listed order, each
+with the others drawn at their latest poses; ``passes`` repeats the round.
 
 The "search", "objective" and "optimizer" sections set
 `drrreg.registration.RegistrationSettings` (`SETTINGS_KEYS` maps their keys
@@ -40,11 +62,14 @@ import numpy as np
 
 from ..errors import InputError
 from ..fluoroscope import fluoroscope_from_dict
-from ..mesh import load_mesh, mesh_centroid
+from ..mesh import load_mesh
+from ..model import BoneModel, CorticalShell
 from ..pose import check_rigid, world_from_mesh
+from ..preparation import Preparation
 from .dicom import read_dicom_geometry
+from .volumes import volume_from_dict
 
-__all__ = ["SceneError", "View", "Scene", "load_scene", "scene_dict", "resolve_path", "parse_views",
+__all__ = ["SceneError", "View", "Scene", "SceneBone", "RoiSpec", "load_scene", "scene_dict", "resolve_path", "parse_views",
            "parse_initial_pose", "registration_options", "SETTINGS_KEYS"]
 
 TARGET_KEYS = ("image", "mask", "contour")
@@ -52,6 +77,24 @@ TARGET_KEYS = ("image", "mask", "contour")
 
 class SceneError(InputError):
     """An unreadable or inconsistent scene file; the message names file and key."""
+
+
+@dataclass(frozen=True)
+class RoiSpec:
+    """A region of interest made from the bone's projection at the initial pose, dilated.
+
+    Attributes
+    ----------
+    margin_px, margin_mm : float or None
+        The dilation, in image pixels or in mm at the bone (one of them).
+    follow : bool
+        Re-centre the region on the bone's projection as the pose moves
+        (False: fixed where the initial pose put it).
+    """
+
+    margin_px: float | None = None
+    margin_mm: float | None = None
+    follow: bool = False
 
 
 @dataclass
@@ -63,7 +106,21 @@ class View:
     image: Path | None = None
     mask: Path | None = None
     contour: Path | None = None
-    roi: Path | None = None
+    roi: Path | RoiSpec | None = None
+    exclude: Path | None = None
+    preparation: Preparation | None = None
+
+
+@dataclass
+class SceneBone:
+    """One bone of a scene: its model, initial pose and pivot, and whether it is registered."""
+
+    name: str
+    model: BoneModel
+    initial_world_from_mesh: np.ndarray
+    pivot_mm: np.ndarray
+    register: bool = True
+    mesh_path: Path | None = None
 
 
 @dataclass
@@ -74,24 +131,43 @@ class Scene:
     ----------
     path : Path or None
         The scene file (None for a scene built in Python).
-    mesh_path : Path
-    mesh : trimesh.Trimesh
-        Loaded, validated and scaled to mm.
+    bones : list[SceneBone]
+        In the order they are registered.
     views : dict[str, View]
-    initial_world_from_mesh : ndarray (4, 4)
-    pivot_mm : ndarray (3,)
-        Centre of rotation in mesh coordinates.
     settings : dict
         The remaining sections ("search", "objective", "optimizer", ...) as written.
+    passes : int
+        Rounds of registering the bones one after another.
+
+    The first bone to register (`primary`) also gives `mesh`, `mesh_path`,
+    `initial_world_from_mesh` and `pivot_mm`, the scene's bone when it has one.
     """
 
     path: Path | None
-    mesh_path: Path
-    mesh: object
+    bones: list
     views: dict[str, View]
-    initial_world_from_mesh: np.ndarray
-    pivot_mm: np.ndarray
     settings: dict = field(default_factory=dict)
+    passes: int = 1
+
+    @property
+    def primary(self) -> SceneBone:
+        return next(b for b in self.bones if b.register)
+
+    @property
+    def mesh(self):
+        return self.primary.model.mesh
+
+    @property
+    def mesh_path(self) -> Path | None:
+        return self.primary.mesh_path
+
+    @property
+    def initial_world_from_mesh(self) -> np.ndarray:
+        return self.primary.initial_world_from_mesh
+
+    @property
+    def pivot_mm(self) -> np.ndarray:
+        return self.primary.pivot_mm
 
     @property
     def fluoroscopes(self) -> dict:
@@ -136,9 +212,9 @@ def resolve_path(base: Path, value, where: str, must_exist: bool = True) -> Path
     return p
 
 
-def _pivot(spec, mesh, where: str) -> np.ndarray:
+def _pivot(spec, model: BoneModel, where: str) -> np.ndarray:
     if spec is None or spec == "centroid":
-        return mesh_centroid(mesh)
+        return model.centroid_mm
     if spec == "origin":
         return np.zeros(3)
     try:
@@ -176,8 +252,11 @@ def _fluoroscope(spec, base: Path, where: str):
     return fluoroscope_from_dict(spec, "fluoroscope")
 
 
-def parse_views(specs, base: Path, where: str) -> dict[str, View]:
-    """The ``views`` list of a scene (or sequence) file: fluoroscopes and target paths."""
+def parse_views(specs, base: Path, where: str, extra_keys=()) -> dict[str, View]:
+    """The ``views`` list of a scene (or sequence) file: fluoroscopes and target paths.
+
+    `extra_keys` are further keys the caller reads itself (a sequence's ``frames``).
+    """
     if not isinstance(specs, list) or not specs:
         raise SceneError(f"{where}: 'views' must be a non-empty list of views")
     views = {}
@@ -194,11 +273,46 @@ def parse_views(specs, base: Path, where: str) -> dict[str, View]:
             fluoro = _fluoroscope(spec["fluoroscope"], base, f"{at}.fluoroscope")
         except ValueError as exc:
             raise SceneError(f"{at}.{exc}" if not str(exc).startswith(at) else str(exc)) from None
-        paths = {key: resolve_path(base, spec[key], f"{at}.{key}") for key in TARGET_KEYS + ("roi",) if spec.get(key) is not None}
+        known = VIEW_KEYS | set(extra_keys)
+        unknown = sorted(set(spec) - known)
+        if unknown:
+            raise SceneError(f"{at}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
+        paths = {key: resolve_path(base, spec[key], f"{at}.{key}") for key in TARGET_KEYS + ("exclude",)
+                 if spec.get(key) is not None}
         if sum(key in paths for key in TARGET_KEYS) > 1:
             raise SceneError(f"{at}: give one of 'image', 'mask' or 'contour', not several")
-        views[name] = View(name, fluoro, **paths)
+        roi = spec.get("roi")
+        roi = _roi_spec(roi, f"{at}.roi") if isinstance(roi, dict) else (
+            None if roi is None else resolve_path(base, roi, f"{at}.roi"))
+        preparation = None
+        if spec.get("preparation") is not None:
+            if "image" not in paths:
+                raise SceneError(f"{at}.preparation: only an 'image' target is prepared")
+            try:
+                preparation = Preparation.from_dict(spec["preparation"], f"{at}.preparation")
+            except InputError as exc:
+                raise SceneError(str(exc)) from None
+        views[name] = View(name, fluoro, roi=roi, preparation=preparation, **paths)
     return views
+
+
+VIEW_KEYS = {"name", "fluoroscope", "roi", "exclude", "preparation", *TARGET_KEYS}
+
+
+def _roi_spec(spec: dict, where: str) -> RoiSpec:
+    unknown = sorted(set(spec) - {"margin_px", "margin_mm", "follow"})
+    if unknown:
+        raise SceneError(f"{where}: unknown key(s) {unknown}; known: margin_px, margin_mm, follow")
+    if ("margin_px" in spec) == ("margin_mm" in spec):
+        raise SceneError(f"{where}: give one of 'margin_px' or 'margin_mm' (the dilation of the bone's projection)")
+    key = "margin_px" if "margin_px" in spec else "margin_mm"
+    value = spec[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+        raise SceneError(f"{where}.{key}: must be a number of at least 0, got {value!r}")
+    follow = spec.get("follow", False)
+    if not isinstance(follow, bool):
+        raise SceneError(f"{where}.follow: must be true or false, got {follow!r}")
+    return RoiSpec(**{key: float(value)}, follow=follow)
 
 
 def load_scene(path, mesh_scale=None) -> Scene:
@@ -220,22 +334,79 @@ def load_scene(path, mesh_scale=None) -> Scene:
     doc = _read_document(path)
     base = path.parent
     where = str(path)
-    if "mesh" not in doc:
-        raise SceneError(f"{where}: missing key 'mesh' (path of the bone mesh)")
-    mesh_path = resolve_path(base, doc["mesh"], f"{where}: mesh")
-    try:
-        scale = doc.get("mesh_scale", 1.0) if mesh_scale is None else mesh_scale
-        mesh = load_mesh(mesh_path, scale=scale, repair=bool(doc.get("repair_mesh", False)))
-    except (OSError, ValueError) as exc:
-        raise SceneError(f"{where}: mesh: {exc}") from None
     views = parse_views(doc.get("views"), base, where)
     search = doc.get("search") or {}
-    pivot = _pivot(search.get("pivot") if isinstance(search, dict) else None, mesh, f"{where}: search.pivot")
-    if "initial_pose" not in doc:
+    pivot = search.get("pivot") if isinstance(search, dict) else None
+    if "bones" in doc:
+        legacy = sorted(set(doc) & {"mesh", "mesh_scale", "repair_mesh", "initial_pose"})
+        if legacy:
+            raise SceneError(f"{where}: {legacy} belong inside each entry of 'bones'")
+        specs = doc["bones"]
+        if not isinstance(specs, list) or not specs:
+            raise SceneError(f"{where}: 'bones' must be a non-empty list of bones")
+        bones = [_bone(spec, base, f"{where}: bones[{i}]", pivot, mesh_scale, i) for i, spec in enumerate(specs)]
+    else:
+        if "mesh" not in doc:
+            raise SceneError(f"{where}: missing key 'mesh' (path of the bone mesh), or give 'bones'")
+        bones = [_bone({k: doc[k] for k in ("mesh", "mesh_scale", "repair_mesh", "initial_pose") if k in doc},
+                       base, where, pivot, mesh_scale, 0)]
+    names = [b.name for b in bones]
+    if len(set(names)) < len(names):
+        raise SceneError(f"{where}: bones: duplicate names {sorted({n for n in names if names.count(n) > 1})}")
+    if not any(b.register for b in bones):
+        raise SceneError(f"{where}: bones: every bone has \"register\": false; register at least one")
+    passes = doc.get("passes", 1)
+    if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
+        raise SceneError(f"{where}: passes must be a whole number of at least 1, got {passes!r}")
+    settings = {k: v for k, v in doc.items() if k not in SCENE_KEYS}
+    return Scene(path, bones, views, settings, passes)
+
+
+#: Top-level keys of a scene that are not registration settings.
+SCENE_KEYS = {"mesh", "mesh_scale", "repair_mesh", "views", "initial_pose", "bones", "passes"}
+BONE_KEYS = {"name", "mesh", "mesh_scale", "repair_mesh", "volume", "shell", "initial_pose", "register"}
+
+
+def _bone(spec, base: Path, where: str, pivot_spec, mesh_scale, index: int) -> SceneBone:
+    """One bone of a scene (`where` names it in errors)."""
+    if not isinstance(spec, dict):
+        raise SceneError(f"{where}: must be an object with 'mesh' and/or 'volume' and 'initial_pose'")
+    unknown = sorted(set(spec) - BONE_KEYS)
+    if unknown:
+        raise SceneError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(BONE_KEYS))}")
+    name = str(spec.get("name", "bone" if index == 0 else f"bone{index}"))
+    mesh = mesh_path = volume = None
+    if spec.get("mesh") is not None:
+        mesh_path = resolve_path(base, spec["mesh"], f"{where}: mesh")
+        try:
+            scale = spec.get("mesh_scale", 1.0) if mesh_scale is None else mesh_scale
+            mesh = load_mesh(mesh_path, scale=scale, repair=bool(spec.get("repair_mesh", False)))
+        except (OSError, ValueError) as exc:
+            raise SceneError(f"{where}: mesh: {exc}") from None
+    if spec.get("volume") is not None:
+        try:
+            volume = volume_from_dict(spec["volume"], base, f"{where}: volume")
+        except (OSError, InputError) as exc:
+            raise SceneError(str(exc)) from None
+    if mesh is None and volume is None:
+        raise SceneError(f"{where}: give the bone a 'mesh' or a 'volume' (or both)")
+    shell = spec.get("shell")
+    try:
+        shell = CorticalShell() if shell is True else (
+            CorticalShell(**shell) if isinstance(shell, dict) else None if shell in (None, False) else shell)
+    except (TypeError, InputError) as exc:
+        raise SceneError(f"{where}: shell: {exc}") from None
+    if shell is not None and not isinstance(shell, CorticalShell):
+        raise SceneError(f"{where}: shell must be true, false or an object with thickness_mm, cortex, marrow")
+    register = spec.get("register", True)
+    if not isinstance(register, bool):
+        raise SceneError(f"{where}: register must be true or false, got {register!r}")
+    model = BoneModel(mesh=mesh, volume=volume, shell=shell, name=name)
+    pivot = _pivot(pivot_spec, model, f"{where}: search.pivot")
+    if "initial_pose" not in spec:
         raise SceneError(f"{where}: missing key 'initial_pose'")
-    initial = parse_initial_pose(doc["initial_pose"], pivot, f"{where}: initial_pose")
-    settings = {k: v for k, v in doc.items() if k not in ("mesh", "mesh_scale", "repair_mesh", "views", "initial_pose")}
-    return Scene(path, mesh_path, mesh, views, initial, pivot, settings)
+    initial = parse_initial_pose(spec["initial_pose"], pivot, f"{where}: initial_pose")
+    return SceneBone(name, model, initial, pivot, register, mesh_path)
 
 
 def scene_dict(mesh_path, fluoroscopes: dict, world_from_mesh, targets: dict | None = None, **settings) -> dict:

@@ -213,7 +213,7 @@ def read_sequence(path) -> SequenceFile:
         _check_keys(spec, _VIEW_KEYS, f"{where}: views[{i}]")
         if "frames" not in spec:
             raise SceneError(f"{where}: views[{i}]: missing key 'frames' (glob pattern or list of frame files)")
-    views = parse_views(view_specs, base, where)
+    views = parse_views(view_specs, base, where, extra_keys=("frames",))
     frames = {name: {} for name in names}
     for i, (view, spec) in enumerate(zip(views, view_specs)):
         at = f"{where}: views[{i}].frames"
