@@ -1,7 +1,7 @@
 """drrreg: the 3D pose of bones from X-ray fluoroscopy by 2D/3D registration.
 
 The stages, each a module that knows only those below it: `pose` ->
-`fluoroscope` -> `mesh` -> `render` (with `gl`, `raycast`, `contour`) ->
+`fluoroscope` -> `mesh` -> `render` (GL context, renderers, CPU reference), `contour` ->
 `features` -> `objectives` -> `optimize` -> `registration` -> `scene`, `cli`.
 
 >>> import drrreg

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .gl import PLATFORMS, GLUnavailableError
+from .render import PLATFORMS, GLUnavailableError
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from drrreg.gl import GLUnavailableError, select_platform
+from drrreg.render import GLUnavailableError, select_platform
 
 HERE = Path(__file__).resolve().parent
 OTHER = {"egl": "osmesa", "osmesa": "egl"}[os.environ.get("DRRREG_TEST_PLATFORM", "egl")]
@@ -47,7 +47,7 @@ def test_automatic_choice_prefers_egl_and_needs_no_variable():
 def test_missing_libraries_give_one_clear_error():
     # A machine with neither Mesa EGL nor OSMesa: the probes find nothing.
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
-    code = ("import sys\nimport drrreg.gl as gl\n"
+    code = ("import sys\nimport drrreg.render.context as gl\n"
             "gl._egl_can_open_display = lambda: False\ngl._osmesa_library_present = lambda: False\n"
             "try:\n    gl.create_context()\nexcept gl.GLUnavailableError as e:\n    print(e); sys.exit(3)\n")
     proc = _run_child(code, env)
@@ -57,7 +57,7 @@ def test_missing_libraries_give_one_clear_error():
 
 def test_cli_reports_missing_gl_without_traceback(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
-    code = ("import sys\nimport drrreg.gl as gl\n"
+    code = ("import sys\nimport drrreg.render.context as gl\n"
             "gl._egl_can_open_display = lambda: False\ngl._osmesa_library_present = lambda: False\n"
             "from drrreg.cli import main\nsys.exit(main(['demo', '--out', sys.argv[1], '--quiet']))\n")
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, env=env)

@@ -1,4 +1,4 @@
-"""Analytic checks of the CPU reference renderer drrreg.raycast.
+"""Analytic checks of the CPU reference renderer drrreg.render.reference.
 
 Polygon error: an icosphere's vertices lie on the sphere of radius r and its
 faces are tangent to no sphere, but the whole surface lies between the sphere
@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from drrreg.fluoroscope import OrthographicFluoroscope, PerspectiveFluoroscope, world_from_source_looking_at
 from drrreg.pose import rigid
-from drrreg.raycast import DEDUPE_TOL_MM, KINDS, available_engines, raycast
+from drrreg.render.reference import DEDUPE_TOL_MM, KINDS, available_engines, raycast
 
 HAVE_EMBREE = "embree" in available_engines()
 needs_embree = pytest.mark.skipif(not HAVE_EMBREE, reason="embreex is not installed")
@@ -367,6 +367,6 @@ def test_input_validation(sphere):
 
 
 def test_no_opengl_import():
-    code = ("import sys, drrreg.raycast; bad = [m for m in sys.modules if m.split('.')[0] in "
+    code = ("import sys, drrreg.render.reference; bad = [m for m in sys.modules if m.split('.')[0] in "
             "('OpenGL', 'pyrender', 'pyglet')]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

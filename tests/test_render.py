@@ -8,7 +8,7 @@ from drrreg.fluoroscope import (OrthographicFluoroscope, PerspectiveFluoroscope,
                                world_from_source_looking_at)
 from drrreg.mesh import mesh_centroid
 from drrreg.pose import rigid, world_from_mesh
-from drrreg.raycast import raycast
+from drrreg.render.reference import raycast
 from drrreg.render import Renderer, beer_lambert
 
 
@@ -233,19 +233,39 @@ def test_no_resource_growth_over_10000_renders(renderer):
     for i in range(10_000):
         renderer.render(fluoro, sphere, pose, ("silhouette", "path_length")[i % 2])
     assert rss_mb() - start < 10.0
-    assert len(renderer._targets) <= len(("silhouette", "path_length", "depth", "coverage")) * 8
+    assert renderer.resources.cached_framebuffers <= len(("silhouette", "path_length", "depth", "coverage")) * 8
 
 
-def test_meshes_are_uploaded_once_and_released(renderer):
+def test_meshes_are_cached_by_content(gl_platform):
+    from drrreg.render import GLResources
+
     fluoro = PerspectiveFluoroscope(1000.0, 1.0, (32, 32))
     pose = world_from_mesh([0, 0, 0], [0, 0, 700.0])
-    before = len(renderer._meshes)
-    for _ in range(20):
-        renderer.render(fluoro, trimesh.creation.icosphere(1, radius=5.0), pose)
-    import gc
+    # A budget of about three small spheres: older meshes are released as new ones come.
+    with GLResources(gl_platform, cache_mb=0.07) as resources:
+        r = Renderer(resources=resources)
+        for _ in range(5):  # equal content, new objects: one upload
+            r.render(fluoro, trimesh.creation.icosphere(3, radius=5.0), pose)
+        assert r.resources.cached_models == 1
+        for radius in np.linspace(4.0, 9.0, 20):
+            image = r.render(fluoro, trimesh.creation.icosphere(3, radius=radius), pose, "path_length")
+            assert image.max() == pytest.approx(2 * radius, rel=0.02)  # pixel centres miss the centre
+        assert 1 <= r.resources.cached_models <= 4
+        sphere = trimesh.creation.icosphere(3, radius=5.0)
+        small = r.render(fluoro, sphere, pose, "path_length")
+        sphere.vertices *= 2.0  # edited in place: uploaded again
+        np.testing.assert_allclose(r.render(fluoro, sphere, pose, "path_length").max(), 2 * small.max(), rtol=0.01)
+        r.forget(sphere)
+        np.testing.assert_allclose(r.render(fluoro, sphere, pose, "path_length").max(), 2 * small.max(), rtol=0.01)
 
-    gc.collect()
-    assert len(renderer._meshes) <= before + 1
+
+def test_renderers_share_resources(renderer, humerus):
+    fluoro = PerspectiveFluoroscope(1000.0, 1.0, (64, 64))
+    pose = world_from_mesh([0, 0, 0], [0, 0, 700.0], "thesis", mesh_centroid(humerus))
+    with Renderer(resources=renderer.resources) as shared:
+        assert shared.platform == renderer.platform
+        np.testing.assert_array_equal(shared.render(fluoro, humerus, pose), renderer.render(fluoro, humerus, pose))
+    assert not renderer.resources.closed  # closing a sharing renderer leaves the owner's context
 
 
 def test_beer_lambert_polarity():
@@ -273,11 +293,11 @@ def _lose_context(renderer, how, monkeypatch, times=1):
     from OpenGL import GL
     from OpenGL.error import GLError
 
-    from drrreg.gl import Context, ContextLostError
+    from drrreg.render import Context, ContextLostError
 
     calls = {"n": 0}
     if how == "released":  # destroyed behind the renderer's back: make_current fails
-        renderer._context.release()
+        renderer.resources.context.release()
         if times > 1:
             def refuse(context):  # every context, the recreated one too, is lost at once
                 calls["n"] += 1
@@ -318,17 +338,17 @@ def test_a_lost_context_is_recreated_once_with_one_warning(gl_platform, monkeypa
     with Renderer(gl_platform) as r:
         before = r.render(fluoro, meshes, poses, kind)
         other_before = r.render(fluoro, other, poses[0], kind)
-        old_context = r._context
+        old_context = r.resources.context
         _lose_context(r, how, monkeypatch)
-        with caplog.at_level(logging.WARNING, logger="drrreg.render"):
+        with caplog.at_level(logging.WARNING, logger="drrreg.render.resources"):
             after = r.render(fluoro, meshes, poses, kind)
             again = r.render(fluoro, meshes, poses, kind)
             other_after = r.render(fluoro, other, poses[0], kind)  # cached before: re-uploads lazily
-        assert r._context is not old_context and r.platform == gl_platform
+        assert r.resources.context is not old_context and r.platform == gl_platform
         np.testing.assert_array_equal(after, before)
         np.testing.assert_array_equal(again, before)
         np.testing.assert_array_equal(other_after, other_before)
-    records = [rec for rec in caplog.records if rec.name == "drrreg.render"]
+    records = [rec for rec in caplog.records if rec.name == "drrreg.render.resources"]
     assert len(records) == 1 and records[0].levelno == logging.WARNING
     message = records[0].getMessage()
     assert "\n" not in message
@@ -341,7 +361,7 @@ def test_a_lost_context_is_recreated_once_with_one_warning(gl_platform, monkeypa
 def test_a_context_that_dies_twice_gives_one_clear_error(gl_platform, monkeypatch, caplog, kind, how):
     from OpenGL.error import GLError
 
-    from drrreg.gl import ContextLostError, GLUnavailableError
+    from drrreg.render import ContextLostError, GLUnavailableError
 
     fluoro, meshes, poses = _recovery_scene()
     r = Renderer(gl_platform)
@@ -352,7 +372,7 @@ def test_a_context_that_dies_twice_gives_one_clear_error(gl_platform, monkeypatc
     assert "GL driver" in str(info.value) and "memory" in str(info.value)
     assert isinstance(info.value.__cause__, ContextLostError if how == "released" else GLError)
     assert calls["n"] == 2  # the first try and one retry: no loop
-    assert not [rec for rec in caplog.records if rec.name == "drrreg.render"]
+    assert not [rec for rec in caplog.records if rec.name == "drrreg.render.resources"]
     with pytest.raises(RuntimeError, match="closed"):
         r.render(fluoro, meshes, poses, kind)
     r.close()  # nothing left to release: no GL call on the dead context

@@ -47,8 +47,8 @@ import numpy as np
 import trimesh
 from trimesh.ray import ray_triangle
 
-from .fluoroscope import OrthographicFluoroscope, PerspectiveFluoroscope
-from .pose import check_rigid
+from ..fluoroscope import OrthographicFluoroscope, PerspectiveFluoroscope
+from ..pose import check_rigid
 
 try:  # embreex is optional (x86_64 wheels only)
     from trimesh.ray import ray_pyembree as _ray_pyembree

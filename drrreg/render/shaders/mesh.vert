@@ -1,7 +1,7 @@
 #version 330 core
 // Places a mesh vertex in the camera (source or detector) frame and projects it.
 // clip_from_camera maps pixel centres (u, v) exactly onto framebuffer texel centres
-// (see drrreg/render.py: _clip_from_camera), with rows v running up the framebuffer
+// (see drrreg/render/views.py: clip_from_camera), with rows v running up the framebuffer
 // so that glReadPixels returns row v = 0 first.
 layout(location = 0) in vec3 position_mesh;   // mm, mesh frame
 uniform mat4 camera_from_mesh;

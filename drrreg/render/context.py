@@ -7,7 +7,7 @@ open a display, else OSMesa) and sets the variable before anything imports
 PyOpenGL; asking for another platform later in the same process is an error
 that says so.
 
-Run ``python -m drrreg.gl --check`` to see what this machine supports.
+Run ``python -m drrreg.render.context --check`` to see what this machine supports.
 """
 
 from __future__ import annotations
@@ -211,7 +211,7 @@ def _check(argv=None) -> int:
     import argparse
     import subprocess
 
-    parser = argparse.ArgumentParser(prog="python -m drrreg.gl", description="Report the headless GL platforms that work.")
+    parser = argparse.ArgumentParser(prog="python -m drrreg.render.context", description="Report the headless GL platforms that work.")
     parser.add_argument("--check", action="store_true", help="try every platform, each in a fresh process")
     parser.add_argument("--platform", choices=PLATFORMS, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -228,7 +228,7 @@ def _check(argv=None) -> int:
     failed = 0
     for name in PLATFORMS:
         env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
-        proc = subprocess.run([sys.executable, "-m", "drrreg.gl", "--platform", name], capture_output=True, text=True, env=env)
+        proc = subprocess.run([sys.executable, "-m", "drrreg.render.context", "--platform", name], capture_output=True, text=True, env=env)
         lines = (proc.stdout or proc.stderr).strip().splitlines()
         print(lines[-1] if lines else f"{name}: failed")
         failed += proc.returncode != 0
