@@ -172,7 +172,7 @@ class Renderer:
         loc = {name: program.location(name) for name in
                ("camera_from_mesh", "clip_from_camera", "perspective", "attenuation", "reference_mm")}
 
-        def draw_tile(index: int) -> None:
+        def draw_tile(index: int, x0: int, y0: int) -> None:
             b, v = divmod(index, len(views))
             view = views[v]
             camera_from_meshes = [view.camera_from_world @ pose for pose in poses[b]]

@@ -1,11 +1,12 @@
-"""CPU reference renderer by ray casting: the oracle for the OpenGL renders.
+"""CPU reference renderers by ray casting: the oracles for the OpenGL renders.
 
 One ray per pixel centre, exactly as the fluoroscope defines it
 (`PerspectiveFluoroscope.rays` / `OrthographicFluoroscope.rays`), is cast
-against the meshes with trimesh's ray engines: Embree (through ``embreex``)
-when it is installed, else trimesh's pure-numpy triangle intersector.  Nothing
-here imports OpenGL, so this module works on machines without a display or a
-GPU.
+against the meshes (`raycast`) with trimesh's ray engines: Embree (through
+``embreex``) when it is installed, else trimesh's pure-numpy triangle
+intersector; or through volumes (`volume_line_integrals`), sampled with
+scipy's ``map_coordinates``.  Nothing here imports OpenGL, so this module
+works on machines without a display or a GPU.
 
 Images
 ------
@@ -44,6 +45,7 @@ import warnings
 from collections.abc import Sequence
 
 import numpy as np
+import scipy.ndimage
 import trimesh
 from trimesh.ray import ray_triangle
 
@@ -61,7 +63,7 @@ try:  # rtree is optional: trimesh's triangle intersector needs it for its broad
 except (ImportError, OSError):  # pragma: no cover - depends on the environment
     _HAVE_RTREE = False
 
-__all__ = ["KINDS", "ENGINES", "DEDUPE_TOL_MM", "available_engines", "raycast"]
+__all__ = ["KINDS", "ENGINES", "DEDUPE_TOL_MM", "available_engines", "raycast", "volume_line_integrals"]
 
 #: Image kinds that `raycast` can produce.
 KINDS = ("silhouette", "depth", "path_length")
@@ -385,3 +387,86 @@ def raycast(
         else:
             out[kind] = path.astype(np.float32).reshape(h, w)
     return out
+
+
+# --- volumes -------------------------------------------------------------------
+def volume_line_integrals(volumes, fluoroscope, world_from_mesh=None, step_voxels: float = 0.1,
+                          max_samples: int = 2**22) -> np.ndarray:
+    """Line integrals of attenuation through volumes, one ray per pixel centre (CPU reference).
+
+    Each ray's segment inside a volume's box (voxel centres plus half a voxel,
+    `drrreg.volume`'s convention; from the source on for a perspective
+    fluoroscope, the whole line for an orthographic one) is cut into equal
+    steps of at most `step_voxels` times the smallest voxel size and sampled
+    at their midpoints by ``scipy.ndimage.map_coordinates`` (trilinear,
+    ``order=1``, edge values held: ``mode="nearest"``).
+
+    Parameters
+    ----------
+    volumes : Volume or sequence of Volume
+        ``attenuation_per_mm`` [k, j, i] (1/mm) and ``mesh_from_voxel``.
+    fluoroscope : PerspectiveFluoroscope or OrthographicFluoroscope
+    world_from_mesh : (4, 4) array_like or sequence of them, optional
+        Rigid pose of each volume's mm frame; a single 4x4 applies to every
+        volume; identity by default.
+    step_voxels : float
+        Step as a fraction of the smallest voxel size.
+    max_samples : int
+        Samples evaluated at once (memory bound).
+
+    Returns
+    -------
+    line_integral : (height, width) ndarray, float32
+        ``sum over volumes of integral mu dl`` (dimensionless).
+
+    Examples
+    --------
+    >>> from drrreg.fluoroscope import OrthographicFluoroscope
+    >>> from drrreg.volume import Volume
+    >>> cube = Volume(np.full((10, 10, 10), 0.1, np.float32), np.diag([2.0, 2.0, 2.0, 1.0]))
+    >>> f = OrthographicFluoroscope(1.0, (3, 3), principal_point_px=(4.5, 4.5))
+    >>> round(float(volume_line_integrals(cube, f, step_voxels=0.5)[1, 1]), 4)  # 0.1/mm * 20 mm
+    2.0
+    """
+    if not isinstance(fluoroscope, (PerspectiveFluoroscope, OrthographicFluoroscope)):
+        raise ValueError("fluoroscope must be a PerspectiveFluoroscope or an OrthographicFluoroscope, "
+                         f"got {type(fluoroscope).__name__}")
+    volumes = [volumes] if hasattr(volumes, "attenuation_per_mm") else list(volumes)
+    poses = _as_poses(world_from_mesh, len(volumes))
+    w, h = fluoroscope.image_size_px
+    origins_w, directions_w = fluoroscope.rays()
+    total = np.zeros(len(origins_w))
+    for volume, T in zip(volumes, poses):
+        values = np.asarray(volume.attenuation_per_mm, dtype=np.float64)
+        M = np.asarray(volume.mesh_from_voxel, dtype=float)
+        voxel_from_world = np.linalg.inv(T @ M)
+        origins = origins_w @ voxel_from_world[:3, :3].T + voxel_from_world[:3, 3]
+        directions = directions_w @ voxel_from_world[:3, :3].T  # voxels per mm travelled
+        lo, hi = -0.5, np.array(values.shape[::-1], dtype=float) - 0.5
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_a, t_b = (lo - origins) / directions, (hi - origins) / directions
+        # An axis the ray runs parallel to: inside its slab for all t, or never.
+        parallel = directions == 0
+        inside = (origins >= lo) & (origins <= hi)
+        t_a = np.where(parallel, np.where(inside, -np.inf, np.inf), t_a)
+        t_b = np.where(parallel, np.where(inside, np.inf, -np.inf), t_b)
+        t0 = np.minimum(t_a, t_b).max(axis=1)
+        t1 = np.maximum(t_a, t_b).min(axis=1)
+        if fluoroscope.projection == "perspective":
+            t0 = np.maximum(t0, 0.0)
+        step_mm = step_voxels * np.linalg.norm(M[:3, :3], axis=0).min()
+        hit = np.flatnonzero(t1 > t0)
+        steps = np.ceil((t1[hit] - t0[hit]) / step_mm).astype(np.int64)
+        start = 0
+        while start < len(hit):  # rays in chunks of at most max_samples samples
+            stop = start + max(1, int(np.searchsorted(np.cumsum(steps[start:]), max_samples)))
+            rays, n = hit[start:stop], steps[start:stop]
+            ray = np.repeat(np.arange(len(rays)), n)
+            k = np.arange(len(ray)) - np.repeat(np.cumsum(n) - n, n)
+            dt = (t1[rays] - t0[rays]) / n
+            t = t0[rays][ray] + (k + 0.5) * dt[ray]
+            points = origins[rays][ray] + t[:, None] * directions[rays][ray]
+            samples = scipy.ndimage.map_coordinates(values, points[:, ::-1].T, order=1, mode="nearest")
+            total[rays] += np.bincount(ray, weights=samples, minlength=len(rays)) * dt
+            start = stop
+    return total.astype(np.float32).reshape(h, w)

@@ -15,6 +15,7 @@ lost context once.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import importlib.resources
 import logging
 import weakref
@@ -23,11 +24,13 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.ndimage
 from trimesh.caching import TrackedArray
 
 from .context import ContextLostError, GLUnavailableError, create_context
 
-__all__ = ["GLResources", "MeshBuffers", "VolumeTexture", "Framebuffer", "Program", "content_key", "shader_source"]
+__all__ = ["GLResources", "MeshBuffers", "VolumeTexture", "Framebuffer", "Program", "content_key", "occupied_bricks",
+           "shader_source"]
 
 _log = logging.getLogger(__name__)
 
@@ -96,11 +99,53 @@ class MeshBuffers:
 
 @dataclass(frozen=True)
 class VolumeTexture:
-    """A volume's voxel values as an R32F 3D texture (trilinear, clamped to the edge)."""
+    """A volume's voxel values as an R32F 3D texture (trilinear, clamped to the edge) and its bricks to draw."""
 
     texture: int
     shape: tuple[int, int, int]  # (nk, nj, ni)
+    vao: int  # the unit cube, instanced once per occupied brick
+    buffers: tuple[int, int]
+    brick_count: int
     nbytes: int
+
+
+def occupied_bricks(values: np.ndarray, brick_voxels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes, in texture coordinates, outside which trilinear sampling of `values` gives exactly 0.
+
+    The volume's box is cut into bricks of ``brick_voxels`` voxels a side
+    (each with its voxels' half-voxel surroundings); a brick is kept when a
+    voxel in it or next to it (which interpolation reads) is not 0.
+
+    Returns
+    -------
+    lo, hi : (n, 3) ndarray
+        Low and high corners ``(x, y, z)`` = voxel axes ``(i, j, k)``, in
+        [0, 1] (voxel ``i`` centre at ``(i + 0.5) / ni``).
+    """
+    b = int(brick_voxels)
+    shape = np.array(values.shape)
+    needed = scipy.ndimage.binary_dilation(values != 0, structure=np.ones((3, 3, 3), bool))
+    bricks = -(-shape // b)
+    padded = np.zeros(bricks * b, bool)
+    padded[:shape[0], :shape[1], :shape[2]] = needed
+    kept = padded.reshape(bricks[0], b, bricks[1], b, bricks[2], b).any(axis=(1, 3, 5))
+    index = np.argwhere(kept)[:, ::-1]  # (i, j, k) brick indices
+    size = shape[::-1]
+    return index * b / size, np.minimum((index + 1) * b, size) / size
+
+
+# The unit cube's 12 triangles, wound counter-clockwise seen from outside.
+_CUBE_CORNERS = np.array([
+    [corner for corner in face]
+    for face in (
+        [(0, 0, 0), (0, 1, 0), (1, 1, 0), (0, 0, 0), (1, 1, 0), (1, 0, 0)],  # z = 0
+        [(0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 0, 1), (1, 1, 1), (0, 1, 1)],  # z = 1
+        [(0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 0), (1, 0, 1), (0, 0, 1)],  # y = 0
+        [(0, 1, 0), (0, 1, 1), (1, 1, 1), (0, 1, 0), (1, 1, 1), (1, 1, 0)],  # y = 1
+        [(0, 0, 0), (0, 0, 1), (0, 1, 1), (0, 0, 0), (0, 1, 1), (0, 1, 0)],  # x = 0
+        [(1, 0, 0), (1, 1, 0), (1, 1, 1), (1, 0, 0), (1, 1, 1), (1, 0, 1)],  # x = 1
+    )
+], dtype=np.float32).reshape(-1, 3)
 
 
 @dataclass(frozen=True)
@@ -336,29 +381,47 @@ class GLResources:
         self._store(key, entry)
         return entry
 
-    def volume_texture(self, values) -> VolumeTexture:
-        """A ``(nk, nj, ni)`` float32 array as an R32F 3D texture, uploaded on first use of its content.
+    def volume_texture(self, values, brick_voxels: int) -> VolumeTexture:
+        """A ``(nk, nj, ni)`` float32 array as an R32F 3D texture with its occupied bricks, uploaded once per content.
 
         Texel ``(i, j, k)`` holds ``values[k, j, i]``; sampling is trilinear
-        and clamps to the edge texels.
+        and clamps to the edge texels.  The bricks (`occupied_bricks`) are an
+        instanced unit cube: vertex attribute 0 the corner, 1 and 2 each
+        brick's low and high texture coordinates.
         """
-        key = ("volume",) + content_key(values)
+        key = ("volume", int(brick_voxels)) + content_key(values)
         cached = self._cached(key)
         if cached is not None:
             return cached
         data = np.ascontiguousarray(values, dtype=np.float32)
+        lo, hi = occupied_bricks(data, brick_voxels)
         GL = self.gl
         texture = GL.glGenTextures(1)
         GL.glBindTexture(GL.GL_TEXTURE_3D, texture)
         for name, value in ((GL.GL_TEXTURE_MIN_FILTER, GL.GL_LINEAR), (GL.GL_TEXTURE_MAG_FILTER, GL.GL_LINEAR),
                             (GL.GL_TEXTURE_WRAP_S, GL.GL_CLAMP_TO_EDGE), (GL.GL_TEXTURE_WRAP_T, GL.GL_CLAMP_TO_EDGE),
-                            (GL.GL_TEXTURE_WRAP_R, GL.GL_CLAMP_TO_EDGE)):
+                            (GL.GL_TEXTURE_WRAP_R, GL.GL_CLAMP_TO_EDGE), (GL.GL_TEXTURE_MAX_LEVEL, 0)):
             GL.glTexParameteri(GL.GL_TEXTURE_3D, name, value)
-        GL.glTexParameteri(GL.GL_TEXTURE_3D, GL.GL_TEXTURE_MAX_LEVEL, 0)
         nk, nj, ni = data.shape
         GL.glTexImage3D(GL.GL_TEXTURE_3D, 0, GL.GL_R32F, ni, nj, nk, 0, GL.GL_RED, GL.GL_FLOAT, data)
         GL.glBindTexture(GL.GL_TEXTURE_3D, 0)
-        entry = VolumeTexture(int(texture), (nk, nj, ni), data.nbytes)
+        vao = GL.glGenVertexArrays(1)
+        corners_vbo, bricks_vbo = GL.glGenBuffers(2)
+        GL.glBindVertexArray(vao)
+        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, corners_vbo)
+        GL.glBufferData(GL.GL_ARRAY_BUFFER, _CUBE_CORNERS, GL.GL_STATIC_DRAW)
+        GL.glEnableVertexAttribArray(0)
+        GL.glVertexAttribPointer(0, 3, GL.GL_FLOAT, GL.GL_FALSE, 0, None)
+        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, bricks_vbo)
+        bricks = np.ascontiguousarray(np.hstack([lo, hi]), dtype=np.float32)
+        GL.glBufferData(GL.GL_ARRAY_BUFFER, bricks if len(bricks) else np.zeros((1, 6), np.float32), GL.GL_STATIC_DRAW)
+        for attribute, offset in ((1, 0), (2, 12)):
+            GL.glEnableVertexAttribArray(attribute)
+            GL.glVertexAttribPointer(attribute, 3, GL.GL_FLOAT, GL.GL_FALSE, 24, ctypes.c_void_p(offset))
+            GL.glVertexAttribDivisor(attribute, 1)
+        GL.glBindVertexArray(0)
+        entry = VolumeTexture(int(texture), (nk, nj, ni), int(vao), (int(corners_vbo), int(bricks_vbo)), len(bricks),
+                              data.nbytes + bricks.nbytes)
         self._store(key, entry)
         return entry
 
@@ -367,18 +430,19 @@ class GLResources:
         if entry is None or self.closed:
             return
         self._context.make_current()
-        if isinstance(entry, MeshBuffers):
-            self.gl.glDeleteVertexArrays(1, [entry.vao])
-            self.gl.glDeleteBuffers(2, list(entry.buffers))
-        else:
+        self.gl.glDeleteVertexArrays(1, [entry.vao])
+        self.gl.glDeleteBuffers(2, list(entry.buffers))
+        if isinstance(entry, VolumeTexture):
             self.gl.glDeleteTextures(1, [entry.texture])
 
     def forget(self, model) -> None:
         """Release the GPU copy of a mesh (or of a volume's voxel array) now rather than when evicted."""
         if hasattr(model, "vertices") and hasattr(model, "faces"):
             self._release(("mesh",) + content_key(model.vertices, model.faces))
-        else:
-            self._release(("volume",) + content_key(model))
+            return
+        values = content_key(model)
+        for key in [k for k in self._models if k[0] == "volume" and k[2:] == values]:
+            self._release(key)
 
     # --- framebuffers -----------------------------------------------------
     def framebuffer(self, color_format: str, width: int, height: int, samples: int = 0) -> Framebuffer:

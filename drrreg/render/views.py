@@ -80,8 +80,9 @@ def draw_tiles(resources, color_format: str, samples: int, size, tile_count: int
                draw_tile, read_dtype) -> np.ndarray:
     """Draw `tile_count` tiles of ``size = (w, h)`` pixels, as many per framebuffer pass as fit.
 
-    ``draw_tile(index)`` draws tile `index` into the viewport set for it; the
-    tiles come back as ``(tile_count, h, w)`` of `read_dtype`.
+    ``draw_tile(index, x0, y0)`` draws tile `index` into the viewport set for
+    it, whose lower-left corner is window pixel ``(x0, y0)``; the tiles come
+    back as ``(tile_count, h, w)`` of `read_dtype`.
     """
     GL = resources.gl
     w, h = size
@@ -98,7 +99,8 @@ def draw_tiles(resources, color_format: str, samples: int, size, tile_count: int
         GL.glClearDepth(1.0)
         GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
         for i in range(count):
-            GL.glViewport((i % cols) * w, (i // cols) * h, w, h)
-            draw_tile(start + i)
+            x0, y0 = (i % cols) * w, (i // cols) * h
+            GL.glViewport(x0, y0, w, h)
+            draw_tile(start + i, x0, y0)
         out[start:start + count] = resources.read_tiles(target, read_dtype, count, cols, w, h)
     return out

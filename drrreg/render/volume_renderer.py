@@ -1,0 +1,268 @@
+"""Ray-marched DRRs of CT volumes through fluoroscopes, in GL: the drawing half for volumes.
+
+`VolumeRenderer` integrates each pixel ray's attenuation through posed
+`drrreg.volume.Volume` s, exactly along the rays `fluoroscope.rays` defines
+(perspective: from the source through the pixel centre; orthographic: the
+whole line through the pixel centre along the projection direction):
+
+``"line_integral"``
+    float32, dimensionless ``sum over volumes of integral mu dl`` (mu in 1/mm,
+    l in mm); 0 where a ray misses every volume.
+``"intensity"``
+    `beer_lambert` of the line integral: ``exp(-L)`` (``polarity="dark"``,
+    bone dark) or ``1 - exp(-L)`` (``"bright"``).
+
+The attenuation follows `drrreg.volume`'s convention: trilinear between voxel
+centres, clamped to the edge value up to half a voxel beyond them, 0 outside
+that box.  The volume is a 3D texture (R32F, trilinear, clamped to the edge)
+uploaded once per content; its box is cut into bricks and only the bricks
+where the attenuation is not 0 everywhere are drawn (back faces, instanced),
+each fragment marching only the ray's segment inside its brick (entry and exit
+from the slab test), in equal steps of at most ``step_voxels`` times the
+smallest voxel size, sampled at their midpoints.  Volumes add up, each with its
+own pose; poses and views are batched as tiles like the mesh renders.
+
+Examples
+--------
+>>> from drrreg.fluoroscope import PerspectiveFluoroscope
+>>> from drrreg.pose import world_from_mesh
+>>> from drrreg.volume import Volume
+>>> cube = Volume(np.full((20, 20, 20), 0.02, np.float32), np.diag([1.0, 1.0, 1.0, 1.0]))
+>>> renderer = VolumeRenderer()                                           # doctest: +SKIP
+>>> fluoro = PerspectiveFluoroscope(1000.0, 0.5, (64, 64), principal_point_px=(9.5, 9.5))
+>>> image = renderer.render(fluoro, cube, world_from_mesh([0, 0, 0], [0, 0, 700.0]))  # doctest: +SKIP
+>>> round(float(image[0, 0]), 3)                                          # doctest: +SKIP
+0.4
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import GeometryError, InputError
+from .intensity import beer_lambert
+from .resources import GLResources
+from .views import clip_from_camera, draw_tiles, pose_batch, view_list
+
+__all__ = ["VOLUME_KINDS", "VolumeRenderer", "texture_from_voxel"]
+
+VOLUME_KINDS = ("line_integral", "intensity")
+
+#: Default brick side, voxels: small enough to skip the air around a cropped bone, large
+#: enough that a ray meets few bricks.
+BRICK_VOXELS = 8
+
+
+def texture_from_voxel(shape) -> np.ndarray:
+    """4x4 map from voxel indices ``(i, j, k)`` to 3D texture coordinates, for ``shape = (nk, nj, ni)``.
+
+    Voxel centre ``i`` lands on texel centre ``(i + 0.5) / ni``, so the
+    volume's box ``[-0.5, n - 0.5]`` is ``[0, 1]`` on every axis.
+    """
+    size = np.array(shape[::-1], dtype=float)
+    T = np.diag(np.append(1.0 / size, 1.0))
+    T[:3, 3] = 0.5 / size
+    return T
+
+
+def _check_volume(volume, index: int):
+    values = getattr(volume, "attenuation_per_mm", None)
+    mesh_from_voxel = getattr(volume, "mesh_from_voxel", None)
+    where = f"volumes[{index}]" + (f" ({volume.name})" if getattr(volume, "name", None) else "")
+    if values is None or mesh_from_voxel is None:
+        raise InputError(f"{where} must be a drrreg.volume.Volume (attenuation_per_mm and mesh_from_voxel)")
+    values = np.asarray(values)
+    if values.ndim != 3 or min(values.shape) < 1 or values.dtype != np.float32:
+        raise InputError(f"{where}: attenuation_per_mm must be a 3D float32 array [k, j, i], got "
+                         f"{values.dtype} of shape {values.shape}")
+    M = np.asarray(mesh_from_voxel, dtype=float)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)) or np.any(M[3] != (0, 0, 0, 1)) or \
+            abs(np.linalg.det(M[:3, :3])) < 1e-12:
+        raise InputError(f"{where}: mesh_from_voxel must be a finite, invertible 4x4 affine map (last row 0 0 0 1)")
+    return values, M
+
+
+class VolumeRenderer:
+    """Headless ray marcher of CT volumes through fluoroscopes; one GL context, reused.
+
+    Parameters
+    ----------
+    platform : {"egl", "osmesa"}, optional
+        GL platform; see `drrreg.render.select_platform` for the default.
+    max_framebuffer_px : int
+        Largest framebuffer side used for tiling batches.
+    resources : GLResources, optional
+        Share a context and its caches, e.g. a mesh `Renderer`'s
+        ``resources``; `close` then leaves them to their owner.
+    brick_voxels : int
+        Side of the bricks whose empty ones are skipped.
+
+    Notes
+    -----
+    Voxel values upload once per content (a hash of the array, computed once
+    for a read-only array, on every render for a writable one) and stay
+    cached within the resources' memory budget.  Recovery from a lost context
+    is that of `GLResources.run`.
+    """
+
+    def __init__(self, platform: str | None = None, max_framebuffer_px: int = 4096,
+                 resources: GLResources | None = None, brick_voxels: int = BRICK_VOXELS):
+        if int(brick_voxels) < 1:
+            raise InputError(f"brick_voxels must be a positive whole number, got {brick_voxels!r}")
+        self._owns_resources = resources is None
+        self.resources = GLResources(platform, max_framebuffer_px) if resources is None else resources
+        self.brick_voxels = int(brick_voxels)
+
+    @property
+    def platform(self) -> str:
+        return self.resources.platform
+
+    def render(self, fluoroscope, volumes, world_from_mesh, kind: str = "line_integral", polarity: str = "dark",
+               step_voxels: float = 0.5) -> np.ndarray:
+        """Render posed volumes through one or several fluoroscopes.
+
+        Parameters
+        ----------
+        fluoroscope : fluoroscope, sequence of fluoroscopes, or dict name -> fluoroscope
+            Several views must share one image size; a dict gives a dict of images.
+        volumes : Volume or sequence of M volumes
+        world_from_mesh : ndarray
+            ``(4, 4)`` or a batch ``(B, 4, 4)`` for one volume; ``(M, 4, 4)``
+            or ``(B, M, 4, 4)`` for M volumes: the poses of their mm frames.
+        kind : {"line_integral", "intensity"}
+        polarity : {"dark", "bright"}
+            For ``"intensity"``: see `beer_lambert`.
+        step_voxels : float
+            Largest step along a ray, as a fraction of the smallest voxel size.
+
+        Returns
+        -------
+        images : ndarray or dict
+            float32, shape ``[B,] [V,] height, width`` as `Renderer.render`.
+
+        Raises
+        ------
+        InputError
+            For a malformed volume or an unknown kind.
+        GeometryError
+            If a volume's box reaches behind an X-ray source.
+        """
+        if isinstance(fluoroscope, dict):
+            images = self.render(list(fluoroscope.values()), volumes, world_from_mesh, kind, polarity, step_voxels)
+            return {name: images[..., i, :, :] for i, name in enumerate(fluoroscope)}
+        if self.resources.closed:
+            raise RuntimeError("this VolumeRenderer is closed")
+        if kind not in VOLUME_KINDS:
+            raise InputError(f"unknown volume render kind {kind!r}: use one of {', '.join(VOLUME_KINDS)}")
+        if kind == "intensity" and polarity not in ("dark", "bright"):
+            raise InputError(f"polarity must be 'dark' or 'bright', got {polarity!r}")
+        if not (np.isfinite(step_voxels) and 0 < step_voxels <= 1):
+            raise InputError(f"step_voxels must be in (0, 1], got {step_voxels!r}")
+        views, single_view = view_list(fluoroscope)
+        volume_list = [volumes] if hasattr(volumes, "attenuation_per_mm") else list(volumes)
+        if not volume_list:
+            raise InputError("no volume to render")
+        checked = [_check_volume(v, i) for i, v in enumerate(volume_list)]
+        poses, batched = pose_batch(world_from_mesh, len(volume_list))
+        images = self.resources.run(lambda: self._draw(views, checked, poses, float(step_voxels)),
+                                    f"{len(volume_list)} volume(s)")
+        images = images.reshape((len(poses), len(views)) + images.shape[1:])
+        if single_view:
+            images = images[:, 0]
+        if kind == "intensity":
+            images = beer_lambert(images, 1.0, polarity)
+        return images if batched else images[0]
+
+    def _draw(self, views, checked, poses, step_voxels: float) -> np.ndarray:
+        res = self.resources
+        GL = res.gl
+        gpu = [res.volume_texture(values, self.brick_voxels) for values, _ in checked]
+        mesh_from_texture = [M @ np.linalg.inv(texture_from_voxel(values.shape)) for values, M in checked]
+        step_mm = [step_voxels * float(np.linalg.norm(M[:3, :3], axis=0).min()) for _, M in checked]
+        program = res.program("volume.vert", "volume_line_integral.frag")
+        GL.glUseProgram(program.id)
+        GL.glDisable(GL.GL_DEPTH_TEST)
+        GL.glDisable(GL.GL_MULTISAMPLE)
+        GL.glEnable(GL.GL_BLEND)
+        GL.glBlendFunc(GL.GL_ONE, GL.GL_ONE)
+        GL.glEnable(GL.GL_CULL_FACE)
+        GL.glCullFace(GL.GL_FRONT)  # back faces only: one fragment per brick a ray crosses
+        GL.glActiveTexture(GL.GL_TEXTURE0)
+        loc = {name: program.location(name) for name in
+               ("clip_from_texture", "origin_from_pixel", "direction_from_pixel", "camera_direction_from_pixel",
+                "tile_origin", "step_mm", "attenuation_per_mm")}
+        GL.glUniform1i(loc["attenuation_per_mm"], 0)
+
+        def draw_tile(index: int, x0: int, y0: int) -> None:
+            b, v = divmod(index, len(views))
+            view = views[v]
+            camera_from_textures = [view.camera_from_world @ pose @ T for pose, T in zip(poses[b], mesh_from_texture)]
+            near, far = _depth_range(view, camera_from_textures)
+            clip = clip_from_camera(view, near, far)
+            origin_cam, direction_cam = _camera_ray_from_pixel(view)
+            GL.glUniform2f(loc["tile_origin"], float(x0), float(y0))
+            GL.glUniformMatrix3fv(loc["camera_direction_from_pixel"], 1, GL.GL_TRUE, direction_cam.astype(np.float32))
+            for volume, camera_from_texture, step in zip(gpu, camera_from_textures, step_mm):
+                if not volume.brick_count:
+                    continue
+                texture_from_camera = np.linalg.inv(camera_from_texture)
+                R, t = texture_from_camera[:3, :3], texture_from_camera[:3, 3]
+                origin = R @ origin_cam + np.outer(t, (0.0, 0.0, 1.0))  # (u, v, 1) -> texture coordinates
+                GL.glUniformMatrix4fv(loc["clip_from_texture"], 1, GL.GL_TRUE, (clip @ camera_from_texture).astype(np.float32))
+                GL.glUniformMatrix3fv(loc["origin_from_pixel"], 1, GL.GL_TRUE, origin.astype(np.float32))
+                GL.glUniformMatrix3fv(loc["direction_from_pixel"], 1, GL.GL_TRUE, (R @ direction_cam).astype(np.float32))
+                GL.glUniform1f(loc["step_mm"], step)
+                # Rasterised winding follows the map's handedness: a mirrored volume swaps front and back.
+                GL.glFrontFace(GL.GL_CW if np.linalg.det(camera_from_texture[:3, :3]) > 0 else GL.GL_CCW)
+                GL.glBindTexture(GL.GL_TEXTURE_3D, volume.texture)
+                GL.glBindVertexArray(volume.vao)
+                GL.glDrawArraysInstanced(GL.GL_TRIANGLES, 0, 36, volume.brick_count)
+
+        out = draw_tiles(res, "r32f", 0, views[0].image_size_px, len(poses) * len(views), 0.0, draw_tile, np.float32)
+        GL.glBindVertexArray(0)
+        GL.glBindTexture(GL.GL_TEXTURE_3D, 0)
+        GL.glFrontFace(GL.GL_CW)
+        GL.glCullFace(GL.GL_BACK)
+        res.check_errors("'line_integral'")
+        return out
+
+    # --- lifetime ---------------------------------------------------------
+    def close(self) -> None:
+        """Release GPU resources and the GL context (idempotent); shared resources stay with their owner."""
+        if self._owns_resources:
+            self.resources.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _camera_ray_from_pixel(view) -> tuple[np.ndarray, np.ndarray]:
+    """3x3 maps from ``(u, v, 1)`` to the pixel ray's origin and direction in the camera frame.
+
+    The direction's length is the mm travelled per unit of the ray parameter.
+    """
+    if view.projection == "perspective":
+        return np.zeros((3, 3)), np.linalg.inv(view.pixel_from_camera)
+    su, sv = view.pixel_spacing_mm
+    cx, cy = view.principal_point_px
+    origin = np.array([[su, 0.0, -cx * su], [0.0, sv, -cy * sv], [0.0, 0.0, 0.0]])
+    return origin, np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+_UNIT_CORNERS = np.array([[x, y, z, 1.0] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
+
+
+def _depth_range(view, camera_from_textures) -> tuple[float, float]:
+    """Near and far clip distances (camera z, mm) enclosing every volume's box."""
+    z = np.concatenate([_UNIT_CORNERS @ T[2] for T in camera_from_textures])
+    if view.projection == "perspective" and z.min() <= 0:
+        raise GeometryError("a volume's box reaches behind the X-ray source (source-frame z <= 0): "
+                            "check world_from_mesh and world_from_source")
+    margin = 1.0 + 1e-3 * np.abs(z).max()
+    near, far = z.min() - margin, z.max() + margin
+    if view.projection == "perspective":
+        near = max(near, 0.5 * z.min())
+    return float(near), float(far)
