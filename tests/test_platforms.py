@@ -17,7 +17,7 @@ def test_render_tests_pass_on_the_other_platform():
     # PyOpenGL binds one platform per process: run the GL tests again in a fresh one.
     env = {**os.environ, "DRRREG_TEST_PLATFORM": OTHER, "PYOPENGL_PLATFORM": OTHER}
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                           str(HERE / "test_render.py")], capture_output=True, text=True, env=env, cwd=HERE.parent)
+                           str(HERE / "test_render.py"), str(HERE / "test_volume_render.py")], capture_output=True, text=True, env=env, cwd=HERE.parent)
     assert proc.returncode == 0, f"GL tests failed on {OTHER}:\n{proc.stdout[-4000:]}\n{proc.stderr[-2000:]}"
     assert " passed" in proc.stdout
 

@@ -448,10 +448,8 @@ def volume_line_integrals(volumes, fluoroscope, world_from_mesh=None, step_voxel
         # An axis the ray runs parallel to: inside its slab for all t, or never.
         parallel = directions == 0
         inside = (origins >= lo) & (origins <= hi)
-        t_a = np.where(parallel, np.where(inside, -np.inf, np.inf), t_a)
-        t_b = np.where(parallel, np.where(inside, np.inf, -np.inf), t_b)
-        t0 = np.minimum(t_a, t_b).max(axis=1)
-        t1 = np.maximum(t_a, t_b).min(axis=1)
+        t0 = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t_a, t_b)).max(axis=1)
+        t1 = np.where(parallel, np.where(inside, np.inf, -np.inf), np.maximum(t_a, t_b)).min(axis=1)
         if fluoroscope.projection == "perspective":
             t0 = np.maximum(t0, 0.0)
         step_mm = step_voxels * np.linalg.norm(M[:3, :3], axis=0).min()

@@ -29,7 +29,7 @@ from trimesh.caching import TrackedArray
 
 from .context import ContextLostError, GLUnavailableError, create_context
 
-__all__ = ["GLResources", "MeshBuffers", "VolumeTexture", "Framebuffer", "Program", "content_key", "occupied_bricks",
+__all__ = ["GLResources", "MeshBuffers", "VolumeTexture", "Framebuffer", "Program", "content_key", "occupied_boxes",
            "shader_source"]
 
 _log = logging.getLogger(__name__)
@@ -99,22 +99,24 @@ class MeshBuffers:
 
 @dataclass(frozen=True)
 class VolumeTexture:
-    """A volume's voxel values as an R32F 3D texture (trilinear, clamped to the edge) and its bricks to draw."""
+    """A volume's voxel values as an R32F 3D texture (trilinear, clamped to the edge) and its occupied boxes."""
 
     texture: int
     shape: tuple[int, int, int]  # (nk, nj, ni)
-    vao: int  # the unit cube, instanced once per occupied brick
+    vao: int  # the unit cube, instanced once per occupied box
     buffers: tuple[int, int]
-    brick_count: int
+    box_count: int
     nbytes: int
 
 
-def occupied_bricks(values: np.ndarray, brick_voxels: int) -> tuple[np.ndarray, np.ndarray]:
+def occupied_boxes(values: np.ndarray, brick_voxels: int) -> tuple[np.ndarray, np.ndarray]:
     """Boxes, in texture coordinates, outside which trilinear sampling of `values` gives exactly 0.
 
     The volume's box is cut into bricks of ``brick_voxels`` voxels a side
-    (each with its voxels' half-voxel surroundings); a brick is kept when a
-    voxel in it or next to it (which interpolation reads) is not 0.
+    (each with its voxels' half-voxel surroundings); a brick is needed when a
+    voxel in it or next to it (which interpolation reads) is not 0.  Each row
+    of bricks along ``i`` gives one box, from its first to its last needed
+    brick: few boxes to draw, tight along ``j`` and ``k``.
 
     Returns
     -------
@@ -128,10 +130,15 @@ def occupied_bricks(values: np.ndarray, brick_voxels: int) -> tuple[np.ndarray, 
     bricks = -(-shape // b)
     padded = np.zeros(bricks * b, bool)
     padded[:shape[0], :shape[1], :shape[2]] = needed
-    kept = padded.reshape(bricks[0], b, bricks[1], b, bricks[2], b).any(axis=(1, 3, 5))
-    index = np.argwhere(kept)[:, ::-1]  # (i, j, k) brick indices
+    kept = padded.reshape(bricks[0], b, bricks[1], b, bricks[2], b).any(axis=(1, 3, 5))  # [kb, jb, ib]
+    rows = kept.any(axis=2)
+    kb, jb = np.nonzero(rows)
+    first = kept[kb, jb].argmax(axis=1)
+    last = kept.shape[2] - 1 - kept[kb, jb, ::-1].argmax(axis=1)
     size = shape[::-1]
-    return index * b / size, np.minimum((index + 1) * b, size) / size
+    lo = np.column_stack([first, jb, kb]) * b
+    hi = np.minimum(np.column_stack([last, jb, kb]) * b + b, size)
+    return lo / size, hi / size
 
 
 # The unit cube's 12 triangles, wound counter-clockwise seen from outside.
@@ -156,6 +163,7 @@ class Framebuffer:
     width: int
     height: int
     samples: int
+    textures: tuple[int, ...] = ()  # colour attachments that shaders read (texture_framebuffer)
 
 
 class Program:
@@ -385,16 +393,16 @@ class GLResources:
         """A ``(nk, nj, ni)`` float32 array as an R32F 3D texture with its occupied bricks, uploaded once per content.
 
         Texel ``(i, j, k)`` holds ``values[k, j, i]``; sampling is trilinear
-        and clamps to the edge texels.  The bricks (`occupied_bricks`) are an
+        and clamps to the edge texels.  The boxes (`occupied_boxes`) are an
         instanced unit cube: vertex attribute 0 the corner, 1 and 2 each
-        brick's low and high texture coordinates.
+        box's low and high texture coordinates.
         """
         key = ("volume", int(brick_voxels)) + content_key(values)
         cached = self._cached(key)
         if cached is not None:
             return cached
         data = np.ascontiguousarray(values, dtype=np.float32)
-        lo, hi = occupied_bricks(data, brick_voxels)
+        lo, hi = occupied_boxes(data, brick_voxels)
         GL = self.gl
         texture = GL.glGenTextures(1)
         GL.glBindTexture(GL.GL_TEXTURE_3D, texture)
@@ -480,6 +488,29 @@ class GLResources:
         self._framebuffers[key] = target
         return target
 
+    def texture_framebuffer(self, width: int, height: int, attachments: int) -> Framebuffer:
+        """A framebuffer of `attachments` R32F textures (nearest), for a later pass to read; made once per size."""
+        key = ("textures", attachments, width, height)
+        if key in self._framebuffers:
+            return self._framebuffers[key]
+        GL = self.gl
+        fbo = GL.glGenFramebuffers(1)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
+        textures = np.atleast_1d(GL.glGenTextures(attachments))
+        for i, texture in enumerate(textures):
+            GL.glBindTexture(GL.GL_TEXTURE_2D, texture)
+            GL.glTexImage2D(GL.GL_TEXTURE_2D, 0, GL.GL_R32F, width, height, 0, GL.GL_RED, GL.GL_FLOAT, None)
+            for name, value in ((GL.GL_TEXTURE_MIN_FILTER, GL.GL_NEAREST), (GL.GL_TEXTURE_MAG_FILTER, GL.GL_NEAREST),
+                                (GL.GL_TEXTURE_MAX_LEVEL, 0)):
+                GL.glTexParameteri(GL.GL_TEXTURE_2D, name, value)
+            GL.glFramebufferTexture2D(GL.GL_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0 + i, GL.GL_TEXTURE_2D, texture, 0)
+        GL.glBindTexture(GL.GL_TEXTURE_2D, 0)
+        GL.glDrawBuffers(attachments, [GL.GL_COLOR_ATTACHMENT0 + i for i in range(attachments)])
+        self._check_framebuffer(width, height)
+        target = Framebuffer(int(fbo), None, (), width, height, 0, tuple(int(t) for t in textures))
+        self._framebuffers[key] = target
+        return target
+
     def _check_framebuffer(self, width, height) -> None:
         GL = self.gl
         status = GL.glCheckFramebufferStatus(GL.GL_FRAMEBUFFER)
@@ -523,7 +554,10 @@ class GLResources:
             self._release(key)
         for target in self._framebuffers.values():
             GL.glDeleteFramebuffers(1, [target.fbo] + ([target.resolve_fbo] if target.resolve_fbo else []))
-            GL.glDeleteRenderbuffers(len(target.renderbuffers), list(target.renderbuffers))
+            if target.renderbuffers:
+                GL.glDeleteRenderbuffers(len(target.renderbuffers), list(target.renderbuffers))
+            if target.textures:
+                GL.glDeleteTextures(len(target.textures), list(target.textures))
         for program in self._programs.values():
             GL.glDeleteProgram(program.id)
         self._framebuffers.clear()

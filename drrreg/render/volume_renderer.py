@@ -42,7 +42,7 @@ import numpy as np
 from ..errors import GeometryError, InputError
 from .intensity import beer_lambert
 from .resources import GLResources
-from .views import clip_from_camera, draw_tiles, pose_batch, view_list
+from .views import clip_from_camera, pose_batch, view_list
 
 __all__ = ["VOLUME_KINDS", "VolumeRenderer", "texture_from_voxel"]
 
@@ -179,48 +179,107 @@ class VolumeRenderer:
         gpu = [res.volume_texture(values, self.brick_voxels) for values, _ in checked]
         mesh_from_texture = [M @ np.linalg.inv(texture_from_voxel(values.shape)) for values, M in checked]
         step_mm = [step_voxels * float(np.linalg.norm(M[:3, :3], axis=0).min()) for _, M in checked]
-        program = res.program("volume.vert", "volume_line_integral.frag")
-        GL.glUseProgram(program.id)
+        bounds = res.program("volume.vert", "volume_bounds.frag")
+        march = res.program("volume.vert", "volume_line_integral.frag")
+        names = ("clip_from_texture", "camera_z_from_texture", "whole_box", "origin_from_pixel", "direction_from_pixel",
+                 "camera_direction_from_pixel", "tile_origin", "step_mm", "attenuation_per_mm", "entry_t",
+                 "minus_exit_t")
+        loc = {program: {name: program.location(name) for name in names} for program in (bounds, march)}
+        GL.glUseProgram(march.id)
+        for unit, name in enumerate(("attenuation_per_mm", "entry_t", "minus_exit_t")):
+            GL.glUniform1i(loc[march][name], unit)
         GL.glDisable(GL.GL_DEPTH_TEST)
         GL.glDisable(GL.GL_MULTISAMPLE)
         GL.glEnable(GL.GL_BLEND)
-        GL.glBlendFunc(GL.GL_ONE, GL.GL_ONE)
-        GL.glEnable(GL.GL_CULL_FACE)
-        GL.glCullFace(GL.GL_FRONT)  # back faces only: one fragment per brick a ray crosses
-        GL.glActiveTexture(GL.GL_TEXTURE0)
-        loc = {name: program.location(name) for name in
-               ("clip_from_texture", "origin_from_pixel", "direction_from_pixel", "camera_direction_from_pixel",
-                "tile_origin", "step_mm", "attenuation_per_mm")}
-        GL.glUniform1i(loc["attenuation_per_mm"], 0)
 
-        def draw_tile(index: int, x0: int, y0: int) -> None:
+        w, h = views[0].image_size_px
+        tile_count = len(poses) * len(views)
+        cols = max(1, min(tile_count, res.max_framebuffer_px // w))
+        rows = max(1, min(-(-tile_count // cols), res.max_framebuffer_px // h))
+        per_pass = cols * rows
+        target = res.framebuffer("r32f", cols * w, rows * h)
+        bounds_target = res.texture_framebuffer(cols * w, rows * h, 2)
+        out = np.empty((tile_count, h, w), dtype=np.float32)
+        # Per tile: each volume's box and its uniforms, in texture coordinates.
+        tiles = []
+        for index in range(tile_count):
             b, v = divmod(index, len(views))
             view = views[v]
             camera_from_textures = [view.camera_from_world @ pose @ T for pose, T in zip(poses[b], mesh_from_texture)]
-            near, far = _depth_range(view, camera_from_textures)
-            clip = clip_from_camera(view, near, far)
+            clip = clip_from_camera(view, *_depth_range(view, camera_from_textures))
             origin_cam, direction_cam = _camera_ray_from_pixel(view)
-            GL.glUniform2f(loc["tile_origin"], float(x0), float(y0))
-            GL.glUniformMatrix3fv(loc["camera_direction_from_pixel"], 1, GL.GL_TRUE, direction_cam.astype(np.float32))
-            for volume, camera_from_texture, step in zip(gpu, camera_from_textures, step_mm):
-                if not volume.brick_count:
-                    continue
+            per_volume = []
+            for camera_from_texture in camera_from_textures:
                 texture_from_camera = np.linalg.inv(camera_from_texture)
                 R, t = texture_from_camera[:3, :3], texture_from_camera[:3, 3]
-                origin = R @ origin_cam + np.outer(t, (0.0, 0.0, 1.0))  # (u, v, 1) -> texture coordinates
-                GL.glUniformMatrix4fv(loc["clip_from_texture"], 1, GL.GL_TRUE, (clip @ camera_from_texture).astype(np.float32))
-                GL.glUniformMatrix3fv(loc["origin_from_pixel"], 1, GL.GL_TRUE, origin.astype(np.float32))
-                GL.glUniformMatrix3fv(loc["direction_from_pixel"], 1, GL.GL_TRUE, (R @ direction_cam).astype(np.float32))
-                GL.glUniform1f(loc["step_mm"], step)
-                # Rasterised winding follows the map's handedness: a mirrored volume swaps front and back.
-                GL.glFrontFace(GL.GL_CW if np.linalg.det(camera_from_texture[:3, :3]) > 0 else GL.GL_CCW)
-                GL.glBindTexture(GL.GL_TEXTURE_3D, volume.texture)
-                GL.glBindVertexArray(volume.vao)
-                GL.glDrawArraysInstanced(GL.GL_TRIANGLES, 0, 36, volume.brick_count)
+                per_volume.append({
+                    "clip_from_texture": (clip @ camera_from_texture).astype(np.float32),
+                    "camera_z_from_texture": camera_from_texture[2].astype(np.float32),
+                    "origin_from_pixel": (R @ origin_cam + np.outer(t, (0.0, 0.0, 1.0))).astype(np.float32),
+                    "direction_from_pixel": (R @ direction_cam).astype(np.float32),
+                    # Rasterised winding follows the map's handedness: a mirror swaps front and back faces.
+                    "front_face": GL.GL_CW if np.linalg.det(camera_from_texture[:3, :3]) > 0 else GL.GL_CCW,
+                })
+            tiles.append((direction_cam.astype(np.float32), per_volume))
 
-        out = draw_tiles(res, "r32f", 0, views[0].image_size_px, len(poses) * len(views), 0.0, draw_tile, np.float32)
+        def set_box(program, uniforms) -> None:
+            GL.glUniformMatrix4fv(loc[program]["clip_from_texture"], 1, GL.GL_TRUE, uniforms["clip_from_texture"])
+            GL.glUniform4fv(loc[program]["camera_z_from_texture"], 1, uniforms["camera_z_from_texture"])
+
+        for start in range(0, tile_count, per_pass):
+            count = min(per_pass, tile_count - start)
+            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, target.fbo)
+            GL.glViewport(0, 0, target.width, target.height)
+            GL.glClearColor(0.0, 0.0, 0.0, 0.0)
+            GL.glClear(GL.GL_COLOR_BUFFER_BIT)
+            for m, volume in enumerate(gpu):
+                if not volume.box_count:
+                    continue
+                # Pass 1: entry and exit of the occupied boxes, every tile.
+                GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, bounds_target.fbo)
+                GL.glViewport(0, 0, target.width, target.height)
+                for attachment in (0, 1):
+                    GL.glClearBufferfv(GL.GL_COLOR, attachment, _FAR)
+                GL.glUseProgram(bounds.id)
+                GL.glUniform1i(loc[bounds]["whole_box"], 0)
+                GL.glDisable(GL.GL_CULL_FACE)
+                GL.glBlendEquation(GL.GL_MIN)
+                GL.glBindVertexArray(volume.vao)
+                for i in range(count):
+                    GL.glViewport((i % cols) * w, (i // cols) * h, w, h)
+                    set_box(bounds, tiles[start + i][1][m])
+                    GL.glDrawArraysInstanced(GL.GL_TRIANGLES, 0, 36, volume.box_count)
+                # Pass 2: march between them, adding up into the image.
+                GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, target.fbo)
+                GL.glUseProgram(march.id)
+                GL.glUniform1i(loc[march]["whole_box"], 1)
+                GL.glUniform1f(loc[march]["step_mm"], step_mm[m])
+                GL.glEnable(GL.GL_CULL_FACE)
+                GL.glCullFace(GL.GL_FRONT)  # back faces only: one fragment per pixel the box covers
+                GL.glBlendEquation(GL.GL_FUNC_ADD)
+                GL.glBlendFunc(GL.GL_ONE, GL.GL_ONE)
+                for unit, texture in enumerate((volume.texture,) + bounds_target.textures):
+                    GL.glActiveTexture(GL.GL_TEXTURE0 + unit)
+                    GL.glBindTexture(GL.GL_TEXTURE_3D if unit == 0 else GL.GL_TEXTURE_2D, texture)
+                for i in range(count):
+                    x0, y0 = (i % cols) * w, (i // cols) * h
+                    GL.glViewport(x0, y0, w, h)
+                    direction_cam, per_volume = tiles[start + i]
+                    uniforms = per_volume[m]
+                    set_box(march, uniforms)
+                    GL.glUniform2f(loc[march]["tile_origin"], float(x0), float(y0))
+                    GL.glUniformMatrix3fv(loc[march]["camera_direction_from_pixel"], 1, GL.GL_TRUE, direction_cam)
+                    GL.glUniformMatrix3fv(loc[march]["origin_from_pixel"], 1, GL.GL_TRUE, uniforms["origin_from_pixel"])
+                    GL.glUniformMatrix3fv(loc[march]["direction_from_pixel"], 1, GL.GL_TRUE,
+                                          uniforms["direction_from_pixel"])
+                    GL.glFrontFace(uniforms["front_face"])
+                    GL.glDrawArrays(GL.GL_TRIANGLES, 0, 36)
+                for unit in (2, 1, 0):
+                    GL.glActiveTexture(GL.GL_TEXTURE0 + unit)
+                    GL.glBindTexture(GL.GL_TEXTURE_3D if unit == 0 else GL.GL_TEXTURE_2D, 0)
+            out[start:start + count] = res.read_tiles(target, np.float32, count, cols, w, h)
         GL.glBindVertexArray(0)
-        GL.glBindTexture(GL.GL_TEXTURE_3D, 0)
+        GL.glBlendEquation(GL.GL_FUNC_ADD)
         GL.glFrontFace(GL.GL_CW)
         GL.glCullFace(GL.GL_BACK)
         res.check_errors("'line_integral'")
@@ -251,6 +310,9 @@ def _camera_ray_from_pixel(view) -> tuple[np.ndarray, np.ndarray]:
     origin = np.array([[su, 0.0, -cx * su], [0.0, sv, -cy * sv], [0.0, 0.0, 0.0]])
     return origin, np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
+
+# Cleared entry and minus exit: no box on the ray (a huge float, not inf, for any driver).
+_FAR = np.array([3e38, 0.0, 0.0, 0.0], dtype=np.float32)
 
 _UNIT_CORNERS = np.array([[x, y, z, 1.0] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
 
