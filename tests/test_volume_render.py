@@ -1,5 +1,7 @@
 """GL ray-marched volume DRRs against hand-computed chords and the CPU reference (map_coordinates)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.ndimage
@@ -7,12 +9,15 @@ import scipy.ndimage
 from drrreg.errors import GeometryError, InputError
 from drrreg.fluoroscope import OrthographicFluoroscope, PerspectiveFluoroscope, world_from_source_looking_at
 from drrreg.pose import rigid, world_from_mesh
-from drrreg.render import beer_lambert
+from drrreg.render import VolumeRenderer, beer_lambert
 from drrreg.render.reference import volume_line_integrals
-from drrreg.render.volume_renderer import VolumeRenderer
 from drrreg.volume import Volume
 
 VOXEL_MM = (0.4, 0.5, 0.7)  # along i, j, k
+ROOT = Path(__file__).resolve().parent.parent
+# ../shared beside the checkout (or beside the worktrees' folder).
+WRIST_RADIUS = next((p for p in (root / "shared/data/autoscoper_wrist/volumes/rad_dcm_cropped.tif"
+                                 for root in (ROOT.parent, ROOT.parent.parent)) if p.exists()), None)
 
 VIEWS = {
     "perspective": PerspectiveFluoroscope(
@@ -43,9 +48,9 @@ def _bone(shape, seed: int, voxel_mm=VOXEL_MM) -> Volume:
     return Volume(values.astype(np.float32), mesh_from_voxel)
 
 
-def _assert_matches_reference(image, reference):
+def _assert_matches_reference(image, reference, min_coverage=0.2):
     significant = reference > 0.05 * reference.max()
-    assert significant.mean() > 0.2  # the test sees the volume
+    assert significant.mean() > min_coverage  # the test sees the volume
     relative = np.abs(image - reference)[significant] / reference[significant]
     assert relative.max() < 0.005
     assert np.abs(image - reference)[~significant].max() < 0.005 * reference.max()
@@ -191,3 +196,18 @@ def test_bad_input_gives_clear_errors(volume_renderer):
         volume_renderer.render(fluoro, volume, np.eye(4), "depth")
     with pytest.raises(ValueError, match="shape"):
         volume_renderer.render(fluoro, [volume, volume], np.eye(4))
+
+
+@pytest.mark.skipif(WRIST_RADIUS is None, reason="the autoscoper_wrist data (../shared) is absent")
+def test_the_wrist_radius_ct_matches_the_reference(volume_renderer):
+    import tifffile
+
+    values = tifffile.imread(WRIST_RADIUS).astype(np.float32) * np.float32(0.05 / 4095)
+    mesh_from_voxel = np.diag([0.39625, 0.39625, 0.625, 1.0])
+    radius = Volume(values, mesh_from_voxel)
+    fluoro = PerspectiveFluoroscope(1000.0, 1.0, (96, 96), principal_point_px=(47.5, 47.5))
+    pose = world_from_mesh([30.0, 60.0, 20.0], [0.0, 0.0, 900.0], "thesis", radius.mesh_from_voxel[:3, :3] @
+                           (np.array(values.shape[::-1]) - 1) / 2)
+    # Real CT's sharp bone edges need a quarter-voxel step for 0.5% (half a voxel: 0.9% at worst, 0.3% at p99).
+    image = volume_renderer.render(fluoro, radius, pose, step_voxels=0.25)
+    _assert_matches_reference(image, volume_line_integrals(radius, fluoro, pose, step_voxels=0.05), min_coverage=0.1)

@@ -14,10 +14,14 @@ Modules, each over the ones before it:
 `mesh_renderer`
     `Renderer`, the drawing half for meshes: silhouette, coverage, depth and
     path length.
+`volume_renderer`
+    `VolumeRenderer`, the drawing half for CT volumes: ray-marched line
+    integrals (DRRs) and their Beer-Lambert intensity.
 `intensity`
     `beer_lambert`, X-ray intensity from line integrals.
 `reference`
-    `raycast`, the CPU oracle (no OpenGL), used by the tests.
+    `raycast` and `volume_line_integrals`, the CPU oracles (no OpenGL), used
+    by the tests.
 
 Shaders are package data in ``drrreg/render/shaders/``.
 """
@@ -29,6 +33,7 @@ import importlib
 # CPU reference loads no GL code.
 _SUBMODULE = {
     "Renderer": "mesh_renderer", "KINDS": "mesh_renderer",
+    "VolumeRenderer": "volume_renderer", "VOLUME_KINDS": "volume_renderer",
     "beer_lambert": "intensity",
     "GLResources": "resources",
     "create_context": "context", "select_platform": "context", "Context": "context", "PLATFORMS": "context",

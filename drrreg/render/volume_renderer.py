@@ -15,23 +15,28 @@ whole line through the pixel centre along the projection direction):
 The attenuation follows `drrreg.volume`'s convention: trilinear between voxel
 centres, clamped to the edge value up to half a voxel beyond them, 0 outside
 that box.  The volume is a 3D texture (R32F, trilinear, clamped to the edge)
-uploaded once per content; its box is cut into bricks and only the bricks
-where the attenuation is not 0 everywhere are drawn (back faces, instanced),
-each fragment marching only the ray's segment inside its brick (entry and exit
-from the slab test), in equal steps of at most ``step_voxels`` times the
-smallest voxel size, sampled at their midpoints.  Volumes add up, each with its
-own pose; poses and views are batched as tiles like the mesh renders.
+uploaded once per content, with the boxes outside which its attenuation is
+exactly 0 (rows of bricks of `BRICK_VOXELS` voxels, `occupied_boxes`).  Each
+volume is drawn in two passes: the boxes' faces give every pixel ray's entry
+into and exit from them (``volume_bounds.frag``, min-blended), then the
+volume's box, back faces only, marches each ray once between the two
+(``volume_line_integral.frag``) in the fewest equal steps of at most
+``step_voxels`` times the smallest voxel size, sampled at their midpoints.  So
+the air around a cropped bone costs no samples.  Volumes add up (additive
+blending), each with its own pose; poses and views are batched as tiles like
+the mesh renders.
 
 Examples
 --------
 >>> from drrreg.fluoroscope import PerspectiveFluoroscope
 >>> from drrreg.pose import world_from_mesh
 >>> from drrreg.volume import Volume
->>> cube = Volume(np.full((20, 20, 20), 0.02, np.float32), np.diag([1.0, 1.0, 1.0, 1.0]))
+>>> cube = Volume(np.full((20, 20, 20), 0.02, np.float32), np.eye(4))  # 1 mm voxels, 0.02/mm
 >>> renderer = VolumeRenderer()                                           # doctest: +SKIP
->>> fluoro = PerspectiveFluoroscope(1000.0, 0.5, (64, 64), principal_point_px=(9.5, 9.5))
->>> image = renderer.render(fluoro, cube, world_from_mesh([0, 0, 0], [0, 0, 700.0]))  # doctest: +SKIP
->>> round(float(image[0, 0]), 3)                                          # doctest: +SKIP
+>>> fluoro = PerspectiveFluoroscope(1000.0, 0.5, (64, 64), principal_point_px=(9.0, 9.0))
+>>> pose = world_from_mesh([0, 0, 0], [-9.5, -9.5, 700.0])               # box centred on the central ray
+>>> image = renderer.render(fluoro, cube, pose)                          # doctest: +SKIP
+>>> round(float(image[9, 9]), 3)                                          # 0.02/mm * 20 mm  # doctest: +SKIP
 0.4
 """
 
@@ -48,9 +53,9 @@ __all__ = ["VOLUME_KINDS", "VolumeRenderer", "texture_from_voxel"]
 
 VOLUME_KINDS = ("line_integral", "intensity")
 
-#: Default brick side, voxels: small enough to skip the air around a cropped bone, large
-#: enough that a ray meets few bricks.
-BRICK_VOXELS = 8
+#: Default brick side, voxels: small enough to bound a cropped bone tightly, large enough
+#: that its boxes are quick to draw (4 was the fastest of 2, 4, 8 on the wrist radius).
+BRICK_VOXELS = 4
 
 
 def texture_from_voxel(shape) -> np.ndarray:
