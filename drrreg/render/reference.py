@@ -423,9 +423,11 @@ def volume_line_integrals(volumes, fluoroscope, world_from_mesh=None, step_voxel
     --------
     >>> from drrreg.fluoroscope import OrthographicFluoroscope
     >>> from drrreg.volume import Volume
-    >>> cube = Volume(np.full((10, 10, 10), 0.1, np.float32), np.diag([2.0, 2.0, 2.0, 1.0]))
-    >>> f = OrthographicFluoroscope(1.0, (3, 3), principal_point_px=(4.5, 4.5))
-    >>> round(float(volume_line_integrals(cube, f, step_voxels=0.5)[1, 1]), 4)  # 0.1/mm * 20 mm
+    >>> from drrreg.pose import rigid
+    >>> cube = Volume(np.full((10, 10, 10), 0.1, np.float32), np.diag([2.0, 2.0, 2.0, 1.0]))  # box -1 .. 19 mm
+    >>> f = OrthographicFluoroscope(1.0, (3, 3))
+    >>> image = volume_line_integrals(cube, f, rigid(np.eye(3), [-9.0, -9.0, 10.0]), step_voxels=0.5)
+    >>> round(float(image[1, 1]), 4)  # the central ray: 0.1/mm * 20 mm
     2.0
     """
     if not isinstance(fluoroscope, (PerspectiveFluoroscope, OrthographicFluoroscope)):
