@@ -1,9 +1,9 @@
 """drrreg: the 3D pose of bones from X-ray fluoroscopy by 2D/3D registration.
 
 The stages, each a module that knows only those below it: `pose` ->
-`fluoroscope` -> `mesh` -> `render` (with `gl`, `raycast`, `contour`) ->
-`features` -> `targets` -> `objectives` -> `optimize` -> `registration` -> `track`, `study`, `batch`, `cli`;
-every file format in `drrreg.io`.
+`fluoroscope` -> `mesh`, `volume` -> `model` -> `render` (GL context, renderers, CPU reference), `contour` ->
+`features`, `preparation`, `similarity` -> `targets` -> `objectives` -> `optimize` -> `registration`
+-> `track`, `study`, `batch`, `cli`; every file format in `drrreg.io`.
 
 >>> import drrreg
 >>> from drrreg.io.scene import load_scene

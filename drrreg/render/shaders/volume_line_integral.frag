@@ -1,0 +1,44 @@
+#version 330 core
+// Line integral of attenuation (1/mm) along this fragment's pixel ray through
+// a volume, between the entry and exit of its occupied boxes (volume_bounds.frag,
+// read at this pixel); volumes add up by blending (GL_ONE, GL_ONE).  The
+// volume's box is drawn with back faces only, so a ray is marched once.
+//
+// The ray of pixel (u, v) is origin + t * direction, both linear in (u, v, 1):
+// texture coordinates from origin_from_pixel and direction_from_pixel, and
+// camera_direction_from_pixel gives its length in mm per unit t.  The segment
+// is cut into the fewest equal steps of at most step_mm, sampled at their
+// midpoints (exact for uniform attenuation), trilinearly, clamped to the edge
+// voxels; outside the occupied boxes the attenuation is 0, so nothing is lost.
+uniform sampler3D attenuation_per_mm;
+uniform sampler2D entry_t;
+uniform sampler2D minus_exit_t;
+uniform mat3 origin_from_pixel;
+uniform mat3 direction_from_pixel;
+uniform mat3 camera_direction_from_pixel;
+uniform vec2 tile_origin;     // window position of the tile's lower-left corner
+uniform float step_mm;
+out float line_integral;
+
+void main() {
+    ivec2 texel = ivec2(gl_FragCoord.xy);
+    float t0 = texelFetch(entry_t, texel, 0).r;
+    float t1 = -texelFetch(minus_exit_t, texel, 0).r;
+    vec3 pixel = vec3(gl_FragCoord.xy - tile_origin - 0.5, 1.0);
+    float length_mm = (t1 - t0) * length(camera_direction_from_pixel * pixel);
+    if (!(length_mm > 0.0)) {
+        discard;
+    }
+    vec3 origin = origin_from_pixel * pixel;
+    vec3 direction = direction_from_pixel * pixel;
+    int steps = int(ceil(length_mm / step_mm));
+    float dt = (t1 - t0) / float(steps);
+    vec3 position = origin + (t0 + 0.5 * dt) * direction;
+    vec3 advance = dt * direction;
+    float sum = 0.0;
+    for (int i = 0; i < steps; ++i) {
+        sum += textureLod(attenuation_per_mm, position, 0.0).r;
+        position += advance;
+    }
+    line_integral = sum * (length_mm / float(steps));
+}
