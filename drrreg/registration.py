@@ -28,14 +28,16 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from . import objectives as obj
 from .contour import contour_model, projected_contour, silhouette_outline
-from .errors import InputError
+from .errors import GeometryError, InputError
 from .fluoroscope import pixel_jacobian, pixel_sid_derivative
 from .io.images import read_view_targets
-from .mesh import levels_of_detail, mesh_centroid
+from .mesh import levels_of_detail
+from .model import BoneModel
 from .optimize import (
     GLOBAL_ALGORITHMS,
     LEAST_SQUARES,
@@ -44,10 +46,12 @@ from .optimize import (
     minimize,
 )
 from .pose import check_rigid, pose_parameters, rigid
-from .targets import make_target
+from .render.drr import DRRRenderer
+from .targets import RoiSpec, make_target
+from .uncertainty import covariance_from_hessian, covariance_from_residuals, hessian, pose_standard_errors
 
-__all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "pose_from_x",
-           "points_jacobian",
+__all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "register_bones",
+           "pose_from_x", "points_jacobian", "projection_roi", "beam_directions",
            "pyramid_levels", "settings_from_options", "targets_from_scene"]
 
 
@@ -113,6 +117,10 @@ class RegistrationSettings:
         The thesis's two-stage fit: after the first registration, search again
         around its result within +/- these ranges (e.g. (30, 30)); the better
         of the two results is kept and both stages are reported.
+    uncertainty : bool
+        Compute the pose's covariance and standard errors at the optimum
+        (`RegistrationResult.covariance`): one Jacobian for contour distances,
+        a finite-difference Hessian (73 evaluations at full resolution) otherwise.
     """
 
     rotation_range_deg: float | tuple = 20.0
@@ -140,6 +148,7 @@ class RegistrationSettings:
     estimate_sid: bool = False
     sid_range_mm: float = 100.0
     second_stage_range: tuple | None = None
+    uncertainty: bool = True
 
     def __post_init__(self):
         for name in ("rotation_range_deg", "translation_range_mm"):
@@ -254,7 +263,9 @@ class Problem:
     Parameters
     ----------
     renderer : drrreg.render.Renderer
-    mesh : trimesh.Trimesh
+    model : drrreg.model.BoneModel or trimesh.Trimesh
+        The bone moved by x: its mesh gives silhouettes and contours, its
+        `drrreg.model.BoneModel.drr` the ``path_length`` render.
     fluoroscopes : dict[str, fluoroscope]
     targets : dict[str, ViewTarget]
     weights : dict[str, float]
@@ -267,16 +278,21 @@ class Problem:
         "coverage" renders multisampled instead of as binary silhouettes.
     sid_views : sequence of str
         Views whose SID offsets (mm) follow the pose in x: ``x[6 + i]`` for ``sid_views[i]``.
+    fixed : sequence of (BoneModel, (4, 4) world_from_mesh)
+        Other bones drawn into the ``path_length`` render (the DRR) at fixed poses.
     """
 
-    def __init__(self, renderer, mesh, fluoroscopes, targets, weights, initial_world_from_mesh, pivot_mm,
-                 options=None, antialias=False, sid_views=()):
-        self.renderer, self.mesh, self.fluoroscopes, self.targets = renderer, mesh, fluoroscopes, targets
+    def __init__(self, renderer, model, fluoroscopes, targets, weights, initial_world_from_mesh, pivot_mm,
+                 options=None, antialias=False, sid_views=(), fixed=()):
+        model = model if isinstance(model, BoneModel) else BoneModel(mesh=model)
+        self.renderer, self.model, self.fluoroscopes, self.targets = renderer, model, fluoroscopes, targets
         self.weights, self.options = weights, options or {}
         self.initial, self.pivot = initial_world_from_mesh, pivot_mm
+        self.fixed = list(fixed)
         self.kinds = sorted({obj.OBJECTIVES[name].render_kind for name, w in weights.items() if w})
         self._coverage_kind = "coverage" if antialias else "silhouette"
-        self._contour = contour_model(mesh) if {"contour", "outline"} & set(self.kinds) else None
+        self._contour = contour_model(model.mesh) if {"contour", "outline"} & set(self.kinds) else None
+        self._drr = DRRRenderer(renderer) if "path_length" in self.kinds else None
         sizes = {f.image_size_px for f in fluoroscopes.values()}
         # Views of one size render in one call (tiles of one framebuffer).
         self._groups = [list(fluoroscopes)] if len(sizes) == 1 else [[n] for n in fluoroscopes]
@@ -304,13 +320,32 @@ class Problem:
                     if kind == "outline":
                         out[name]["outline"] = silhouette_outline(out[name]["contour"])
                 continue
-            render_kind = self._coverage_kind if kind == "coverage" else kind
             for group in self._groups:
-                images = self.renderer.render([fluoroscopes[n] for n in group], self.mesh, world_from_mesh,
-                                              render_kind)
+                views = [fluoroscopes[n] for n in group]
+                if kind == "path_length":
+                    images = self._drr.render(views, [self.model] + [m for m, _ in self.fixed],
+                                              [world_from_mesh] + [pose for _, pose in self.fixed])
+                else:
+                    render_kind = self._coverage_kind if kind == "coverage" else kind
+                    images = self.renderer.render(views, self.model.mesh, world_from_mesh, render_kind)
                 for name, image in zip(group, images):
                     out[name][kind] = image
         return out
+
+    def sample_count(self) -> float:
+        """How many independent residual-like terms the objective compares (for `drrreg.uncertainty`).
+
+        Outline objectives: the target outline points every 2 px; intensity
+        objectives: the ROI's pixels over 4 (image noise and the pyramid's
+        block means are correlated over about 2 x 2 px).
+        """
+        count = 0.0
+        for target in self.targets.values():
+            if "path_length" in self.kinds:
+                count += (target.roi.sum() if target.roi is not None else np.prod(target.image_size_px)) / 4.0
+            else:
+                count += len(obj.contour_points(target))
+        return float(count)
 
     @property
     def least_squares(self) -> bool:
@@ -366,10 +401,8 @@ class Problem:
         self.evaluations += 1
         try:
             return self.terms(pose_from_x(x, self.initial, self.pivot), self.views(x))[0]
-        except ValueError as exc:
-            if "behind the X-ray source" in str(exc):  # a pose the bounds allow but the geometry does not
-                return math.inf
-            raise
+        except GeometryError:  # a pose the bounds allow but the geometry does not (bone behind a source)
+            return math.inf
 
 
 @dataclass
@@ -409,6 +442,14 @@ class RegistrationResult:
         raises the objective by 10% of its minimum: a measure of how flat the
         objective is along the SID (it scales with the objective's floor), not
         a standard error.
+    covariance : (p, p) ndarray or None
+        Of the search coordinates at the optimum (rotation vector deg, pivot
+        mm, then any SIDs), from the residuals' Jacobian (contour distances) or
+        the objective's Hessian (others), scaled by the residual noise
+        (`drrreg.uncertainty`); None when not computed.
+    standard_errors : dict
+        `drrreg.uncertainty.pose_standard_errors` of it: rotation about the
+        bone's own axes and each beam, translation along and across each beam.
     """
 
     world_from_mesh: np.ndarray
@@ -426,6 +467,8 @@ class RegistrationResult:
     attempts: list = field(default_factory=list)
     sid_mm: dict = field(default_factory=dict)
     sid_profiles: dict = field(default_factory=dict)
+    covariance: np.ndarray | None = None
+    standard_errors: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
@@ -440,6 +483,8 @@ class RegistrationResult:
             "restarts": self.restarts,
             "attempts": self.attempts,
             **({"sid_mm": self.sid_mm, "sid_profiles": self.sid_profiles} if self.sid_mm else {}),
+            **({"covariance": np.asarray(self.covariance).tolist(), "standard_errors": self.standard_errors}
+               if self.covariance is not None else {}),
             "stages": self.stages,
             "history": np.asarray(self.history).tolist(),
         }
@@ -463,15 +508,15 @@ def pyramid_levels(fluoroscopes, coarse_size_px: int) -> list[int]:
     return levels
 
 
-def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, pivot_mm=None,
+def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, pivot_mm=None,
              settings: RegistrationSettings | None = None, renderer=None, progress=None,
-             start_x=None) -> RegistrationResult:
-    """Find the pose of `mesh` whose renders best match `targets`.
+             start_x=None, fixed=()) -> RegistrationResult:
+    """Find the pose of a bone whose renders best match `targets`.
 
     Parameters
     ----------
-    mesh : trimesh.Trimesh
-        The bone model, mm.
+    model : drrreg.model.BoneModel or trimesh.Trimesh
+        The bone (a mesh is a uniform-density `BoneModel`), mm.
     fluoroscopes : dict[str, fluoroscope]
         The views.
     targets : dict[str, ViewTarget]
@@ -479,7 +524,7 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
     initial_world_from_mesh : (4, 4) array_like
         Centre of the search.
     pivot_mm : (3,) array_like, optional
-        Centre of rotation in mesh coordinates (default: the mesh centroid).
+        Centre of rotation in the model's frame (default: its centroid).
     settings : RegistrationSettings, optional
     renderer : drrreg.render.Renderer, optional
         Reused if given; otherwise one is created and closed.
@@ -490,18 +535,24 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
         translation mm; see `pose_from_x`), inside the box; default 0, the
         initial pose.  With it the box stays centred on
         `initial_world_from_mesh` while the optimiser starts elsewhere.
+    fixed : sequence of (BoneModel, (4, 4) array_like)
+        Other bones drawn into the DRR at fixed poses (their overlap with the
+        bone is then explained, not noise).
 
     Returns
     -------
     RegistrationResult
     """
     settings = settings or RegistrationSettings()
+    model = model if isinstance(model, BoneModel) else BoneModel(mesh=model)
     T0 = check_rigid(initial_world_from_mesh, "initial world_from_mesh")
     x0 = np.zeros(6) if start_x is None else np.asarray(start_x, dtype=float)
     if x0.shape != (6,) or not np.all(np.isfinite(x0)) or np.any(np.abs(x0) > settings.bounds):
         raise ValueError(f"start_x must be 6 finite values inside the search box +/-{settings.bounds.tolist()}, "
                          f"got {np.asarray(start_x).tolist()}")
-    pivot = mesh_centroid(mesh) if pivot_mm is None else np.asarray(pivot_mm, dtype=float)
+    pivot = model.centroid_mm if pivot_mm is None else np.asarray(pivot_mm, dtype=float)
+    fixed = [(m if isinstance(m, BoneModel) else BoneModel(mesh=m), check_rigid(T, "fixed bone's world_from_mesh"))
+             for m, T in fixed]
     if set(fluoroscopes) != set(targets):
         raise ValueError(f"views {sorted(fluoroscopes)} and targets {sorted(targets)} must have the same names")
     for name, f in fluoroscopes.items():
@@ -514,13 +565,13 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
 
         renderer = Renderer()
     try:
-        first = _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0)
+        first = _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed)
         if settings.second_stage_range is None:
             return first
         deg, mm = settings.second_stage_range
         wider = replace(settings, rotation_range_deg=deg, translation_range_mm=mm, second_stage_range=None)
-        second = _register(mesh, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer, progress,
-                           np.zeros(6))
+        second = _register(model, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer, progress,
+                           np.zeros(6), fixed)
         best = second if second.objective < first.objective else first
         return replace(best, evaluations=first.evaluations + second.evaluations,
                        seconds=first.seconds + second.seconds,
@@ -531,20 +582,24 @@ def register(mesh, fluoroscopes: dict, targets: dict, initial_world_from_mesh, p
             renderer.close()
 
 
-def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0):
+def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed):
     start = time.perf_counter()
     levels = pyramid_levels(fluoroscopes, settings.coarse_size_px)
-    light = mesh
-    if settings.global_faces and len(mesh.faces) > 1.5 * settings.global_faces and len(levels) > 1:
-        light = levels_of_detail(mesh, [settings.global_faces])[0]
+    light = model
+    kinds = {obj.OBJECTIVES[n].render_kind for n in {**settings.objective, **settings.refine_objective}}
+    needs_mesh = kinds != {"path_length"} or model.drr != "volume"
+    if (needs_mesh and settings.global_faces and len(model.mesh.faces) > 1.5 * settings.global_faces
+            and len(levels) > 1):
+        light = BoneModel(mesh=levels_of_detail(model.mesh, [settings.global_faces])[0], volume=model.volume,
+                          shell=model.shell, name=model.name)
     views = {f: {n: v.downsampled(f) for n, v in fluoroscopes.items()} for f in levels}
     pyramid = {f: {n: t.downsampled(f) for n, t in targets.items()} for f in levels}
 
     sid_views = [n for n, f in fluoroscopes.items() if f.projection == "perspective"] if settings.estimate_sid else []
 
     def problem(level, weights):
-        return Problem(renderer, light if level > 1 else mesh, views[level], pyramid[level], weights, T0, pivot,
-                       settings.objective_options, settings.antialias, sid_views)
+        return Problem(renderer, light if level > 1 else model, views[level], pyramid[level], weights, T0, pivot,
+                       settings.objective_options, settings.antialias, sid_views, fixed)
 
     search = problem(levels[0], settings.objective)
     refine = {f: problem(f, settings.refine_objective) for f in levels}
@@ -612,12 +667,40 @@ def _register(mesh, fluoroscopes, targets, T0, pivot, settings, renderer, progre
     value, terms, pose, x = best
     rotation, translation = pose_parameters(pose, settings.convention, pivot)
     fitted = refine[1].views(x)
+    covariance = _covariance(refine[1], x, value) if settings.uncertainty else None
+    errors = ({} if covariance is None else
+              pose_standard_errors(covariance, pose, beam_directions(fitted, pose[:3, :3] @ pivot + pose[:3, 3])))
     return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
                               sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
                               np.asarray(history), attempt, attempts,
                               sid_mm={n: fitted[n].source_to_image_mm for n in sid_views},
                               sid_profiles={n: _sid_profile(refine[1], x, 6 + i, lower, upper)
-                                            for i, n in enumerate(sid_views)})
+                                            for i, n in enumerate(sid_views)},
+                              covariance=covariance, standard_errors=errors)
+
+
+#: Finite-difference steps of the Hessian: rotation deg, translation mm, SID mm.
+_HESSIAN_STEP = (0.05, 0.05, 0.5)
+
+
+def _covariance(problem: Problem, x, value: float) -> np.ndarray:
+    """The covariance of the search coordinates at the optimum x (see `drrreg.uncertainty`)."""
+    x = np.asarray(x, dtype=float)
+    if problem.least_squares:
+        f, jacobian = problem.residuals(x)
+        return covariance_from_residuals(f, jacobian)
+    step = np.r_[[_HESSIAN_STEP[0]] * 3, [_HESSIAN_STEP[1]] * 3, [_HESSIAN_STEP[2]] * (len(x) - 6)]
+    return covariance_from_hessian(value, hessian(problem, x, step), problem.sample_count())
+
+
+def beam_directions(fluoroscopes: dict, point_world) -> dict:
+    """Per view, the unit direction of the ray from the X-ray source through `point_world` (mm)."""
+    out = {}
+    for name, f in fluoroscopes.items():
+        d = np.asarray(point_world, dtype=float) - f.source_position_mm if f.projection == "perspective" \
+            else np.asarray(f.direction, dtype=float)
+        out[name] = d / np.linalg.norm(d)
+    return out
 
 
 def _sid_profile(problem, x, index, lower, upper, half_width_mm: float = 20.0, samples: int = 11) -> dict:
@@ -637,8 +720,49 @@ def _sid_profile(problem, x, index, lower, upper, half_width_mm: float = 20.0, s
             "uncertainty_mm": float(np.sqrt(rise / curvature)) if curvature > 0 else float("inf")}
 
 
-def targets_from_scene(scene, polarity: str = "dark") -> dict:
+def projection_roi(renderer, model, fluoroscope, world_from_mesh, margin_px: float | None = None,
+                   margin_mm: float | None = None, pivot_mm=None) -> np.ndarray:
+    """The bone's silhouette at a pose, dilated by a margin: the default ROI of the intensity objectives.
+
+    Parameters
+    ----------
+    renderer : drrreg.render.Renderer
+    model : drrreg.model.BoneModel or trimesh.Trimesh
+    fluoroscope : fluoroscope
+    world_from_mesh : (4, 4) array_like
+    margin_px, margin_mm : float
+        The dilation in pixels, or in mm at the bone (converted with the
+        view's magnification at the pivot); one of them.
+    pivot_mm : (3,) array_like, optional
+        Where the mm margin is measured (default: the model's centroid).
+
+    Returns
+    -------
+    (h, w) bool ndarray
+    """
+    model = model if isinstance(model, BoneModel) else BoneModel(mesh=model)
+    if (margin_px is None) == (margin_mm is None):
+        raise InputError("give one of margin_px or margin_mm")
+    T = np.asarray(world_from_mesh, dtype=float)
+    if margin_mm is not None:
+        pivot = model.centroid_mm if pivot_mm is None else np.asarray(pivot_mm, dtype=float)
+        J = pixel_jacobian(fluoroscope, (T[:3, :3] @ pivot + T[:3, 3])[None])[0]  # px per mm, (2, 3)
+        margin_px = float(margin_mm) * float(np.mean(np.linalg.svd(J, compute_uv=False)))
+    silhouette = np.asarray(renderer.render(fluoroscope, model.mesh, T, "silhouette"), dtype=bool)
+    if not silhouette.any():
+        raise GeometryError("the bone does not project into the view at its initial pose: check the initial pose "
+                            "and the fluoroscope (units, world_from_source)")
+    return ndimage.distance_transform_edt(~silhouette) <= float(margin_px)
+
+
+def targets_from_scene(scene, polarity: str = "dark", renderer=None, bone=None, world_from_mesh=None) -> dict:
     """`ViewTarget` per view of a loaded scene, from its image, mask or contour files.
+
+    A view whose ROI is a `drrreg.io.scene.RoiSpec` (the bone's projection,
+    dilated) gets it from `projection_roi` of `bone` (default: the scene's
+    first bone to register) at `world_from_mesh` (default: its initial pose),
+    drawn with `renderer`; so does an image target without any ROI, with a
+    margin of `DEFAULT_ROI_MARGIN_MM`.
 
     Raises
     ------
@@ -646,29 +770,77 @@ def targets_from_scene(scene, polarity: str = "dark") -> dict:
         A view without target data, an unreadable file, or one whose size is
         not the fluoroscope's image size (the message names view and file).
     """
+    bone = bone or scene.primary
+    pose = bone.initial_world_from_mesh if world_from_mesh is None else world_from_mesh
     targets = {}
     for name, view in scene.views.items():
         try:
             data = read_view_targets(view)
             if "image" in data:
                 data["polarity"] = polarity
+                spec = view.roi if isinstance(view.roi, RoiSpec) else (
+                    RoiSpec(margin_mm=DEFAULT_ROI_MARGIN_MM) if view.roi is None else None)
+                if spec is not None:
+                    if renderer is None:
+                        raise InputError("a ROI from the bone's projection needs a renderer")
+                    data["roi"] = projection_roi(renderer, bone.model, view.fluoroscope, pose, spec.margin_px,
+                                                 spec.margin_mm, bone.pivot_mm)
             targets[name] = make_target(view.fluoroscope.image_size_px, **data)
         except (OSError, ValueError) as exc:
             raise InputError(f"{scene.path}: view {name!r}: {exc}") from None
     return targets
 
 
-def register_scene(scene, renderer=None, progress=None, **overrides) -> RegistrationResult:
-    """`register` with everything a loaded scene (`drrreg.io.scene.load_scene`) gives.
+#: mm at the bone around its projection that an image target's default ROI keeps.
+DEFAULT_ROI_MARGIN_MM = 10.0
 
-    Keyword overrides replace settings of the scene file (e.g. ``seed=3``).
+
+def register_bones(scene, renderer=None, progress=None, **overrides) -> dict:
+    """Register every bone of a loaded scene that has ``register``, one after another; ``{name: RegistrationResult}``.
+
+    Each bone is registered with the others drawn into the DRR at their
+    latest poses (initial, or registered earlier in the round); the scene's
+    ``passes`` repeats the round.  Keyword overrides replace settings of the
+    scene file (e.g. ``seed=3``).
     """
     settings = settings_from_options(scene.registration_options, str(scene.path), **overrides)
     needs_image = any(obj.OBJECTIVES[n].needs == "image" for n in {**settings.objective, **settings.refine_objective})
-    targets = targets_from_scene(scene, polarity=scene.settings.get("polarity", "dark"))
-    for name, target in targets.items():
-        if target.has_silhouette is False and not needs_image:
-            raise ValueError(f"{scene.path}: view {name!r} has a grey image only; outline objectives need a mask "
-                             "or contour, or use the intensity objectives ('ncc', 'gradient_correlation')")
-    return register(scene.mesh, scene.fluoroscopes, targets, scene.initial_world_from_mesh, scene.pivot_mm,
-                    settings, renderer, progress)
+    own_renderer = renderer is None
+    if own_renderer:
+        from .render import Renderer
+
+        renderer = Renderer()
+    try:
+        poses = {b.name: b.initial_world_from_mesh for b in scene.bones}
+        results = {}
+        for _ in range(scene.passes):
+            for bone in (b for b in scene.bones if b.register):
+                targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone,
+                                             poses[bone.name])
+                for name, target in targets.items():
+                    if target.has_silhouette is False and not needs_image:
+                        raise InputError(f"{scene.path}: view {name!r} has a grey image only; outline objectives "
+                                         "need a mask or contour, or use the intensity objectives ('ncc', "
+                                         "'gradient_correlation', 'local_ncc', 'mutual_information')")
+                fixed = [(b.model, poses[b.name]) for b in scene.bones if b is not bone]
+                result = register(bone.model, scene.fluoroscopes, targets, poses[bone.name], bone.pivot_mm,
+                                  settings, renderer, progress, fixed=fixed)
+                poses[bone.name] = result.world_from_mesh
+                results[bone.name] = result
+        return results
+    finally:
+        if own_renderer:
+            renderer.close()
+
+
+def register_scene(scene, renderer=None, progress=None, **overrides) -> RegistrationResult:
+    """`register` with everything a loaded scene (`drrreg.io.scene.load_scene`) gives: its one bone to register.
+
+    Keyword overrides replace settings of the scene file (e.g. ``seed=3``).
+    Scenes that register several bones use `register_bones`.
+    """
+    registered = [b.name for b in scene.bones if b.register]
+    if len(registered) > 1:
+        raise InputError(f"{scene.path}: the scene registers {len(registered)} bones ({', '.join(registered)}): "
+                         "use register_bones")
+    return register_bones(scene, renderer, progress, **overrides)[registered[0]]

@@ -45,6 +45,7 @@ from .contour import SegmentRows
 from .preparation import Preparation, prepare_image
 
 __all__ = [
+    "RoiSpec",
     "ViewTarget",
     "IntensitySamples",
     "make_target",
@@ -102,6 +103,24 @@ class IntensitySamples:
     def samples(self, image_box: np.ndarray) -> np.ndarray:
         """The ROI's pixels of an image cropped to `box`, in the order of `image_n`."""
         return image_box.ravel() if self.inner is None else image_box[self.inner]
+
+
+@dataclass(frozen=True)
+class RoiSpec:
+    """A region of interest made from the bone's projection at the initial pose, dilated.
+
+    Attributes
+    ----------
+    margin_px, margin_mm : float or None
+        The dilation, in image pixels or in mm at the bone (one of them).
+    follow : bool
+        Re-centre the region on the bone's projection as the pose moves
+        (False: fixed where the initial pose put it).
+    """
+
+    margin_px: float | None = None
+    margin_mm: float | None = None
+    follow: bool = False
 
 
 @dataclass(frozen=True, eq=False)

@@ -66,10 +66,11 @@ from ..mesh import load_mesh
 from ..model import BoneModel, CorticalShell
 from ..pose import check_rigid, world_from_mesh
 from ..preparation import Preparation
+from ..targets import RoiSpec
 from .dicom import read_dicom_geometry
 from .volumes import volume_from_dict
 
-__all__ = ["SceneError", "View", "Scene", "SceneBone", "RoiSpec", "load_scene", "scene_dict", "resolve_path", "parse_views",
+__all__ = ["SceneError", "View", "Scene", "SceneBone", "load_scene", "scene_dict", "resolve_path", "parse_views",
            "parse_initial_pose", "registration_options", "SETTINGS_KEYS"]
 
 TARGET_KEYS = ("image", "mask", "contour")
@@ -77,24 +78,6 @@ TARGET_KEYS = ("image", "mask", "contour")
 
 class SceneError(InputError):
     """An unreadable or inconsistent scene file; the message names file and key."""
-
-
-@dataclass(frozen=True)
-class RoiSpec:
-    """A region of interest made from the bone's projection at the initial pose, dilated.
-
-    Attributes
-    ----------
-    margin_px, margin_mm : float or None
-        The dilation, in image pixels or in mm at the bone (one of them).
-    follow : bool
-        Re-centre the region on the bone's projection as the pose moves
-        (False: fixed where the initial pose put it).
-    """
-
-    margin_px: float | None = None
-    margin_mm: float | None = None
-    follow: bool = False
 
 
 @dataclass

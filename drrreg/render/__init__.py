@@ -17,6 +17,9 @@ Modules, each over the ones before it:
 `volume_renderer`
     `VolumeRenderer`, the drawing half for CT volumes: ray-marched line
     integrals (DRRs) and their Beer-Lambert intensity.
+`drr`
+    `DRRRenderer`, the DRR of bone models (`drrreg.model.BoneModel`): volumes,
+    cortical shells and uniform meshes summed in one image.
 `intensity`
     `beer_lambert`, X-ray intensity from line integrals.
 `reference`
@@ -34,6 +37,7 @@ import importlib
 _SUBMODULE = {
     "Renderer": "mesh_renderer", "KINDS": "mesh_renderer",
     "VolumeRenderer": "volume_renderer", "VOLUME_KINDS": "volume_renderer",
+    "DRRRenderer": "drr",
     "beer_lambert": "intensity",
     "GLResources": "resources",
     "create_context": "context", "select_platform": "context", "Context": "context", "PLATFORMS": "context",
