@@ -18,7 +18,10 @@ from .render import PLATFORMS, GLUnavailableError
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 
-RENDER_KINDS = {"silhouette": "silhouette", "coverage": "coverage", "depth": "depth", "drr": "path_length"}
+#: `drrreg render --kind` -> the renderer's kind; "volume_drr" is the DRR of the scene's bones
+#: (`drrreg.render.DRRRenderer`: ray-marched volumes, cortical shells, uniform meshes).
+RENDER_KINDS = {"silhouette": "silhouette", "coverage": "coverage", "depth": "depth", "drr": "path_length",
+                "volume_drr": "volume_drr"}
 
 
 class UsageError(Exception):
@@ -52,24 +55,35 @@ def _renderer(platform):
         raise UsageError(str(exc)) from None
 
 
-def _render_views(renderer, fluoroscopes: dict, meshes, poses, kinds, out: Path, attenuation=None) -> dict:
-    from .io.files import write_json
+def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path) -> dict:
+    """Render every view and kind of the posed bone models, then write them all (nothing if a render fails)."""
+    from .io.files import check_writable, write_atomic, write_json
+    from .render import DRRRenderer
 
-    out.mkdir(parents=True, exist_ok=True)
-    written = {}
+    meshes, mesh_poses = ([m.mesh for m in models], np.asarray(poses)) if len(models) > 1 else (models[0].mesh, poses[0])
+    drr = DRRRenderer(renderer)
+    images = {}
     for name, fluoro in fluoroscopes.items():
         for label in kinds:
-            image = renderer.render(fluoro, meshes, poses, RENDER_KINDS[label], attenuation)
+            if label == "volume_drr":
+                image = drr.render([fluoro], models, poses)[0]
+            else:
+                image = renderer.render(fluoro, meshes, mesh_poses, RENDER_KINDS[label])
             if image.dtype == bool:
                 image = image.astype(np.float32)
             if label != "silhouette" and not np.any(image):
-                print(f"drrreg: warning: view {name!r} shows nothing of the mesh (outside the field of view?)",
+                print(f"drrreg: warning: view {name!r} shows nothing of the bones (outside the field of view?)",
                       file=sys.stderr)
-            stem = f"{name}_{label}"
-            np.save(out / f"{stem}.npy", image.astype(np.float32))
-            written[stem] = {"png": f"{stem}.png", "npy": f"{stem}.npy", "view": name, "kind": label,
-                             "unit": "mm" if label in ("depth", "drr") else "fraction",
-                             "png_scale": _write_png(out / f"{stem}.png", image, label)}
+            images[f"{name}_{label}"] = (name, label, image)
+    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out / "renders.json")
+    written = {}
+    for stem, (name, label, image) in images.items():
+        with write_atomic(out / f"{stem}.npy", "wb") as f:
+            np.save(f, image.astype(np.float32))
+        unit = {"depth": "mm", "drr": "mm", "volume_drr": "line integral (dimensionless)"}.get(label, "fraction")
+        written[stem] = {"png": f"{stem}.png", "npy": f"{stem}.npy", "view": name, "kind": label, "unit": unit,
+                         "png_scale": _write_png(out / f"{stem}.png", image, label)}
     write_json(out / "renders.json", written)
     return written
 
@@ -89,8 +103,8 @@ def cmd_render(args) -> int:
 
     scene = load_scene(args.scene, _scale(args.mesh_scale))
     with _renderer(args.platform) as renderer:
-        written = _render_views(renderer, scene.fluoroscopes, scene.mesh, scene.initial_world_from_mesh,
-                                args.kind, Path(args.out))
+        written = _render_views(renderer, scene.fluoroscopes, [b.model for b in scene.bones],
+                                [b.initial_world_from_mesh for b in scene.bones], args.kind, Path(args.out))
     print(f"wrote {len(written)} images of {len(scene.views)} view(s) to {args.out}")
     return 0
 
@@ -117,35 +131,55 @@ class _Progress:
             self.bar.close()
 
 
-def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bool, **overrides):
-    from .io.files import write_json
-    from .registration import register_scene
+def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bool, **overrides) -> dict:
+    """Register the scene's bones, write the result JSON (and overlays); ``{bone name: RegistrationResult}``."""
+    from .io.files import check_writable, write_json
+    from .registration import register_bones
 
+    check_writable(out_json)
     progress = _Progress(not quiet)
     try:
-        result = register_scene(scene, renderer, progress, **overrides)
+        results = register_bones(scene, renderer, progress, **overrides)
     finally:
         progress.close()
-    doc = {"scene": str(scene.path), **result.to_dict()}
+    if len(results) == 1:
+        doc = {"scene": str(scene.path), **next(iter(results.values())).to_dict()}
+    else:
+        doc = {"scene": str(scene.path), "bones": {name: r.to_dict() for name, r in results.items()}}
     write_json(out_json, doc)
     if overlay_dir is not None:
-        _write_overlays(scene, renderer, result.world_from_mesh, Path(overlay_dir))
-    return result
+        _write_overlays(scene, renderer, results, Path(overlay_dir))
+    return results
 
 
-def _write_overlays(scene, renderer, world_from_mesh, out: Path) -> None:
+def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
     from .features import outline_contours
     from .io.images import read_image
     from .overlay import write_overlay
     from .registration import targets_from_scene
 
-    targets = targets_from_scene(scene)
-    for name, view in scene.views.items():
-        projection = renderer.render(view.fluoroscope, scene.mesh, world_from_mesh, "silhouette")
-        target = targets[name]
-        image = read_image(view.image) if view.image is not None else None
-        write_overlay(out / f"{name}_overlay.png", target.mask, projection, image,
-                      list(target.contours), outline_contours(projection))
+    for bone in (b for b in scene.bones if b.name in results):
+        pose = results[bone.name].world_from_mesh
+        targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone, pose)
+        for name, view in scene.views.items():
+            projection = renderer.render(view.fluoroscope, bone.model.mesh, pose, "silhouette")
+            target = targets[name]
+            image = read_image(view.image) if view.image is not None else None
+            stem = name if len(results) == 1 else f"{name}_{bone.name}"
+            write_overlay(out / f"{stem}_overlay.png", target.mask, projection, image,
+                          list(target.contours), outline_contours(projection))
+
+
+def _standard_errors_text(result) -> str:
+    """The CLI's line of per-DOF standard errors (rotation about the bone's axes; depth per view)."""
+    se = result.standard_errors
+    if not se:
+        return ""
+    rot = ", ".join(f"{v:.3g}" for v in se["rotation_bone_deg"])
+    depth = ", ".join(f"{name} {v['translation_along_beam_mm']:.3g}" for name, v in se["views"].items())
+    across = ", ".join(f"{name} {v['translation_across_beam_mm']:.3g}" for name, v in se["views"].items())
+    return (f"\n  standard errors: rotation about the bone's x, y, z [{rot}] deg; translation along each beam "
+            f"(depth) [{depth}] mm, across [{across}] mm")
 
 
 def cmd_register(args) -> int:
@@ -153,18 +187,23 @@ def cmd_register(args) -> int:
 
     scene = load_scene(args.scene, _scale(args.mesh_scale))
     with _renderer(args.platform) as renderer:
-        result = _register_and_report(scene, renderer, Path(args.out), args.overlay, args.quiet,
-                                      seed=args.seed, global_max_evals=args.max_evals)
-    rot = ", ".join(f"{a:.3f}" for a in result.rotation_deg)
-    tra = ", ".join(f"{t:.3f}" for t in result.translation_mm)
-    print(f"pose ({result.convention}): rotation [{rot}] deg, translation [{tra}] mm; objective "
-          f"{result.objective:.4g} after {result.evaluations} evaluations in {result.seconds:.1f} s -> {args.out}")
+        results = _register_and_report(scene, renderer, Path(args.out), args.overlay, args.quiet,
+                                       seed=args.seed, global_max_evals=args.max_evals)
+    for name, result in results.items():
+        rot = ", ".join(f"{a:.3f}" for a in result.rotation_deg)
+        tra = ", ".join(f"{t:.3f}" for t in result.translation_mm)
+        label = "" if len(results) == 1 else f"{name}: "
+        print(f"{label}pose ({result.convention}): rotation [{rot}] deg, translation [{tra}] mm; objective "
+              f"{result.objective:.4g} after {result.evaluations} evaluations in {result.seconds:.1f} s"
+              f"{_standard_errors_text(result)}")
+    print(f"-> {args.out}")
     return 0
 
 
 def cmd_demo(args) -> int:
     from .fluoroscope import biplane
     from .mesh import load_mesh, mesh_centroid
+    from .model import BoneModel
     from .pose import geodesic_angle_deg, world_from_mesh
     from .io.scene import load_scene
     from .synthetic import write_case
@@ -178,12 +217,13 @@ def cmd_demo(args) -> int:
     truth = world_from_mesh([10.0, -20.0, 5.0], [2.0, -3.0, 4.0], "thesis", pivot)
     start = world_from_mesh([12.0, -8.0, 6.0], [9.0, -6.0, 5.0], "rotvec", pivot) @ truth
     with _renderer(args.platform) as renderer:
-        written = _render_views(renderer, views, mesh, truth, ["silhouette", "depth", "drr"], out / "renders")
+        written = _render_views(renderer, views, [BoneModel(mesh=mesh)], [truth], ["silhouette", "depth", "drr"],
+                                out / "renders")
         scene_path = write_case(out, mesh_path, mesh, views, truth, start, renderer, target="mask",
                                 search={"rotation_deg": 20, "translation_mm": 20},
                                 objective={"distance": 1.0}, optimizer={"seed": 0})
         scene = load_scene(scene_path)
-        result = _register_and_report(scene, renderer, out / "result.json", out / "overlays", args.quiet)
+        (result,) = _register_and_report(scene, renderer, out / "result.json", out / "overlays", args.quiet).values()
     error_deg = geodesic_angle_deg(result.world_from_mesh, truth)
     offset = result.world_from_mesh - truth
     error_mm = np.linalg.norm(offset[:3, :3] @ pivot + offset[:3, 3])  # at the centroid
