@@ -376,12 +376,15 @@ def _track_frame(sequence, frame, history, renderer, narrow, views_narrow) -> li
             rows.append(_row(frame, bone, None, math.nan, 0, time.perf_counter() - start, "missing_frame"))
             continue
         guess = predicted[bone.name]
-        result = register(bone.mesh, views_narrow, {n: t.downsampled(factor) for n, t in targets.items()}, guess,
-                          bone.pivot_mm, narrow, renderer)
+        # for grey images the other bones are drawn into the DRR, so their overlap is explained
+        fixed = [(b.model, predicted[b.name]) for b in sequence.bones
+                 if b is not bone] if sequence.frame_type == "image" else []
+        result = register(bone.model, views_narrow, {n: t.downsampled(factor) for n, t in targets.items()}, guess,
+                          bone.pivot_mm, narrow, renderer, fixed=fixed)
         evaluations, flag = result.evaluations, "ok"
         if result.objective > sequence.threshold:
-            result = register(bone.mesh, sequence.fluoroscopes, targets, guess, bone.pivot_mm, sequence.settings,
-                              renderer)
+            result = register(bone.model, sequence.fluoroscopes, targets, guess, bone.pivot_mm, sequence.settings,
+                              renderer, fixed=fixed)
             evaluations += result.evaluations
             flag = "global_fallback" if result.objective <= sequence.threshold else "poor"
         predicted[bone.name] = result.world_from_mesh  # the other bones' masks use this frame's pose

@@ -70,7 +70,7 @@ from ..targets import RoiSpec
 from .dicom import read_dicom_geometry
 from .volumes import volume_from_dict
 
-__all__ = ["SceneError", "View", "Scene", "SceneBone", "load_scene", "scene_dict", "resolve_path", "parse_views",
+__all__ = ["SceneError", "View", "Scene", "SceneBone", "load_scene", "parse_bone", "scene_dict", "resolve_path", "parse_views",
            "parse_initial_pose", "registration_options", "SETTINGS_KEYS"]
 
 TARGET_KEYS = ("image", "mask", "contour")
@@ -327,11 +327,11 @@ def load_scene(path, mesh_scale=None) -> Scene:
         specs = doc["bones"]
         if not isinstance(specs, list) or not specs:
             raise SceneError(f"{where}: 'bones' must be a non-empty list of bones")
-        bones = [_bone(spec, base, f"{where}: bones[{i}]", pivot, mesh_scale, i) for i, spec in enumerate(specs)]
+        bones = [parse_bone(spec, base, f"{where}: bones[{i}]", pivot, mesh_scale, i) for i, spec in enumerate(specs)]
     else:
         if "mesh" not in doc:
             raise SceneError(f"{where}: missing key 'mesh' (path of the bone mesh), or give 'bones'")
-        bones = [_bone({k: doc[k] for k in ("mesh", "mesh_scale", "repair_mesh", "initial_pose") if k in doc},
+        bones = [parse_bone({k: doc[k] for k in ("mesh", "mesh_scale", "repair_mesh", "initial_pose") if k in doc},
                        base, where, pivot, mesh_scale, 0)]
     names = [b.name for b in bones]
     if len(set(names)) < len(names):
@@ -350,8 +350,8 @@ SCENE_KEYS = {"mesh", "mesh_scale", "repair_mesh", "views", "initial_pose", "bon
 BONE_KEYS = {"name", "mesh", "mesh_scale", "repair_mesh", "volume", "shell", "initial_pose", "register"}
 
 
-def _bone(spec, base: Path, where: str, pivot_spec, mesh_scale, index: int) -> SceneBone:
-    """One bone of a scene (`where` names it in errors)."""
+def parse_bone(spec, base: Path, where: str, pivot_spec=None, mesh_scale=None, index: int = 0) -> SceneBone:
+    """One entry of a scene's (or sequence's) ``bones`` list (`where` names it in errors)."""
     if not isinstance(spec, dict):
         raise SceneError(f"{where}: must be an object with 'mesh' and/or 'volume' and 'initial_pose'")
     unknown = sorted(set(spec) - BONE_KEYS)

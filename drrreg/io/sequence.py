@@ -43,16 +43,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh import load_mesh, mesh_centroid
 from .images import TARGET_KINDS
-from .scene import SceneError, parse_initial_pose, parse_views, registration_options, resolve_path
+from .scene import SceneError, parse_bone, parse_views, registration_options, resolve_path
 
 __all__ = ["FRAME_TYPES", "TRACKING_KEYS", "Bone", "SequenceFile", "read_sequence"]
 
 #: Kinds of frame files (`drrreg.io.images.TARGET_KINDS`).
 FRAME_TYPES = tuple(TARGET_KINDS)
 _SEQUENCE_KEYS = {"bones", "views", "frame_type", "polarity", "tracking", "search", "objective", "optimizer", "truth"}
-_BONE_KEYS = {"name", "mesh", "mesh_scale", "repair_mesh", "initial_pose"}
+_BONE_KEYS = {"name", "mesh", "mesh_scale", "repair_mesh", "volume", "shell", "initial_pose"}
 _VIEW_KEYS = {"name", "fluoroscope", "frames", "roi"}
 #: Keys of the "tracking" section -> `drrreg.track.TrackingSettings` fields.
 TRACKING_KEYS = {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm",
@@ -68,23 +67,27 @@ class Bone:
     Attributes
     ----------
     name : str
-    mesh_path : Path
-    mesh : trimesh.Trimesh
-        Loaded, validated, scaled to mm.
+    model : drrreg.model.BoneModel
+        Its mesh and / or volume (loaded, validated, mm).
     pivot_mm : ndarray (3,)
-        The mesh centroid: centre of the search's rotations and of the CSV's 6-DOF pose.
+        The model's centroid: centre of the search's rotations and of the CSV's 6-DOF pose.
     initial_world_from_mesh : ndarray (4, 4)
         Pose of the first frame.
     frames : dict[str, dict[int, Path]]
         Per view, frame number -> file.
+    mesh_path : Path or None
     """
 
     name: str
-    mesh_path: Path
-    mesh: object
+    model: object
     pivot_mm: np.ndarray
     initial_world_from_mesh: np.ndarray
     frames: dict
+    mesh_path: Path | None = None
+
+    @property
+    def mesh(self):
+        return self.model.mesh
 
 
 @dataclass
@@ -167,23 +170,15 @@ def _check_keys(spec, known: set, where: str) -> None:
 
 
 def _bone(spec, index: int, base: Path, where: str):
-    """(name, mesh path, mesh, centroid, initial pose) of a "bones" entry."""
+    """A "bones" entry (`drrreg.io.scene.parse_bone`: mesh and / or volume, shell, the first frame's pose)."""
     at = f"{where}: bones[{index}]"
     _check_keys(spec, _BONE_KEYS, at)
     name = spec.get("name", f"bone{index}")
     if not isinstance(name, str) or not name or "," in name:
         raise SceneError(f"{at}.name: must be a non-empty string without commas")
-    if "mesh" not in spec:
-        raise SceneError(f"{at}: missing key 'mesh' (path of the bone mesh)")
-    mesh_path = resolve_path(base, spec["mesh"], f"{at}.mesh")
-    try:
-        mesh = load_mesh(mesh_path, scale=spec.get("mesh_scale", 1.0), repair=bool(spec.get("repair_mesh", False)))
-    except (OSError, ValueError) as exc:
-        raise SceneError(f"{at}.mesh: {exc}") from None
-    pivot = mesh_centroid(mesh)
     if "initial_pose" not in spec:
         raise SceneError(f"{at}: missing key 'initial_pose' (the pose of the first frame)")
-    return name, mesh_path, mesh, pivot, parse_initial_pose(spec["initial_pose"], pivot, f"{at}.initial_pose")
+    return parse_bone({**spec, "name": name}, base, at, index=index)
 
 
 def read_sequence(path) -> SequenceFile:
@@ -203,7 +198,7 @@ def read_sequence(path) -> SequenceFile:
     if not isinstance(specs, list) or not specs:
         raise SceneError(f"{where}: 'bones' must be a non-empty list of {{'name', 'mesh', 'initial_pose'}} objects")
     bones = [_bone(spec, i, base, where) for i, spec in enumerate(specs)]
-    names = [b[0] for b in bones]
+    names = [b.name for b in bones]
     if len(set(names)) != len(names):
         raise SceneError(f"{where}: bones: duplicate bone names {names}")
     view_specs = doc.get("views")
@@ -235,8 +230,8 @@ def read_sequence(path) -> SequenceFile:
         raise SceneError(f"{where}: polarity must be 'dark' or 'bright', got {polarity!r}")
     tracking = {} if doc.get("tracking") is None else doc["tracking"]
     _check_keys(tracking, set(TRACKING_KEYS), f"{where}: tracking")
-    bone_objects = [Bone(name, mesh_path, mesh, pivot, initial, frames[name])
-                    for name, mesh_path, mesh, pivot, initial in bones]
+    bone_objects = [Bone(b.name, b.model, b.pivot_mm, b.initial_world_from_mesh, frames[b.name], b.mesh_path)
+                    for b in bones]
     numbers = sorted({n for b in bone_objects for files in b.frames.values() for n in files})
     return SequenceFile(path, views, bone_objects, numbers, frame_type, polarity,
                         {TRACKING_KEYS[k]: v for k, v in tracking.items()}, registration_options(doc, where))
