@@ -1,13 +1,15 @@
-"""Property tests of scene and sequence files: every malformed file ends in a ValueError with a message.
+"""Property tests of scene and sequence files: every malformed file ends in a drrreg error with a message.
 
 Hypothesis writes broken JSON text, and valid files with one value replaced
 (wrong types and shapes, NaN, infinities, huge and zero numbers, missing
-paths) or deleted.  Loading must either succeed or raise `SceneError` /
-`ValueError` naming the problem: never another exception, never a hang (each
-example has a deadline).
+paths) or deleted.  Loading must either succeed or raise a `DrrregError`
+(`InputError`) naming the file: never another exception, never a hang (each
+example has a deadline).  A scene value holding a NaN, an infinity or a number
+beyond float range is never accepted, and its refusal names the key at fault.
 """
 
 import json
+import math
 from datetime import timedelta
 
 import pytest
@@ -15,6 +17,7 @@ import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from drrreg.errors import DrrregError
 from drrreg.fluoroscope import biplane
 from drrreg.pose import world_from_mesh
 from drrreg.io.scene import load_scene, scene_dict
@@ -97,12 +100,23 @@ def mutate(doc, path, value):
 
 
 def expect_clean_failure(load, path):
-    """`load(path)` succeeds or raises ValueError with a message; anything else fails the test."""
+    """`load(path)` succeeds, or raises a `DrrregError` naming the file (returned); anything else fails the test."""
     try:
-        return load(path)
-    except ValueError as exc:
-        assert str(exc).strip(), "a ValueError without a message"
-        return None
+        return load(path), None
+    except DrrregError as exc:
+        assert str(path) in str(exc), f"the error does not name the file: {exc}"
+        return None, exc
+
+
+def non_finite(value) -> bool:
+    """Whether a JSON value holds a NaN, an infinity or an integer beyond float range."""
+    if isinstance(value, dict):
+        return any(non_finite(v) for v in value.values())
+    if isinstance(value, list):
+        return any(non_finite(v) for v in value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    return isinstance(value, int) and abs(value) > 1.7e308 or isinstance(value, float) and not math.isfinite(value)
 
 
 @FUZZ
@@ -123,6 +137,12 @@ def mutated_file(doc, path, value, file):
     return file
 
 
+def load_scene_and_settings(file):
+    scene = load_scene(file)
+    settings_from_options(scene.registration_options, str(scene.path))
+    return scene
+
+
 @FUZZ
 @given(path=st.sampled_from(SCENE_PATHS), value=VALUES)
 def test_scene_with_one_bad_value(files, path, value):
@@ -130,9 +150,22 @@ def test_scene_with_one_bad_value(files, path, value):
     file = mutated_file(scene, path, value, folder / "mutated_scene.json")
     if file is None:
         return
-    loaded = expect_clean_failure(load_scene, file)
-    if loaded is not None:
-        expect_clean_failure(lambda s: settings_from_options(s.registration_options, str(s.path)), loaded)
+    loaded, error = expect_clean_failure(load_scene_and_settings, file)
+    if value is not DELETE and non_finite(value):
+        assert loaded is None, f"{path} = {value!r} accepted"
+        key = [k for k in path if isinstance(k, str)][-1]
+        assert key in str(error), f"{path} = {value!r}: the error does not name {key!r}: {error}"
+
+
+@pytest.mark.parametrize("path", [("views", 0, "name"), ("repair_mesh",), ("optimizer", "restart_threshold"),
+                                  ("optimizer", "population"), ("search", "translation_mm")])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 10 ** 400, [1.0, float("nan")]])
+def test_scene_refuses_non_finite_values_by_key(files, path, value):
+    # The values the loader once took silently (NaN names, a NaN restart threshold), and a range.
+    folder, scene, _ = files
+    file = mutated_file(scene, path, value, folder / "non_finite_scene.json")
+    with pytest.raises(DrrregError, match=path[-1]):
+        load_scene_and_settings(file)
 
 
 @FUZZ
@@ -142,4 +175,3 @@ def test_sequence_with_one_bad_value(files, path, value):
     file = mutated_file(sequence, path, value, folder / "mutated_sequence.json")
     if file is not None:
         expect_clean_failure(load_sequence, file)
-

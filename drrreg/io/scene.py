@@ -185,7 +185,9 @@ def parse_views(specs, base: Path, where: str) -> dict[str, View]:
         at = f"{where}: views[{i}]"
         if not isinstance(spec, dict):
             raise SceneError(f"{at}: must be an object")
-        name = str(spec.get("name", chr(ord("A") + i) if i < 26 else f"view{i}"))
+        name = spec.get("name", chr(ord("A") + i) if i < 26 else f"view{i}")
+        if not isinstance(name, str) or not name:
+            raise SceneError(f"{at}.name: must be a non-empty string, got {name!r}")
         if name in views:
             raise SceneError(f"{at}: duplicate view name {name!r}")
         if "fluoroscope" not in spec:
@@ -223,11 +225,15 @@ def load_scene(path, mesh_scale=None) -> Scene:
     if "mesh" not in doc:
         raise SceneError(f"{where}: missing key 'mesh' (path of the bone mesh)")
     mesh_path = resolve_path(base, doc["mesh"], f"{where}: mesh")
+    repair = doc.get("repair_mesh", False)
+    if not isinstance(repair, bool):
+        raise SceneError(f"{where}: repair_mesh must be true or false, got {repair!r}")
     try:
         scale = doc.get("mesh_scale", 1.0) if mesh_scale is None else mesh_scale
-        mesh = load_mesh(mesh_path, scale=scale, repair=bool(doc.get("repair_mesh", False)))
+        mesh = load_mesh(mesh_path, scale=scale, repair=repair)
     except (OSError, ValueError) as exc:
-        raise SceneError(f"{where}: mesh: {exc}") from None
+        scaled = f" with mesh_scale {scale!r}" if mesh_scale is None and "mesh_scale" in doc else ""
+        raise SceneError(f"{where}: mesh{scaled}: {exc}") from None
     views = parse_views(doc.get("views"), base, where)
     search = doc.get("search") or {}
     pivot = _pivot(search.get("pivot") if isinstance(search, dict) else None, mesh, f"{where}: search.pivot")
@@ -314,4 +320,23 @@ def registration_options(settings: dict, where: str = "scene") -> dict:
         if unknown:
             raise SceneError(f"{where}: {section}: unknown key(s) {unknown}; known: {', '.join(keys)}")
         kwargs.update({keys[k]: v for k, v in spec.items() if keys[k] is not None})
+    for section in SETTINGS_KEYS:
+        for key, value in (settings.get(section) or {}).items():
+            if not _finite_numbers(value):
+                raise SceneError(f"{where}: {section}.{key}: numbers must be finite (no NaN, Infinity or values "
+                                 f"beyond float range), got {value!r}")
     return kwargs
+
+
+def _finite_numbers(value) -> bool:
+    """Whether every number in a JSON value (nested lists and objects included) is a finite float."""
+    if isinstance(value, dict):
+        return all(_finite_numbers(v) for v in value.values())
+    if isinstance(value, list):
+        return all(_finite_numbers(v) for v in value)
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        try:
+            return np.isfinite(float(value))
+        except OverflowError:
+            return False
+    return True
