@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .gl import PLATFORMS, GLUnavailableError
-
-DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+from .phantoms import phantom_path
 
 RENDER_KINDS = {"silhouette": "silhouette", "coverage": "coverage", "depth": "depth", "drr": "path_length"}
 
@@ -170,7 +169,7 @@ def cmd_demo(args) -> int:
     from .synthetic import write_case
 
     out = Path(args.out)
-    mesh_path = DATA_DIR / "humerus_phantom.stl"
+    mesh_path = phantom_path("humerus")
     mesh = load_mesh(mesh_path)
     pivot = mesh_centroid(mesh)
     views = biplane(source_to_image_mm=1000.0, source_to_isocentre_mm=700.0, pixel_spacing_mm=0.5 * 1024 / args.size,
@@ -419,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--projection", nargs="+", metavar="KIND", help="orthographic, perspective (default: both)")
     p.add_argument("--runs", type=int, default=20, help="seeded runs per case (default: %(default)s)")
     p.add_argument("--out", default="thesis-study", help="output folder (default: %(default)s)")
-    p.add_argument("--mesh", default=str(DATA_DIR / "humerus_phantom.stl"),
+    p.add_argument("--mesh", default=str(phantom_path("humerus")),
                    help="bone mesh, centred at its centroid (default: the bundled humerus phantom)")
     p.add_argument("--size", type=int, help="image size in pixels (default: 256; the field of view stays 420 mm)")
     p.add_argument("--jobs", type=int, default=2, help="local worker processes (default: %(default)s)")

@@ -56,6 +56,7 @@ __all__ = [
     "scapula_phantom",
     "load_phantom",
     "phantom_path",
+    "phantom_from_scapula",
 ]
 
 #: Folder of the committed phantom STL files (in a source checkout).
@@ -489,9 +490,31 @@ def scapula_phantom(face_count: int | None = SCAPULA_FACES, spacing_mm: float = 
     face_count = _check_face_count(face_count)
     mesh = _mesh_sdf(_scapula_sdf, _SCAPULA_BOX, _check_spacing(spacing_mm))
     origin, rows = _scapula_frame()
-    # scapula coordinates -> design coordinates -> phantom frame (rows are orthonormal, det +1)
+    # scapula coordinates -> design coordinates -> phantom frame: `phantom_from_scapula`, applied to row vectors
     mesh.vertices = np.asarray(mesh.vertices) @ rows + (origin - _HUMERUS_CENTROID_DESIGN)
     return _finish(mesh, face_count, "scapula phantom")
+
+
+def phantom_from_scapula() -> np.ndarray:
+    """4x4 rigid map from the scapula's own coordinates (s, t, w) to the phantom frame, mm.
+
+    The scapular plane is spanned by s (medial, along the blade) and t
+    (superior); w is its normal, anterior (the costal side).  The origin lies
+    on the glenoid's centre line, one joint space from the humeral head.
+
+    Examples
+    --------
+    >>> T = phantom_from_scapula()
+    >>> bool(np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))), round(float(np.linalg.det(T[:3, :3])), 6)
+    (True, 1.0)
+    >>> bool(T[:3, 0][0] < -0.9)  # s points medially (-X)
+    True
+    """
+    origin, rows = _scapula_frame()  # rows are orthonormal, det +1
+    T = np.eye(4)
+    T[:3, :3] = rows.T
+    T[:3, 3] = origin - _HUMERUS_CENTROID_DESIGN
+    return T
 
 
 def phantom_path(name: str) -> Path:

@@ -3,11 +3,9 @@
 a fresh process, since PyOpenGL binds to one platform per process."""
 
 import os
-from pathlib import Path
 
 import pytest
 
-DATA = Path(__file__).resolve().parent.parent / "data"
 PLATFORM = os.environ.get("DRRREG_TEST_PLATFORM", "egl")
 
 
@@ -28,13 +26,19 @@ def renderer():
 @pytest.fixture(scope="session")
 def humerus():
     from drrreg.mesh import load_mesh
+    from drrreg.phantoms import phantom_path
 
-    return load_mesh(DATA / "humerus_phantom.stl")
+    return load_mesh(phantom_path("humerus"))
 
 
-def decimated_file(mesh, faces: int, path):
-    """`mesh` decimated to about `faces` faces, written to `path` and read back as scene files see it."""
+@pytest.fixture(scope="session")
+def decimated_file():
+    """``decimated_file(mesh, faces, path)``: `mesh` decimated to about `faces` faces, written to `path`
+    and read back as scene files see it."""
     from drrreg.mesh import levels_of_detail, load_mesh
 
-    levels_of_detail(mesh, [faces])[0].export(path)
-    return load_mesh(path)
+    def decimate(mesh, faces: int, path):
+        levels_of_detail(mesh, [faces])[0].export(path)
+        return load_mesh(path)
+
+    return decimate

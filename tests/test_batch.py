@@ -24,14 +24,12 @@ from drrreg.pose import world_from_mesh
 from drrreg.synthetic import write_case
 from drrreg.track import COLUMNS, write_synthetic_sequence
 
-from conftest import decimated_file
-
 SMALL = {"search": {"rotation_deg": 5, "translation_mm": 5},
          "optimizer": {"max_evals": 60, "local_max_evals": 30, "restarts": 0}}
 
 
 @pytest.fixture(scope="module")
-def manifest(tmp_path_factory, renderer, humerus):
+def manifest(tmp_path_factory, renderer, humerus, decimated_file):
     """Two 128 px scenes and a 3-frame sequence of a 2000-face humerus, with small budgets."""
     folder = tmp_path_factory.mktemp("batch")
     mesh_path = folder / "humerus_2k.stl"

@@ -11,12 +11,11 @@ from drrreg.fluoroscope import biplane
 from drrreg.io.files import write_json
 from drrreg.io.scene import load_scene, scene_dict
 from drrreg.mesh import mesh_centroid
+from drrreg.phantoms import phantom_path
 from drrreg.pose import world_from_mesh
 from drrreg.synthetic import write_case
 
-from conftest import DATA
-
-MESH = DATA / "humerus_phantom.stl"
+MESH = phantom_path("humerus")
 
 
 @pytest.fixture

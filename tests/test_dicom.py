@@ -95,14 +95,13 @@ def test_scene_views_take_geometry_and_image_from_dicom(tmp_path):
     from drrreg.io.files import write_json
     from drrreg.io.images import read_image
     from drrreg.io.scene import SceneError, load_scene
-
-    from conftest import DATA
+    from drrreg.phantoms import phantom_path
 
     pixels = (np.arange(40 * 50).reshape(40, 50) % 4000).astype(np.uint16)
     _write(tmp_path / "a.dcm", pixels, **GEOMETRY, PatientOrientation=["R", "F"])
     _write(tmp_path / "b.dcm", pixels, DistanceSourceToDetector=1000.0)
     view = {"name": "A", "image": "a.dcm", "fluoroscope": {"dicom": "a.dcm"}}
-    scene = {"mesh": str(DATA / "humerus_phantom.stl"), "views": [view],
+    scene = {"mesh": str(phantom_path("humerus")), "views": [view],
              "initial_pose": {"world_from_mesh": np.eye(4).tolist()}}
     loaded = load_scene(write_json(tmp_path / "s.json", scene))
     assert loaded.views["A"].fluoroscope.source_to_image_mm == 1100.0

@@ -1,6 +1,5 @@
 """Tests of drrreg.distortion: models, bead-plate calibration and image resampling."""
 
-import doctest
 
 import numpy as np
 import numpy.polynomial.polynomial as npoly
@@ -8,7 +7,6 @@ import pytest
 from scipy.signal import find_peaks
 from scipy.spatial import cKDTree
 
-import drrreg.distortion
 from drrreg.distortion import (
     PolynomialDistortion,
     RadialDistortion,
@@ -45,11 +43,6 @@ def lattice(n, pitch, centre):
     j, i = np.mgrid[-n : n + 1, -n : n + 1]
     idx = np.column_stack([i.ravel(), j.ravel()])
     return idx, idx * pitch + centre
-
-
-def test_docstring_examples():
-    result = doctest.testmod(drrreg.distortion, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert result.failed == 0 and result.attempted > 0
 
 
 # --- RadialDistortion ----------------------------------------------------------

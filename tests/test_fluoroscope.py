@@ -1,13 +1,11 @@
 """Tests of drrreg.fluoroscope against the documented camera convention."""
 
-import doctest
 import json
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-import drrreg.fluoroscope
 import drrreg.pose
 from drrreg.fluoroscope import (
     OrthographicFluoroscope,
@@ -40,12 +38,6 @@ def persp(rng):
     return PerspectiveFluoroscope(
         source_to_image_mm=1100.0, pixel_spacing_mm=(0.3, 0.45), image_size_px=(640, 480),
         principal_point_px=(301.25, 260.75), world_from_source=random_rigid(rng))
-
-
-def test_docstring_examples():
-    for module in (drrreg.fluoroscope, drrreg.pose):
-        result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
-        assert result.failed == 0 and result.attempted > 0
 
 
 # --- perspective projection ---------------------------------------------------

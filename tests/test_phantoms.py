@@ -137,12 +137,12 @@ def test_scapula_articulates_with_the_humerus(humerus, scapula):
 
 
 def test_scapula_blade_is_thin_but_closed(scapula):
-    origin, rows = phantoms._scapula_frame()
-    normal = rows[2]
+    phantom_from_scapula = phantoms.phantom_from_scapula()
+    normal = phantom_from_scapula[:3, 2]
 
     def thickness(s, t):
         w = 0.0009 * max(s - 20.0, 0.0) ** 2  # the blade's forward bend
-        p = origin + np.array([s, t, w - 40.0]) @ rows - phantoms._HUMERUS_CENTROID_DESIGN
+        p = phantom_from_scapula[:3, :3] @ [s, t, w - 40.0] + phantom_from_scapula[:3, 3]
         hits, _, _ = scapula.ray.intersects_location([p], [normal], multiple_hits=True)
         depth = np.sort((hits - p) @ normal)
         assert len(depth) == 2, f"ray at s={s}, t={t} crosses the blade {len(depth)} times"

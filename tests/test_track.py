@@ -11,12 +11,11 @@ import pytest
 from drrreg.cli import main
 from drrreg.fluoroscope import biplane
 from drrreg.mesh import load_mesh, mesh_centroid
+from drrreg.phantoms import phantom_path
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.io.scene import SceneError
 from drrreg.track import (COLUMNS, DOF_COLUMNS, POSE_COLUMNS, load_sequence, predict_pose, read_poses,
                           smooth_poses, track, write_synthetic_sequence)
-
-from conftest import DATA, decimated_file
 
 FRAMES = 6
 TOLERANCE = (0.2, 0.1)  # deg, mm at the centroid: 384 px images of 1.33 mm pixels (0.95 mm at the bone)
@@ -41,7 +40,7 @@ def pose_of(row):
 
 
 @pytest.fixture(scope="module")
-def case(tmp_path_factory, renderer, humerus):
+def case(tmp_path_factory, renderer, humerus, decimated_file):
     """A 6-frame biplane sequence of a 3000-face humerus, tracked once."""
     folder = tmp_path_factory.mktemp("sequence")
     mesh_path = folder / "humerus_3k.stl"
@@ -105,9 +104,9 @@ def test_a_jump_beyond_the_narrow_search_falls_back_to_the_global_search(case, r
     assert rotation < TOLERANCE[0] and translation < TOLERANCE[1], (rotation, translation)
 
 
-def test_two_bones_each_with_its_own_mesh_pose_and_masks(tmp_path, renderer, humerus):
+def test_two_bones_each_with_its_own_mesh_pose_and_masks(tmp_path, renderer, humerus, decimated_file):
     meshes, truth = {}, {}
-    for name, mesh in (("humerus", humerus), ("scapula", load_mesh(DATA / "scapula_phantom.stl"))):
+    for name, mesh in (("humerus", humerus), ("scapula", load_mesh(phantom_path("scapula")))):
         meshes[name] = (tmp_path / f"{name}.stl", decimated_file(mesh, 3000, tmp_path / f"{name}.stl"))
         pivot = mesh_centroid(meshes[name][1])
         truth[name] = true_poses(pivot)[:3] if name == "humerus" else np.stack(
