@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # each notebook runs for minutes
+
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
@@ -174,10 +176,21 @@ def test_magnification_correction_reduces_the_orthographic_model_bias(pvo):
     assert abs(z_bias[tilts[-1]]) > 3 * abs(z_bias[tilts[0]])
 
 
-def test_biplane_results_cover_every_angle(pvo):
+def test_any_second_view_beats_the_single_plane_and_a_short_baseline_is_worst(pvo):
     _, s = pvo
-    assert set(s["angle_mae"]) >= {"30", "60", "90", "120"}
-    assert all(len(v) == 6 and all(math.isfinite(e) and e >= 0 for e in v) for v in s["angle_mae"].values())
+    by_angle = {float(a): v for a, v in s["angle_mae"].items()}
+    assert sorted(by_angle) == [15.0, 30.0, 60.0, 90.0, 120.0, 150.0]
+    assert all(len(v) == 6 and all(math.isfinite(e) for e in v) for v in by_angle.values()), by_angle
+    single = s["planes_mae"]["perspective, single"]
+    x, y, z = 3, 4, 5
+    # Printed (EGL, 3 runs): the largest mean translation error is 0.076 mm (15 deg) ... 0.019 mm (90 deg),
+    # against 0.60 mm for the single perspective plane (its y): whatever the angle, the second view gains
+    # about 8x; the bound leaves 2x.
+    worst_translation = {a: max(v[x:z + 1]) for a, v in by_angle.items()}
+    assert max(worst_translation.values()) < 0.25 * max(single[x:z + 1]), (worst_translation, single)
+    assert max(v[y] for v in by_angle.values()) < 0.25 * single[y], (by_angle, single)
+    # Nearly parallel views triangulate depth over a short baseline: 15 deg is the worst (next: 0.043 mm at 30).
+    assert max(worst_translation, key=worst_translation.get) == 15.0, worst_translation
 
 
 # --- notebooks/calibrated_in_vivo_fitting.ipynb ---------------------------------------------------
