@@ -7,6 +7,8 @@ import os
 import pytest
 
 PLATFORM = os.environ.get("DRRREG_TEST_PLATFORM", "egl")
+# Before --doctest-modules imports drrreg's modules: one that imports OpenGL binds this process's platform.
+os.environ.setdefault("PYOPENGL_PLATFORM", PLATFORM)
 
 
 @pytest.fixture(scope="session")

@@ -220,8 +220,9 @@ def test_calibration_beats_a_wrong_magnification_and_estimation_recovers_the_sid
     for key in ("rotation_deg", "translation_mm"):
         assert wrong[key] > 3 * calibrated[key], (key, mean)
         assert wrong[key] > 2 * estimated[key], (key, mean)
-    # Calibrated geometry, 2 cases at 512 px of 0.6 mm (EGL): 0.10 and 0.72 deg, 0.12 and 0.39 mm; mean 0.41 deg,
-    # 0.26 mm (benchmarks/in_vivo.py, 1024 px of 0.3 mm: within 0.28 deg). The bounds leave ~40% for the platform.
+    # Calibrated geometry, 2 cases at 512 px of 0.6 mm: 0.10 and 0.72 deg, 0.12 and 0.39 mm, mean 0.41 deg and
+    # 0.26 mm, the same on EGL and OSMesa (benchmarks/in_vivo.py, 3 cases at 1024 px of 0.3 mm: within 0.28 deg).
+    # The bounds leave ~40% above the worst case for Mesa versions.
     fits = s["fits"]["calibrated"]
     assert max(fits["rotation_deg"]) < 1.0 and max(fits["translation_mm"]) < 0.6, fits
     assert calibrated["rotation_deg"] < 0.6 and calibrated["translation_mm"] < 0.4, calibrated
