@@ -66,6 +66,7 @@ def outputs(summary):
     return out
 
 
+@pytest.mark.slow
 def test_dask_cluster_gives_the_same_results_as_the_local_pool(manifest, tmp_path, gl_platform, monkeypatch):
     from dask.distributed import LocalCluster
 
@@ -80,6 +81,7 @@ def test_dask_cluster_gives_the_same_results_as_the_local_pool(manifest, tmp_pat
     assert json.loads((tmp_path / "dask" / "batch.json").read_text())["scheduler"] == cluster.scheduler_address
 
 
+@pytest.mark.slow
 def test_cli_batch_reports_a_failed_entry_and_resumes(manifest, tmp_path, gl_platform, monkeypatch, capsys):
     monkeypatch.setenv("PYOPENGL_PLATFORM", gl_platform)
     broken = manifest.parent / "broken"
@@ -155,6 +157,7 @@ def _running(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads process states from /proc (Linux)")
 def test_local_workers_die_when_their_parent_is_killed(tmp_path):
     (tmp_path / "sleeper.py").write_text(SLEEPER)

@@ -53,6 +53,7 @@ def test_render_writes_png_and_npy_per_view_and_kind(scene_file, tmp_path, gl_pl
     assert np.isnan(np.load(out / "A_depth.npy")[0, 0])
 
 
+@pytest.mark.slow
 def test_register_writes_result_and_overlays(case, tmp_path, gl_platform, capsys):
     out = tmp_path / "result.json"
     assert main(["register", str(case), "--out", str(out), "--overlay", str(tmp_path / "ov"), "--quiet",

@@ -227,6 +227,7 @@ def line_straightness(image, pitch, exclude=4):
     return rms(residuals), float(np.abs(residuals).max())
 
 
+@pytest.mark.slow
 def test_undistort_image_straightens_a_line_grid():
     truth = RadialDistortion.centred((512, 512), k1=0.035, s=0.008)  # 12.7 px + 2.9 px at the corners
     observed = distort_image(line_grid_image((512, 512), 32.0, 3.0, noise_sigma=0.0), truth)

@@ -159,6 +159,7 @@ def test_scapula_blade_is_thin_but_closed(scapula):
 # --------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["humerus", "scapula"])
 def test_no_mirror_or_rotational_symmetry(name, humerus, scapula):
     mesh = {"humerus": humerus, "scapula": scapula}[name]
@@ -192,6 +193,7 @@ def test_no_mirror_or_rotational_symmetry(name, humerus, scapula):
 # --------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_generation_is_deterministic(coarse):
     again = phantoms.humerus_phantom(face_count=4000, spacing_mm=2.0)
     np.testing.assert_array_equal(again.vertices, coarse["humerus"].vertices)

@@ -47,6 +47,7 @@ def _run_child(code: str, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
 
 
+@pytest.mark.slow
 def test_automatic_choice_prefers_egl_and_needs_no_variable():
     if not platform_works("egl"):
         pytest.skip("no EGL context on this machine (python -m drrreg.gl --check says why)")
@@ -56,6 +57,7 @@ def test_automatic_choice_prefers_egl_and_needs_no_variable():
     assert proc.stdout.strip() == "egl"
 
 
+@pytest.mark.slow
 def test_missing_libraries_give_one_clear_error():
     # A machine with neither Mesa EGL nor OSMesa: the probes find nothing.
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
@@ -67,6 +69,7 @@ def test_missing_libraries_give_one_clear_error():
     assert "libegl1" in proc.stdout and "libosmesa6" in proc.stdout and "scripts/setup.sh" in proc.stdout
 
 
+@pytest.mark.slow
 def test_cli_reports_missing_gl_without_traceback(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
     code = ("import sys\nimport drrreg.gl as gl\n"

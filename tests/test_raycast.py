@@ -257,7 +257,7 @@ def u_shape():
     return trimesh.util.concatenate(boxes)
 
 
-@pytest.mark.parametrize("name", ["torus", "u_shape"])
+@pytest.mark.parametrize("name", [pytest.param("torus", marks=pytest.mark.slow), "u_shape"])
 def test_engines_agree_on_non_convex_mesh(name):
     if name == "torus":
         mesh = trimesh.creation.torus(major_radius=20.0, minor_radius=6.0, major_sections=48, minor_sections=24)
@@ -366,6 +366,7 @@ def test_input_validation(sphere):
         raycast(sphere, f, engine="optix")
 
 
+@pytest.mark.slow
 def test_no_opengl_import():
     code = ("import sys, drrreg.raycast; bad = [m for m in sys.modules if m.split('.')[0] in "
             "('OpenGL', 'pyrender', 'pyglet')]; assert not bad, bad")

@@ -39,6 +39,7 @@ def test_pose_from_x_is_the_initial_pose_at_zero_and_rotates_about_the_pivot():
     assert geodesic_angle_deg(T, T0) == pytest.approx(40.0)
 
 
+@pytest.mark.slow
 def test_biplane_registration_recovers_the_pose(renderer, case):
     model, pivot, views, truth, targets, start = case
     settings = RegistrationSettings(rotation_range_deg=10, translation_range_mm=10, global_max_evals=600, seed=0)
@@ -55,6 +56,7 @@ def test_biplane_registration_recovers_the_pose(renderer, case):
     assert set(doc) >= {"world_from_mesh", "pose", "objective", "evaluations", "seconds", "history", "stages"}
 
 
+@pytest.mark.slow
 def test_seeded_registration_is_reproducible(renderer, case):
     model, pivot, views, truth, targets, start = case
     settings = RegistrationSettings(rotation_range_deg=5, translation_range_mm=5, global_max_evals=150,
@@ -180,6 +182,7 @@ def test_robust_losses_ignore_outline_the_bone_cannot_explain(renderer, case):
     assert best_shift({"loss": "squared"}) >= 0.4
 
 
+@pytest.mark.slow
 def test_unknown_magnification_is_estimated_with_the_pose(renderer, case):
     from dataclasses import replace
 
@@ -202,6 +205,7 @@ def test_unknown_magnification_is_estimated_with_the_pose(renderer, case):
     assert _errors(wrong, truth, pivot)[0] > 0.3  # a wrong magnification fails, as the thesis saw
 
 
+@pytest.mark.slow
 def test_two_stage_fit_searches_again_around_the_first_result(renderer, case):
     model, pivot, views, truth, targets, start = case
     settings = RegistrationSettings(rotation_range_deg=3, translation_range_mm=3, global_max_evals=150,
@@ -240,6 +244,7 @@ def test_contour_residuals_and_their_jacobian(renderer, case, sid):
     assert close.mean() > 0.98
 
 
+@pytest.mark.slow
 def test_least_squares_refinement_needs_few_evaluations(renderer, case):
     model, pivot, views, truth, targets, _ = case
     near = world_from_mesh([1.0, -0.5, 0.5], [0.5, 0.5, -0.5], "rotvec", truth[:3, :3] @ pivot + truth[:3, 3]) @ truth

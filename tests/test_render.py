@@ -103,7 +103,7 @@ def _phantom_cases(humerus):
     return poses
 
 
-@pytest.mark.parametrize("size", [256, 512])
+@pytest.mark.parametrize("size", [256, pytest.param(512, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("projection", ["perspective", "orthographic"])
 def test_gl_matches_cpu_reference_on_the_humerus(renderer, humerus, size, projection):
     if projection == "perspective":
@@ -216,6 +216,7 @@ def test_bad_input_gives_clear_errors(renderer):
         renderer.render(fluoro, sphere, world_from_mesh([0, 0, 0], [0, 0, 700.0]), "path_length", attenuation=-1)
 
 
+@pytest.mark.slow
 def test_no_resource_growth_over_10000_renders(renderer):
     import resource
 

@@ -41,7 +41,8 @@ def test_nominal_geometry_differs_from_the_truth(sim):
     assert nominal_geometry(true, 0.0, (0, 0)).projection_matrix == pytest.approx(true.projection_matrix)
 
 
-@pytest.mark.parametrize("method, min_iou", [("otsu", 0.55), ("chan_vese", 0.7), ("geodesic", 0.5)])  # otsu: a baseline
+@pytest.mark.parametrize("method, min_iou", [("otsu", 0.55), pytest.param("chan_vese", 0.7, marks=pytest.mark.slow),
+                                             pytest.param("geodesic", 0.5, marks=pytest.mark.slow)])  # otsu: a baseline
 def test_segmentation_finds_the_bone_in_its_roi(sim, method, min_iou):
     roi = roi_from_box((256, 256), (80, 30, 180, 255))
     mask = segment_bone(sim.image, roi, method)

@@ -76,6 +76,7 @@ def test_runs_record_every_attempt(tiny):
         assert np.linalg.norm(x[:3]) == pytest.approx(run["geodesic_deg"], abs=1e-3)
 
 
+@pytest.mark.slow
 def test_attempts_in_other_minima_are_tabled_and_profiled(tiny, renderer, tmp_path):
     runs = study.read_runs(tiny[0] / "runs.csv")
     assert study.minima_lines(runs) == []
@@ -99,6 +100,7 @@ def test_orthographic_depth_is_compared_with_a_uniform_draw_and_the_bounds():
     assert "50% of the runs end on a bound" in line and "gives 3.75 mm" in line  # 0.5 * 5 + 0.5 * 2.5
 
 
+@pytest.mark.slow
 def test_rerun_computes_nothing(copy_of_tiny, renderer, monkeypatch):
     before = (copy_of_tiny / "runs.csv").read_bytes()
 
@@ -113,6 +115,7 @@ def test_rerun_computes_nothing(copy_of_tiny, renderer, monkeypatch):
     assert (copy_of_tiny / "errors.csv").exists()
 
 
+@pytest.mark.slow
 def test_interrupted_study_computes_only_the_missing_runs(copy_of_tiny, renderer, monkeypatch):
     path = copy_of_tiny / "runs.csv"
     header, first, _ = path.read_text().splitlines(keepends=True)
@@ -133,6 +136,7 @@ def test_interrupted_study_computes_only_the_missing_runs(copy_of_tiny, renderer
     assert lines[2].split(",")[6] == "1"  # the seed column
 
 
+@pytest.mark.slow
 def test_cli_runs_a_tiny_study_in_two_workers(tmp_path, gl_platform, capsys):
     out = tmp_path / "cli"
     assert main(CLI_CASE + ["--size", "96", "--jobs", "2", "--out", str(out), "--platform", gl_platform]) == 0

@@ -87,6 +87,7 @@ def test_soft_mask_frames(case, renderer, tmp_path):
         write_synthetic_sequence(tmp_path / "x", {}, {}, {}, renderer, frame_type="probability")
 
 
+@pytest.mark.slow
 def test_a_jump_beyond_the_narrow_search_falls_back_to_the_global_search(case, renderer, tmp_path):
     doc = json.loads(case["path"].read_text())
     mesh_path = case["path"].parent / doc["bones"][0]["mesh"]
