@@ -183,6 +183,7 @@ def test_match_grid_rejects_no_grid(rng):
         match_grid(np.full((20, 2), np.nan))
 
 
+@pytest.mark.slow
 def test_bead_plate_pipeline_recovers_the_truth(rng):
     size = (640, 480)
     truth = RadialDistortion((335.0, 228.0), 400.0, k1=0.025, s=0.006)  # 10 px + 2.4 px at the corners

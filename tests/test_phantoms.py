@@ -203,6 +203,7 @@ def test_generation_is_deterministic(coarse):
     np.testing.assert_array_equal(again.faces, coarse["scapula"].faces)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["humerus", "scapula"])
 def test_coarse_phantoms_match_the_committed_ones(name, coarse, humerus, scapula):
     mesh = coarse[name]

@@ -67,6 +67,7 @@ def test_seeded_registration_is_reproducible(renderer, case):
     np.testing.assert_array_equal(a.history, b.history)
 
 
+@pytest.mark.slow
 def test_poor_result_triggers_a_restart(renderer, case):
     model, pivot, views, truth, targets, start = case
     # A 20-evaluation global stage cannot find the bone; the threshold makes it retry.
@@ -157,6 +158,7 @@ def test_settings_from_scene_sections():
         settings_from_scene({"search": {"rotation_deg": 0}}, "s.json")
 
 
+@pytest.mark.slow
 def test_robust_losses_ignore_outline_the_bone_cannot_explain(renderer, case):
     # A blob overlapping the bone in one view's mask (another bone, a segmentation error)
     # pulls the squared distance off the truth; the truncated loss stays.

@@ -38,6 +38,7 @@ def copy_of_tiny(tiny, tmp_path):
     return shutil.copytree(tiny[0], tmp_path / "copy")
 
 
+@pytest.mark.slow
 def test_tiny_study_writes_runs_errors_report_and_figures(tiny):
     out, result = tiny
     assert result.computed == 2 and result.skipped == 0
@@ -66,6 +67,7 @@ def test_tiny_study_writes_runs_errors_report_and_figures(tiny):
         assert (out / "figures" / name).stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_runs_record_every_attempt(tiny):
     for run in study.read_runs(tiny[0] / "runs.csv"):
         attempts = study.parse_attempts(run["attempts"])
@@ -160,6 +162,7 @@ def test_unknown_filters_exit_2_with_a_clear_message(tmp_path, gl_platform, caps
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_corrupt_runs_line_is_reported_not_a_traceback(copy_of_tiny, gl_platform, capsys):
     with open(copy_of_tiny / "runs.csv", "a") as f:
         f.write("6c8af0f6,orthographic,dual,distance,5.0,SP2,2,distance,contour_dist")  # a cut-off write
@@ -169,6 +172,7 @@ def test_corrupt_runs_line_is_reported_not_a_traceback(copy_of_tiny, gl_platform
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_bad_number_in_runs_csv_names_the_line(copy_of_tiny, renderer):
     path = copy_of_tiny / "runs.csv"
     lines = path.read_text().splitlines(keepends=True)
@@ -179,6 +183,7 @@ def test_bad_number_in_runs_csv_names_the_line(copy_of_tiny, renderer):
         study.read_runs(path)
 
 
+@pytest.mark.slow
 def test_a_second_study_in_a_folder_in_use_is_refused(copy_of_tiny, renderer):
     before = (copy_of_tiny / "runs.csv").read_bytes()
     with lock_folder(copy_of_tiny), pytest.raises(OutputError, match="another drrreg run"):
@@ -187,6 +192,7 @@ def test_a_second_study_in_a_folder_in_use_is_refused(copy_of_tiny, renderer):
     assert (copy_of_tiny / "runs.csv").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_runs_of_other_settings_are_refused(copy_of_tiny, renderer):
     other = study.StudySettings(image_size_px=96, model_faces=1500)
     with pytest.raises(ValueError, match="other settings or another mesh"):

@@ -70,6 +70,7 @@ def test_tracking_recovers_every_frame(case):
     assert case["csv"].read_text().splitlines()[0] == ",".join(COLUMNS)
 
 
+@pytest.mark.slow
 def test_soft_mask_frames(case, renderer, tmp_path):
     doc = json.loads(case["path"].read_text())
     mesh_path = case["path"].parent / doc["bones"][0]["mesh"]
@@ -105,6 +106,7 @@ def test_a_jump_beyond_the_narrow_search_falls_back_to_the_global_search(case, r
     assert rotation < TOLERANCE[0] and translation < TOLERANCE[1], (rotation, translation)
 
 
+@pytest.mark.slow
 def test_two_bones_each_with_its_own_mesh_pose_and_masks(tmp_path, renderer, humerus, decimated_file):
     meshes, truth = {}, {}
     for name, mesh in (("humerus", humerus), ("scapula", load_mesh(phantom_path("scapula")))):
@@ -139,6 +141,7 @@ def test_resume_after_interruption_gives_the_same_csv(case, renderer, tmp_path):
     assert _without_seconds(cut.read_text()) == _without_seconds(case["csv"].read_text())
 
 
+@pytest.mark.slow
 def test_missing_and_corrupt_frames_are_flagged_and_skipped(case, renderer, tmp_path, capsys):
     folder = shutil.copytree(case["path"].parent, tmp_path / "case")
     (folder / "A" / "humerus_00002.png").unlink()
