@@ -336,7 +336,7 @@ def _finite_numbers(value) -> bool:
         return all(_finite_numbers(v) for v in value)
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         try:
-            return np.isfinite(float(value))
+            return bool(np.isfinite(float(value)))
         except OverflowError:
             return False
     return True
