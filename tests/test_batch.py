@@ -24,14 +24,12 @@ from drrreg.pose import world_from_mesh
 from drrreg.synthetic import write_case, write_synthetic_sequence
 from drrreg.track import COLUMNS
 
-from conftest import decimated_file
-
 SMALL = {"search": {"rotation_deg": 5, "translation_mm": 5},
          "optimizer": {"max_evals": 60, "local_max_evals": 30, "restarts": 0}}
 
 
 @pytest.fixture(scope="module")
-def manifest(tmp_path_factory, renderer, humerus):
+def manifest(tmp_path_factory, renderer, humerus, decimated_file):
     """Two 128 px scenes and a 3-frame sequence of a 2000-face humerus, with small budgets."""
     folder = tmp_path_factory.mktemp("batch")
     mesh_path = folder / "humerus_2k.stl"
@@ -68,6 +66,7 @@ def outputs(summary):
     return out
 
 
+@pytest.mark.slow
 def test_dask_cluster_gives_the_same_results_as_the_local_pool(manifest, tmp_path, gl_platform, monkeypatch):
     from dask.distributed import LocalCluster
 
@@ -82,6 +81,7 @@ def test_dask_cluster_gives_the_same_results_as_the_local_pool(manifest, tmp_pat
     assert json.loads((tmp_path / "dask" / "batch.json").read_text())["scheduler"] == cluster.scheduler_address
 
 
+@pytest.mark.slow
 def test_cli_batch_reports_a_failed_entry_and_resumes(manifest, tmp_path, gl_platform, monkeypatch, capsys):
     monkeypatch.setenv("PYOPENGL_PLATFORM", gl_platform)
     broken = manifest.parent / "broken"
@@ -157,6 +157,7 @@ def _running(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads process states from /proc (Linux)")
 def test_local_workers_die_when_their_parent_is_killed(tmp_path):
     (tmp_path / "sleeper.py").write_text(SLEEPER)

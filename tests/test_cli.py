@@ -11,12 +11,11 @@ from drrreg.fluoroscope import biplane
 from drrreg.io.files import write_json
 from drrreg.io.scene import load_scene, scene_dict
 from drrreg.mesh import mesh_centroid
+from drrreg.phantoms import phantom_path
 from drrreg.pose import world_from_mesh
 from drrreg.synthetic import write_case
 
-from conftest import DATA
-
-MESH = DATA / "humerus_phantom.stl"
+MESH = phantom_path("humerus")
 
 
 @pytest.fixture
@@ -54,6 +53,7 @@ def test_render_writes_png_and_npy_per_view_and_kind(scene_file, tmp_path, gl_pl
     assert np.isnan(np.load(out / "A_depth.npy")[0, 0])
 
 
+@pytest.mark.slow
 def test_register_writes_result_and_overlays(case, tmp_path, gl_platform, capsys):
     out = tmp_path / "result.json"
     assert main(["register", str(case), "--out", str(out), "--overlay", str(tmp_path / "ov"), "--quiet",

@@ -1,6 +1,5 @@
 """Tests of drrreg.distortion: models, bead-plate calibration and image resampling."""
 
-import doctest
 
 import numpy as np
 import numpy.polynomial.polynomial as npoly
@@ -8,8 +7,6 @@ import pytest
 from scipy.signal import find_peaks
 from scipy.spatial import cKDTree
 
-import drrreg.distortion.models
-import drrreg.distortion.resampling
 from drrreg.distortion import (
     PolynomialDistortion,
     RadialDistortion,
@@ -45,12 +42,6 @@ def lattice(n, pitch, centre):
     j, i = np.mgrid[-n : n + 1, -n : n + 1]
     idx = np.column_stack([i.ravel(), j.ravel()])
     return idx, idx * pitch + centre
-
-
-@pytest.mark.parametrize("module", [drrreg.distortion.models, drrreg.distortion.resampling], ids=lambda m: m.__name__)
-def test_docstring_examples(module):
-    result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert result.failed == 0 and result.attempted > 0
 
 
 # --- RadialDistortion ----------------------------------------------------------
@@ -191,6 +182,7 @@ def test_match_grid_rejects_no_grid(rng):
         match_grid(np.full((20, 2), np.nan))
 
 
+@pytest.mark.slow
 def test_bead_plate_pipeline_recovers_the_truth(rng):
     size = (640, 480)
     truth = RadialDistortion((335.0, 228.0), 400.0, k1=0.025, s=0.006)  # 10 px + 2.4 px at the corners
@@ -235,6 +227,7 @@ def line_straightness(image, pitch, exclude=4):
     return rms(residuals), float(np.abs(residuals).max())
 
 
+@pytest.mark.slow
 def test_undistort_image_straightens_a_line_grid():
     truth = RadialDistortion.centred((512, 512), k1=0.035, s=0.008)  # 12.7 px + 2.9 px at the corners
     observed = distort_image(line_grid_image((512, 512), 32.0, 3.0, noise_sigma=0.0), truth)

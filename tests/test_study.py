@@ -38,6 +38,7 @@ def copy_of_tiny(tiny, tmp_path):
     return shutil.copytree(tiny[0], tmp_path / "copy")
 
 
+@pytest.mark.slow
 def test_tiny_study_writes_runs_errors_report_and_figures(tiny):
     out, result = tiny
     assert result.computed == 2 and result.skipped == 0
@@ -66,6 +67,7 @@ def test_tiny_study_writes_runs_errors_report_and_figures(tiny):
         assert (out / "figures" / name).stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_runs_record_every_attempt(tiny):
     for run in study.read_runs(tiny[0] / "runs.csv"):
         attempts = study.parse_attempts(run["attempts"])
@@ -76,6 +78,7 @@ def test_runs_record_every_attempt(tiny):
         assert np.linalg.norm(x[:3]) == pytest.approx(run["geodesic_deg"], abs=1e-3)
 
 
+@pytest.mark.slow
 def test_attempts_in_other_minima_are_tabled_and_profiled(tiny, renderer, tmp_path):
     runs = study.read_runs(tiny[0] / "runs.csv")
     assert study.minima_lines(runs) == []
@@ -99,6 +102,7 @@ def test_orthographic_depth_is_compared_with_a_uniform_draw_and_the_bounds():
     assert "50% of the runs end on a bound" in line and "gives 3.75 mm" in line  # 0.5 * 5 + 0.5 * 2.5
 
 
+@pytest.mark.slow
 def test_rerun_computes_nothing(copy_of_tiny, renderer, monkeypatch):
     before = (copy_of_tiny / "runs.csv").read_bytes()
 
@@ -113,6 +117,7 @@ def test_rerun_computes_nothing(copy_of_tiny, renderer, monkeypatch):
     assert (copy_of_tiny / "errors.csv").exists()
 
 
+@pytest.mark.slow
 def test_interrupted_study_computes_only_the_missing_runs(copy_of_tiny, renderer, monkeypatch):
     path = copy_of_tiny / "runs.csv"
     header, first, _ = path.read_text().splitlines(keepends=True)
@@ -133,6 +138,7 @@ def test_interrupted_study_computes_only_the_missing_runs(copy_of_tiny, renderer
     assert lines[2].split(",")[6] == "1"  # the seed column
 
 
+@pytest.mark.slow
 def test_cli_runs_a_tiny_study_in_two_workers(tmp_path, gl_platform, capsys):
     out = tmp_path / "cli"
     assert main(CLI_CASE + ["--size", "96", "--jobs", "2", "--out", str(out), "--platform", gl_platform]) == 0
@@ -156,6 +162,7 @@ def test_unknown_filters_exit_2_with_a_clear_message(tmp_path, gl_platform, caps
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_corrupt_runs_line_is_reported_not_a_traceback(copy_of_tiny, gl_platform, capsys):
     with open(copy_of_tiny / "runs.csv", "a") as f:
         f.write("6c8af0f6,orthographic,dual,distance,5.0,SP2,2,distance,contour_dist")  # a cut-off write
@@ -165,6 +172,7 @@ def test_corrupt_runs_line_is_reported_not_a_traceback(copy_of_tiny, gl_platform
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_bad_number_in_runs_csv_names_the_line(copy_of_tiny, renderer):
     path = copy_of_tiny / "runs.csv"
     lines = path.read_text().splitlines(keepends=True)
@@ -175,6 +183,7 @@ def test_bad_number_in_runs_csv_names_the_line(copy_of_tiny, renderer):
         study.read_runs(path)
 
 
+@pytest.mark.slow
 def test_a_second_study_in_a_folder_in_use_is_refused(copy_of_tiny, renderer):
     before = (copy_of_tiny / "runs.csv").read_bytes()
     with lock_folder(copy_of_tiny), pytest.raises(OutputError, match="another drrreg run"):
@@ -183,6 +192,7 @@ def test_a_second_study_in_a_folder_in_use_is_refused(copy_of_tiny, renderer):
     assert (copy_of_tiny / "runs.csv").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_runs_of_other_settings_are_refused(copy_of_tiny, renderer):
     other = study.StudySettings(image_size_px=96, model_faces=1500)
     with pytest.raises(ValueError, match="other settings or another mesh"):
