@@ -560,6 +560,23 @@ def _get(d: dict, key: str, where: str):
     return d[key]
 
 
+#: Keys of a fluoroscope's dictionary that hold numbers (checked finite, and named in errors).
+_NUMERIC_KEYS = ("source_to_image_mm", "pixel_spacing_mm", "image_size_px", "principal_point_px", "skew_px",
+                 "world_from_source", "world_from_detector", "projection_matrix")
+
+
+def _check_numbers(d: dict, where: str) -> None:
+    for key in _NUMERIC_KEYS:
+        if key not in d:
+            continue
+        try:
+            values = np.asarray(d[key], dtype=float)
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"{where}.{key}: must be a number or a list of numbers, got {d[key]!r:.80}") from None
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{where}.{key}: must be finite (no NaN, infinity or number beyond float range)")
+
+
 def fluoroscope_from_dict(d: dict, where: str = "fluoroscope") -> Fluoroscope:
     """Build a fluoroscope from its scene-file dictionary.
 
@@ -575,6 +592,7 @@ def fluoroscope_from_dict(d: dict, where: str = "fluoroscope") -> Fluoroscope:
     """
     if not isinstance(d, dict):
         raise ValueError(f"{where}: must be an object, got {type(d).__name__}")
+    _check_numbers(d, where)
     try:
         if "projection_matrix" in d:
             spacing = d.get("pixel_spacing_mm", 1.0)
