@@ -15,7 +15,9 @@ two geometries: ``wrist`` (the wrist's camera 1 intrinsics scaled to the image
 size, the volume at 900 mm, where the trial puts it) and ``zoomed`` (its box
 spanning about 85% of the image, the worst case); single renders and batches of
 8 poses; against the CPU reference (`volume_line_integrals`, same step) and
-the mesh path-length render of the bone's marching-cubes surface.  Wall times
+the mesh path-length render of the bone's marching-cubes surface; and (256 px)
+the largest relative error against the converged integral (step 0.05 voxel)
+where it exceeds 5% of its maximum.  Wall times
 on a loaded machine inflate with the load (printed), CPU time (all of llvmpipe's
 threads) less so.
 
@@ -187,16 +189,19 @@ def run_volumes(platform: str, quick: bool) -> list[dict]:
             batched = _time(lambda: volumes.render(fluoro, volume, batch), max(1, repeat // 4)) / len(batch)
             mesh = _time(lambda: meshes.render(fluoro, surface, pose, "path_length"), repeat)
             start = time.perf_counter()
-            reference = volume_line_integrals(volume, fluoro, pose, step_voxels=0.5)
+            volume_line_integrals(volume, fluoro, pose, step_voxels=0.5)  # the GL renders' step
             cpu_reference = time.perf_counter() - start
             image = volumes.render(fluoro, volume, pose)
+            error = float("nan")
+            if size == 256:  # against the converged integral (a tenth of the step), where it is > 5% of its max
+                converged = volume_line_integrals(volume, fluoro, pose, step_voxels=0.05)
+                significant = converged > 0.05 * converged.max()
+                error = float(np.max(np.abs(image - converged)[significant] / converged[significant]))
             rows.append({"platform": platform, "renderer": "volume", "case": case, "size_px": size,
                          "volume": "wrist radius" if real else "synthetic", "ms_single": 1e3 * single,
                          "cpu_ms_single": 1e3 * single_cpu, "ms_batched8": 1e3 * batched,
                          "cpu_reference_ms": 1e3 * cpu_reference, "mesh_path_length_ms": 1e3 * mesh,
-                         "covered": float((image > 0).mean()),
-                         "max_rel_diff_vs_reference": float(np.max(np.abs(image - reference)[reference > 0.05 * reference.max()]
-                                                                   / reference[reference > 0.05 * reference.max()]))})
+                         "covered": float((image > 0).mean()), "max_rel_error": error})
     volumes.close()
     return rows
 
@@ -204,13 +209,13 @@ def run_volumes(platform: str, quick: bool) -> list[dict]:
 def _print_volumes(rows) -> None:
     print(f"\nvolume line integrals ({rows[0]['volume']}), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     print(f"{'platform':8} {'case':7} {'px':>4} {'single ms':>9} {'cpu ms':>7} {'batch ms':>8} {'CPU ref ms':>10} "
-          f"{'ref/GL':>7} {'mesh ms':>7} {'GL/mesh':>7} {'covered':>7} {'max rel':>8}")
+          f"{'ref/GL':>7} {'mesh ms':>7} {'GL/mesh':>7} {'covered':>7} {'max err':>8}")
     for r in rows:
         best = min(r["ms_single"], r["ms_batched8"])
         print(f"{r['platform']:8} {r['case']:7} {r['size_px']:4d} {r['ms_single']:9.1f} {r['cpu_ms_single']:7.1f} "
               f"{r['ms_batched8']:8.1f} {r['cpu_reference_ms']:10.0f} {r['cpu_reference_ms'] / best:7.0f} "
               f"{r['mesh_path_length_ms']:7.2f} {best / r['mesh_path_length_ms']:7.1f} {r['covered']:7.2f} "
-              f"{r['max_rel_diff_vs_reference']:8.4f}")
+              f"{r['max_rel_error']:8.4f}")
 
 
 def main(argv=None) -> int:
