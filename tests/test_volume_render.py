@@ -208,6 +208,10 @@ def test_the_wrist_radius_ct_matches_the_reference(volume_renderer):
     fluoro = PerspectiveFluoroscope(1000.0, 1.0, (96, 96), principal_point_px=(47.5, 47.5))
     pose = world_from_mesh([30.0, 60.0, 20.0], [0.0, 0.0, 900.0], "thesis", radius.mesh_from_voxel[:3, :3] @
                            (np.array(values.shape[::-1]) - 1) / 2)
-    # Real CT's sharp bone edges need a quarter-voxel step for 0.5% (half a voxel: 0.9% at worst, 0.3% at p99).
+    # The same steps as the reference's: the same quadrature, whatever the bricks skip.
+    image = volume_renderer.render(fluoro, radius, pose)
+    _assert_matches_reference(image, volume_line_integrals(radius, fluoro, pose, step_voxels=0.5), min_coverage=0.1)
+    # Real CT's sharp bone edges need a quarter-voxel step for 0.5% of the converged integral
+    # (half a voxel: about 1% at worst, 0.3% at the 99th percentile).
     image = volume_renderer.render(fluoro, radius, pose, step_voxels=0.25)
     _assert_matches_reference(image, volume_line_integrals(radius, fluoro, pose, step_voxels=0.05), min_coverage=0.1)
