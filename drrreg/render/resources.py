@@ -116,7 +116,8 @@ def occupied_boxes(values: np.ndarray, brick_voxels: int) -> tuple[np.ndarray, n
     (each with its voxels' half-voxel surroundings); a brick is needed when a
     voxel in it or next to it (which interpolation reads) is not 0.  Each row
     of bricks along ``i`` gives one box, from its first to its last needed
-    brick: few boxes to draw, tight along ``j`` and ``k``.
+    brick, and neighbouring rows along ``j`` with the same span are one box:
+    few boxes to draw, tight along ``j`` and ``k``.
 
     Returns
     -------
@@ -131,13 +132,21 @@ def occupied_boxes(values: np.ndarray, brick_voxels: int) -> tuple[np.ndarray, n
     padded = np.zeros(bricks * b, bool)
     padded[:shape[0], :shape[1], :shape[2]] = needed
     kept = padded.reshape(bricks[0], b, bricks[1], b, bricks[2], b).any(axis=(1, 3, 5))  # [kb, jb, ib]
-    rows = kept.any(axis=2)
-    kb, jb = np.nonzero(rows)
+    kb, jb = np.nonzero(kept.any(axis=2))
+    if not len(kb):
+        return np.zeros((0, 3)), np.zeros((0, 3))
     first = kept[kb, jb].argmax(axis=1)
     last = kept.shape[2] - 1 - kept[kb, jb, ::-1].argmax(axis=1)
+    # Neighbouring rows (along j) spanning the same bricks along i make one box.
+    order = np.lexsort((jb, last, first, kb))
+    kb, jb, first, last = kb[order], jb[order], first[order], last[order]
+    starts = np.ones(len(kb), bool)
+    starts[1:] = (kb[1:] != kb[:-1]) | (first[1:] != first[:-1]) | (last[1:] != last[:-1]) | (jb[1:] != jb[:-1] + 1)
+    begin = np.flatnonzero(starts)
+    end = np.append(begin[1:], len(kb)) - 1
     size = shape[::-1]
-    lo = np.column_stack([first, jb, kb]) * b
-    hi = np.minimum(np.column_stack([last, jb, kb]) * b + b, size)
+    lo = np.column_stack([first[begin], jb[begin], kb[begin]]) * b
+    hi = np.minimum(np.column_stack([last[begin], jb[end], kb[begin]]) * b + b, size)
     return lo / size, hi / size
 
 
