@@ -170,8 +170,11 @@ def test_voxels_upload_once_per_content(volume_renderer):
     same = Volume(volume.attenuation_per_mm.copy(), volume.mesh_from_voxel)  # equal content, another array
     np.testing.assert_array_equal(volume_renderer.render(fluoro, same, np.eye(4)), first)
     assert resources.cached_models == before
-    volume.attenuation_per_mm[...] *= 2.0  # a writable array edited in place uploads again
-    np.testing.assert_allclose(volume_renderer.render(fluoro, volume, np.eye(4)), 2 * first, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="read-only"):  # content cannot change under the cache
+        volume.attenuation_per_mm[...] *= 2.0
+    double = Volume(2 * volume.attenuation_per_mm, volume.mesh_from_voxel)  # new content uploads anew
+    np.testing.assert_allclose(volume_renderer.render(fluoro, double, np.eye(4)), 2 * first, rtol=1e-5, atol=1e-7)
+    assert resources.cached_models == before + 1
 
 
 def test_empty_and_out_of_view_volumes_render_blank(volume_renderer):
@@ -188,10 +191,8 @@ def test_bad_input_gives_clear_errors(volume_renderer):
     for z_mm in (2.0, -20.0):  # across the source plane, and wholly behind it
         with pytest.raises(GeometryError, match="behind the X-ray source"):
             volume_renderer.render(fluoro, volume, fluoro.world_from_source @ rigid(np.eye(3), [0, 0, z_mm]))
-    with pytest.raises(InputError, match="float32"):
-        volume_renderer.render(fluoro, Volume(np.ones((4, 4)), np.eye(4)), np.eye(4))
-    with pytest.raises(InputError, match="invertible"):
-        volume_renderer.render(fluoro, Volume(np.ones((4, 4, 4), np.float32), np.diag([1.0, 0.0, 1.0, 1.0])), np.eye(4))
+    with pytest.raises(InputError, match="must be a drrreg.volume.Volume"):
+        volume_renderer.render(fluoro, [volume, np.ones((4, 4, 4), np.float32)], np.stack([np.eye(4)] * 2))
     with pytest.raises(InputError, match="unknown volume render kind"):
         volume_renderer.render(fluoro, volume, np.eye(4), "depth")
     with pytest.raises(ValueError, match="shape"):

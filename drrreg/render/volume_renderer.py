@@ -45,6 +45,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import GeometryError, InputError
+from ..volume import Volume
 from .intensity import beer_lambert
 from .resources import GLResources
 from .views import clip_from_camera, pose_batch, view_list
@@ -71,20 +72,10 @@ def texture_from_voxel(shape) -> np.ndarray:
 
 
 def _check_volume(volume, index: int):
-    values = getattr(volume, "attenuation_per_mm", None)
-    mesh_from_voxel = getattr(volume, "mesh_from_voxel", None)
-    where = f"volumes[{index}]" + (f" ({volume.name})" if getattr(volume, "name", None) else "")
-    if values is None or mesh_from_voxel is None:
-        raise InputError(f"{where} must be a drrreg.volume.Volume (attenuation_per_mm and mesh_from_voxel)")
-    values = np.asarray(values)
-    if values.ndim != 3 or min(values.shape) < 1 or values.dtype != np.float32:
-        raise InputError(f"{where}: attenuation_per_mm must be a 3D float32 array [k, j, i], got "
-                         f"{values.dtype} of shape {values.shape}")
-    M = np.asarray(mesh_from_voxel, dtype=float)
-    if M.shape != (4, 4) or not np.all(np.isfinite(M)) or np.any(M[3] != (0, 0, 0, 1)) or \
-            abs(np.linalg.det(M[:3, :3])) < 1e-12:
-        raise InputError(f"{where}: mesh_from_voxel must be a finite, invertible 4x4 affine map (last row 0 0 0 1)")
-    return values, M
+    """The (voxels, mesh_from_voxel) of a `Volume` (which validated them when it was made)."""
+    if not isinstance(volume, Volume):
+        raise InputError(f"volumes[{index}] must be a drrreg.volume.Volume, got {type(volume).__name__}")
+    return volume.attenuation_per_mm, volume.mesh_from_voxel
 
 
 class VolumeRenderer:
@@ -164,7 +155,7 @@ class VolumeRenderer:
         if not (np.isfinite(step_voxels) and 0 < step_voxels <= 1):
             raise InputError(f"step_voxels must be in (0, 1], got {step_voxels!r}")
         views, single_view = view_list(fluoroscope)
-        volume_list = [volumes] if hasattr(volumes, "attenuation_per_mm") else list(volumes)
+        volume_list = [volumes] if isinstance(volumes, Volume) else list(volumes)
         if not volume_list:
             raise InputError("no volume to render")
         checked = [_check_volume(v, i) for i, v in enumerate(volume_list)]
