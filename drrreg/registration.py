@@ -23,6 +23,7 @@ next seed, up to ``restarts`` times, and the best result is kept.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -50,8 +51,10 @@ from .render.drr import DRRRenderer
 from .targets import RoiSpec, make_target
 from .uncertainty import covariance_from_hessian, covariance_from_residuals, hessian, pose_standard_errors
 
+_log = logging.getLogger(__name__)
+
 __all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "register_bones",
-           "pose_from_x", "points_jacobian", "projection_roi", "beam_directions",
+           "pose_from_x", "points_jacobian", "projection_roi", "beam_directions", "fit_quality",
            "pyramid_levels", "settings_from_options", "targets_from_scene"]
 
 
@@ -450,6 +453,9 @@ class RegistrationResult:
     standard_errors : dict
         `drrreg.uncertainty.pose_standard_errors` of it: rotation about the
         bone's own axes and each beam, translation along and across each beam.
+    quality : dict
+        `fit_quality`: ``flag`` ("good", "poor" or "failed"), ``reason`` and
+        per view the fit in plain units.
     """
 
     world_from_mesh: np.ndarray
@@ -469,6 +475,7 @@ class RegistrationResult:
     sid_profiles: dict = field(default_factory=dict)
     covariance: np.ndarray | None = None
     standard_errors: dict = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
@@ -485,6 +492,7 @@ class RegistrationResult:
             **({"sid_mm": self.sid_mm, "sid_profiles": self.sid_profiles} if self.sid_mm else {}),
             **({"covariance": np.asarray(self.covariance).tolist(), "standard_errors": self.standard_errors}
                if self.covariance is not None else {}),
+            "quality": self.quality,
             "stages": self.stages,
             "history": np.asarray(self.history).tolist(),
         }
@@ -670,13 +678,89 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
     covariance = _covariance(refine[1], x, value) if settings.uncertainty else None
     errors = ({} if covariance is None else
               pose_standard_errors(covariance, pose, beam_directions(fitted, pose[:3, :3] @ pivot + pose[:3, 3])))
+    on_bound = bool(np.any(np.abs(np.asarray(x)[:6]) >= 0.999 * settings.bounds))
+    quality = fit_quality(terms, targets, fitted, pose[:3, :3] @ pivot + pose[:3, 3], on_bound,
+                          settings.objective_options)
+    _warn(quality, errors, attempt, fitted)
     return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
                               sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
                               np.asarray(history), attempt, attempts,
                               sid_mm={n: fitted[n].source_to_image_mm for n in sid_views},
                               sid_profiles={n: _sid_profile(refine[1], x, 6 + i, lower, upper)
                                             for i, n in enumerate(sid_views)},
-                              covariance=covariance, standard_errors=errors)
+                              covariance=covariance, standard_errors=errors, quality=quality)
+
+
+#: Fit-quality thresholds: RMS outline distance (px) and correlation (1 - loss) of a good and of a poor fit.
+GOOD_RMS_PX, POOR_RMS_PX = 1.0, 3.0
+GOOD_CORRELATION, POOR_CORRELATION = 0.5, 0.2
+#: A single-plane depth standard error above this (mm) is warned about.
+DEPTH_WARNING_MM = 1.0
+
+
+def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_bound: bool = False,
+                options: dict | None = None) -> dict:
+    """How well a registration's renders fit each view, in plain units, and a flag with its reason.
+
+    Per view: ``rms_px`` and ``rms_mm`` (at the bone) of the outline distance
+    for ``contour_distance`` / ``distance`` terms, ``iou`` for the overlap
+    terms, ``correlation`` (1 - loss) for ``ncc``, ``gradient_correlation``
+    and ``local_ncc``.  The flag is "failed" when the pose ended on the
+    search box's bound or a view shows a penalty (the bone left the view),
+    "poor" when a view's RMS exceeds `GOOD_RMS_PX` or its correlation is
+    below `GOOD_CORRELATION`, else "good" (beyond `POOR_RMS_PX` /
+    `POOR_CORRELATION`: "failed").
+    """
+    views = {name: {} for name in fluoroscopes}
+    flag, reasons = "good", []
+
+    def worse(new: str, why: str) -> None:
+        nonlocal flag
+        order = ("good", "poor", "failed")
+        if order.index(new) > order.index(flag):
+            flag = new
+        reasons.append(why)
+
+    for term, per_view in terms.items():
+        for view, value in per_view.items():
+            f, objective = fluoroscopes[view], obj.OBJECTIVES[term]
+            bound = objective.bound(targets[view], **{**objective.options, **(options or {}).get(term, {})})
+            if value >= obj.PENALTY_OFFSET * bound:
+                worse("failed", f"view {view}: the bone leaves the view or its render is empty ({term} = {value:.3g})")
+                continue
+            if term in ("contour_distance", "distance"):
+                rms = math.sqrt(max(value, 0.0))
+                mm_per_px = 1.0 / float(np.mean(np.linalg.svd(pixel_jacobian(f, np.asarray(pivot_world)[None])[0],
+                                                              compute_uv=False)))
+                views[view].update(rms_px=rms, rms_mm=rms * mm_per_px)
+                if rms > GOOD_RMS_PX:
+                    worse("poor" if rms <= POOR_RMS_PX else "failed",
+                          f"view {view}: RMS outline distance {rms:.2f} px ({rms * mm_per_px:.2f} mm at the bone)")
+            elif term in ("iou", "contour_iou"):
+                views[view]["iou"] = 1.0 - value
+            elif term in ("ncc", "gradient_correlation", "local_ncc"):
+                corr = 1.0 - value
+                views[view][f"{term}_correlation"] = corr
+                if corr < GOOD_CORRELATION:
+                    worse("poor" if corr >= POOR_CORRELATION else "failed",
+                          f"view {view}: {term} correlation {corr:.2f} only")
+    if on_bound:
+        worse("failed", "the pose ended on the search box's bound: widen the search or check the initial pose "
+                        "(mesh units, fluoroscope geometry)")
+    return {"flag": flag, "reason": "; ".join(reasons) or "every view fits", "views": views}
+
+
+def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> None:
+    """Say, through logging, what a result's reader must know (and what to do about it)."""
+    if quality["flag"] != "good":
+        _log.warning("fit %s: %s", quality["flag"], quality["reason"])
+    if restarts:
+        _log.info("the global search was restarted %d time(s): the first fit was poor", restarts)
+    if len(fluoroscopes) == 1 and errors:
+        (view,) = errors["views"].values()
+        if view["translation_along_beam_mm"] > DEPTH_WARNING_MM:
+            _log.warning("single plane: the depth along the beam is weakly determined (standard error %.3g mm); "
+                         "add a second view or trust the in-plane pose only", view["translation_along_beam_mm"])
 
 
 #: Finite-difference steps of the Hessian: rotation deg, translation mm, SID mm.

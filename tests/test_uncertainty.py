@@ -57,3 +57,27 @@ def test_pose_standard_errors_rotate_into_bone_and_beam_frames():
     assert se["views"]["B"]["translation_along_beam_mm"] == pytest.approx(0.1)
     assert se["views"]["B"]["translation_across_beam_mm"] == pytest.approx(10.0)
     assert se["views"]["B"]["rotation_about_beam_deg"] == pytest.approx(2.0)
+
+
+def test_fit_quality_flags_in_plain_units():
+    from drrreg.fluoroscope import single_plane
+    from drrreg.registration import fit_quality
+    from drrreg.targets import make_target
+
+    view = single_plane(source_to_image_mm=1000.0, source_to_isocentre_mm=500.0, pixel_spacing_mm=0.5,
+                        image_size_px=(64, 64))
+    mask = np.zeros((64, 64), bool)
+    mask[20:40, 24:44] = True
+    targets = {name: make_target((64, 64), mask=mask) for name in view}
+    name = next(iter(view))
+    pivot = view[name].source_position_mm + 500.0 * view[name].world_from_source[:3, 2]  # on the central ray
+    good = fit_quality({"contour_distance": {name: 0.25}}, targets, view, pivot)
+    assert good["flag"] == "good"
+    assert good["views"][name]["rms_px"] == pytest.approx(0.5)
+    assert good["views"][name]["rms_mm"] == pytest.approx(0.5 * 0.5 / 2.0)  # 0.5 mm pixels, magnification 2
+    assert fit_quality({"contour_distance": {name: 4.0}}, targets, view, pivot)["flag"] == "poor"
+    assert fit_quality({"contour_distance": {name: 16.0}}, targets, view, pivot)["flag"] == "failed"
+    left = fit_quality({"contour_distance": {name: 2.5 * (64 ** 2 + 64 ** 2)}}, targets, view, pivot)
+    assert left["flag"] == "failed" and "leaves the view" in left["reason"]
+    bound = fit_quality({"contour_distance": {name: 0.25}}, targets, view, pivot, on_bound=True)
+    assert bound["flag"] == "failed" and "bound" in bound["reason"]
