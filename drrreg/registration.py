@@ -224,6 +224,16 @@ def settings_from_options(options: dict, where: str = "settings", **overrides) -
         raise InputError(f"{where}: {exc}") from None
 
 
+def _shifted(mask: np.ndarray, du: int, dv: int) -> np.ndarray:
+    """`mask` moved by whole pixels (du columns right, dv rows down), False where it enters."""
+    out = np.zeros_like(mask)
+    h, w = mask.shape
+    if abs(du) < w and abs(dv) < h:
+        out[max(dv, 0):h + min(dv, 0), max(du, 0):w + min(du, 0)] = mask[max(-dv, 0):h - max(dv, 0),
+                                                                           max(-du, 0):w - max(du, 0)]
+    return out
+
+
 def pose_from_x(x, initial_world_from_mesh, pivot_mm) -> np.ndarray:
     """``world_from_mesh`` of search coordinates ``x = (rotvec deg, translation mm)``."""
     x = np.asarray(x, dtype=float)
@@ -283,10 +293,13 @@ class Problem:
         Views whose SID offsets (mm) follow the pose in x: ``x[6 + i]`` for ``sid_views[i]``.
     fixed : sequence of (BoneModel, (4, 4) world_from_mesh)
         Other bones drawn into the ``path_length`` render (the DRR) at fixed poses.
+    follow_roi : sequence of str
+        Views whose ROI moves with the bone: shifted by the whole pixels its
+        pivot's projection moved from the initial pose (otherwise fixed).
     """
 
     def __init__(self, renderer, model, fluoroscopes, targets, weights, initial_world_from_mesh, pivot_mm,
-                 options=None, antialias=False, sid_views=(), fixed=()):
+                 options=None, antialias=False, sid_views=(), fixed=(), follow_roi=()):
         model = model if isinstance(model, BoneModel) else BoneModel(mesh=model)
         self.renderer, self.model, self.fluoroscopes, self.targets = renderer, model, fluoroscopes, targets
         self.weights, self.options = weights, options or {}
@@ -296,6 +309,9 @@ class Problem:
         self._coverage_kind = "coverage" if antialias else "silhouette"
         self._contour = contour_model(model.mesh) if {"contour", "outline"} & set(self.kinds) else None
         self._drr = DRRRenderer(renderer) if "path_length" in self.kinds else None
+        self.follow_roi = tuple(v for v in follow_roi if targets[v].roi is not None)
+        self._pivot_px = {v: self._pivot_projection(initial_world_from_mesh, fluoroscopes[v]) for v in self.follow_roi}
+        self._followed = {}
         sizes = {f.image_size_px for f in fluoroscopes.values()}
         # Views of one size render in one call (tiles of one framebuffer).
         self._groups = [list(fluoroscopes)] if len(sizes) == 1 else [[n] for n in fluoroscopes]
@@ -397,8 +413,33 @@ class Problem:
             jacobians.append(math.sqrt(weight) * jac)
         return np.concatenate(fs), np.concatenate(jacobians)
 
+    def _pivot_projection(self, world_from_mesh, fluoroscope) -> np.ndarray:
+        T = np.asarray(world_from_mesh, dtype=float)
+        return fluoroscope.project((T[:3, :3] @ self.pivot + T[:3, 3])[None])[0]
+
+    def targets_at(self, world_from_mesh, fluoroscopes=None) -> dict:
+        """The targets, their ROIs moved with the bone in the `follow_roi` views."""
+        if not self.follow_roi:
+            return self.targets
+        fluoroscopes = fluoroscopes or self.fluoroscopes
+        targets = dict(self.targets)
+        for view in self.follow_roi:
+            moved = self._pivot_projection(world_from_mesh, fluoroscopes[view]) - self._pivot_px[view]
+            du, dv = (int(round(d)) for d in np.nan_to_num(moved))
+            key = (view, du, dv)
+            if key not in self._followed:
+                if len(self._followed) > 256:  # a search visits a few dozen shifts; keep memory bounded
+                    self._followed.clear()
+                base = self.targets[view]
+                roi = _shifted(base.roi, du, dv)
+                # a region pushed out of the image keeps the last one: the objective's own penalty takes over
+                self._followed[key] = base.with_roi(roi) if (du, dv) != (0, 0) and roi.any() else base
+            targets[view] = self._followed[key]
+        return targets
+
     def terms(self, world_from_mesh, fluoroscopes=None) -> tuple[float, dict]:
-        return obj.evaluate(self.weights, self.targets, self.renders(world_from_mesh, fluoroscopes), self.options)
+        return obj.evaluate(self.weights, self.targets_at(world_from_mesh, fluoroscopes),
+                            self.renders(world_from_mesh, fluoroscopes), self.options)
 
     def __call__(self, x) -> float:
         self.evaluations += 1
@@ -518,7 +559,7 @@ def pyramid_levels(fluoroscopes, coarse_size_px: int) -> list[int]:
 
 def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, pivot_mm=None,
              settings: RegistrationSettings | None = None, renderer=None, progress=None,
-             start_x=None, fixed=()) -> RegistrationResult:
+             start_x=None, fixed=(), follow_roi=()) -> RegistrationResult:
     """Find the pose of a bone whose renders best match `targets`.
 
     Parameters
@@ -546,6 +587,8 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
     fixed : sequence of (BoneModel, (4, 4) array_like)
         Other bones drawn into the DRR at fixed poses (their overlap with the
         bone is then explained, not noise).
+    follow_roi : sequence of str
+        Views whose ROI moves with the bone (see `Problem`).
 
     Returns
     -------
@@ -573,13 +616,13 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
 
         renderer = Renderer()
     try:
-        first = _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed)
+        first = _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed, follow_roi)
         if settings.second_stage_range is None:
             return first
         deg, mm = settings.second_stage_range
         wider = replace(settings, rotation_range_deg=deg, translation_range_mm=mm, second_stage_range=None)
         second = _register(model, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer, progress,
-                           np.zeros(6), fixed)
+                           np.zeros(6), fixed, follow_roi)
         best = second if second.objective < first.objective else first
         return replace(best, evaluations=first.evaluations + second.evaluations,
                        seconds=first.seconds + second.seconds,
@@ -590,7 +633,7 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
             renderer.close()
 
 
-def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed):
+def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed, follow_roi):
     start = time.perf_counter()
     levels = pyramid_levels(fluoroscopes, settings.coarse_size_px)
     light = model
@@ -607,7 +650,7 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
 
     def problem(level, weights):
         return Problem(renderer, light if level > 1 else model, views[level], pyramid[level], weights, T0, pivot,
-                       settings.objective_options, settings.antialias, sid_views, fixed)
+                       settings.objective_options, settings.antialias, sid_views, fixed, follow_roi)
 
     search = problem(levels[0], settings.objective)
     refine = {f: problem(f, settings.refine_objective) for f in levels}
@@ -907,8 +950,9 @@ def register_bones(scene, renderer=None, progress=None, **overrides) -> dict:
                                          "need a mask or contour, or use the intensity objectives ('ncc', "
                                          "'gradient_correlation', 'local_ncc', 'mutual_information')")
                 fixed = [(b.model, poses[b.name]) for b in scene.bones if b is not bone]
+                follow = [n for n, v in scene.views.items() if isinstance(v.roi, RoiSpec) and v.roi.follow]
                 result = register(bone.model, scene.fluoroscopes, targets, poses[bone.name], bone.pivot_mm,
-                                  settings, renderer, progress, fixed=fixed)
+                                  settings, renderer, progress, fixed=fixed, follow_roi=follow)
                 poses[bone.name] = result.world_from_mesh
                 results[bone.name] = result
         return results

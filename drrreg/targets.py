@@ -177,6 +177,7 @@ class ViewTarget:
     roi: np.ndarray | None
     polarity: str
     open_sides: frozenset
+    usable: np.ndarray | None = field(default=None, repr=False)  # pixels not excluded (None: all)
     support: tuple | None = field(default=None, repr=False)
     intensity: IntensitySamples | None = field(default=None, repr=False)
 
@@ -226,11 +227,20 @@ class ViewTarget:
         cov = None if self.coverage is None else F.downsample_image(self.coverage, f)
         contours = [F.downsample_points(c, f) for c in self.contours]
         image = None if self.image is None else F.downsample_image(self.image, f)
-        roi = None
-        if self.roi is not None:
-            frac = F.downsample_image(self.roi, f)
-            roi = frac >= 0.5 if np.any(frac >= 0.5) else frac > 0
-        return _build(size, cov, None, contours, image, roi, self.polarity, set(self.open_sides) | _touched_sides(cov))
+        roi = None if self.roi is None else _downsampled_mask(self.roi, f)
+        usable = None if self.usable is None else _downsampled_mask(self.usable, f)
+        return _build(size, cov, None, contours, image, roi, self.polarity, set(self.open_sides) | _touched_sides(cov),
+                      usable)
+
+    def with_roi(self, roi: np.ndarray) -> "ViewTarget":
+        """The target with another ROI (a bool mask), still without the pixels excluded when it was made."""
+        roi = _roi_mask(roi, self.image_size_px)
+        if self.usable is not None:
+            roi = roi & self.usable
+        if not roi.any():
+            raise ValueError("the ROI is empty (after exclusions): nothing to compare")
+        return _build(self.image_size_px, self.coverage, self.mask, list(self.contours) or None, self.image, roi,
+                      self.polarity, self.open_sides, self.usable)
 
 
 def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, polarity: str = "dark",
@@ -317,14 +327,14 @@ def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, po
             raise ValueError("image contains NaN or infinite values")
     roi_mask = _roi_mask(roi, size)
     excluded = None if exclude is None else check_image(exclude, size, "exclusion mask").astype(bool)
-    if excluded is not None:
-        roi_mask = ~excluded if roi_mask is None else roi_mask & ~excluded
+    usable = None if excluded is None else ~excluded
     if preparation is not None:
         if img is None:
             raise ValueError("a preparation needs a grey image")
-        img, valid = prepare_image(img, preparation, excluded)
+        img, usable = prepare_image(img, preparation, excluded)
         polarity = "bright"
-        roi_mask = valid if roi_mask is None else roi_mask & valid
+    if usable is not None:
+        roi_mask = usable if roi_mask is None else roi_mask & usable
     if roi_mask is not None and not roi_mask.any():
         raise ValueError("the ROI is empty (after exclusions): nothing to compare")
     if open_sides is None:
@@ -334,10 +344,16 @@ def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, po
         sides = {open_sides} if isinstance(open_sides, str) else set(open_sides)
         if not sides <= set(SIDES):
             raise ValueError(f"open_sides must be among {SIDES}, got {sorted(sides - set(SIDES))}")
-    return _build(size, cov, bin_mask, pieces, img, roi_mask, polarity, sides)
+    return _build(size, cov, bin_mask, pieces, img, roi_mask, polarity, sides, usable)
 
 
-def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides) -> ViewTarget:
+def _downsampled_mask(mask: np.ndarray, factor: int) -> np.ndarray:
+    """A mask at a coarser level: the coarse pixels at least half inside it (or any part, if none is)."""
+    frac = F.downsample_image(mask, factor)
+    return frac >= 0.5 if np.any(frac >= 0.5) else frac > 0
+
+
+def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides, usable=None) -> ViewTarget:
     w, h = size
     contours, outline, tree, outline_1px, area_px, inert, support = (), np.zeros((0, 2)), None, np.zeros((0, 2)), 0.0, None, None
     if cov is not None:
@@ -368,7 +384,7 @@ def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides) -> ViewTarget
     return ViewTarget(
         image_size_px=size, coverage=cov, mask=bin_mask, contours=contours, outline=outline, tree=tree,
         outline_1px=outline_1px, area_px=area_px, inertia=inert, image=img, roi=roi, polarity=polarity,
-        open_sides=frozenset(sides), support=support, intensity=intensity)
+        open_sides=frozenset(sides), usable=usable, support=support, intensity=intensity)
 
 
 # --------------------------------------------------------------------------

@@ -101,3 +101,29 @@ def test_register_a_volume_bone_with_the_other_in_the_drr(case, tmp_path):
     assert np.linalg.norm((found - truth)[:3, :3] @ pivot + (found - truth)[:3, 3]) < 0.5
     errors = result["standard_errors"]
     assert len(errors["rotation_bone_deg"]) == 3 and set(errors["views"]) == {"A", "B"}
+
+
+def test_a_following_roi_moves_with_the_bone_and_registers(case, tmp_path):
+    from drrreg.registration import Problem, register_bones, targets_from_scene
+    from drrreg.render import Renderer
+
+    folder, _, _, truth, _, start, pivot = case
+    doc = json.loads((folder / "scene.json").read_text())
+    for view in doc["views"]:
+        view["roi"] = {"margin_mm": 8, "follow": True}
+    (folder / "follow.json").write_text(json.dumps(doc))
+    scene = load_scene(folder / "follow.json")
+    with Renderer() as renderer:
+        bone = scene.bones[0]
+        targets = targets_from_scene(scene, "dark", renderer, bone)
+        problem = Problem(renderer, bone.model, scene.fluoroscopes, targets, {"gradient_correlation": 1.0},
+                          bone.initial_world_from_mesh, bone.pivot_mm, follow_roi=list(scene.views))
+        moved = world_from_mesh([0, 0, 0], [1.0, 0.0, 2.0], "rotvec") @ bone.initial_world_from_mesh
+        for name, f in scene.fluoroscopes.items():
+            shift = np.round(problem._pivot_projection(moved, f) - problem._pivot_projection(start, f)).astype(int)
+            assert np.any(shift)
+            rows, cols = np.nonzero(problem.targets_at(moved)[name].roi)
+            rows0, cols0 = np.nonzero(targets[name].roi)
+            assert (cols.mean() - cols0.mean(), rows.mean() - rows0.mean()) == pytest.approx(tuple(shift), abs=0.6)
+        (result,) = register_bones(scene, renderer).values()
+    assert geodesic_angle_deg(result.world_from_mesh, truth) < 0.5
