@@ -194,7 +194,8 @@ def cmd_register(args) -> int:
         label = "" if len(results) == 1 else f"{name}: "
         print(f"{label}pose ({result.convention}): rotation [{rot}] deg, translation [{tra}] mm; objective "
               f"{result.objective:.4g} after {result.evaluations} evaluations in {result.seconds:.1f} s"
-              f"{_standard_errors_text(result)}")
+              f"{'' if not result.restarts else f' ({result.restarts} restart(s))'}; fit {result.quality['flag']}"
+              f" ({result.quality['reason']}){_standard_errors_text(result)}")
     print(f"-> {args.out}")
     return 0
 
