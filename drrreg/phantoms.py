@@ -40,6 +40,8 @@ the defaults; `load_phantom` reads them (and falls back to generating).
 
 from __future__ import annotations
 
+import importlib.resources
+import os
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +62,8 @@ __all__ = [
 ]
 
 #: Folder of the committed phantom STL files (in a source checkout).
-DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+#: The bundled data (package data: the phantoms, the reference study's tables); ``data/`` in the repository.
+DATA_DIR = Path(os.fspath(importlib.resources.files("drrreg") / "data"))
 
 #: Default face counts.
 HUMERUS_FACES = 30000

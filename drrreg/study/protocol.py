@@ -43,6 +43,7 @@ import numpy as np
 from ..errors import InputError
 from ..fluoroscope import biplane, orthographic_views, single_plane
 from ..mesh import levels_of_detail, load_mesh, mesh_centroid
+from ..phantoms import DATA_DIR
 from ..pose import geodesic_angle_deg, world_from_mesh
 from ..registration import RegistrationSettings, register
 from ..targets import make_target
@@ -70,7 +71,6 @@ __all__ = [
     "run_case",
 ]
 
-DATA_DIR = Path(__file__).resolve().parent.parent.parent / "data"
 DEFAULT_MESH = DATA_DIR / "humerus_phantom.stl"
 THESIS_POSES = DATA_DIR / "thesis_poses.csv"
 THESIS_ERRORS = DATA_DIR / "thesis_errors.csv"
