@@ -22,15 +22,13 @@ and keeps it for its life:
   (a shared file system), since they read the inputs and write the outputs
   themselves.
 
-`lock_folder` keeps a second run (of either) out of an output folder while one
+`drrreg.io.files.lock_folder` keeps a second run (of either) out of an output folder while one
 writes into it.
 """
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
-import fcntl
 import os
 import pickle
 import signal
@@ -44,13 +42,13 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from .errors import InputError, OutputError
-from .io.files import write_json
+from .io.files import lock_folder, write_json
 from .io.manifest import Job, read_manifest
 from .io.scene import load_scene
 from .registration import register_scene
 from .track import FLAGS, load_sequence, track
 
-__all__ = ["run_jobs", "run_job", "run_batch", "lock_folder"]
+__all__ = ["run_jobs", "run_job", "run_batch"]
 
 _LOCAL = threading.local()
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -178,41 +176,6 @@ def run_jobs(task, jobs, setup, setup_args: tuple = (), scheduler: str = "local"
     if scheduler == "inline":
         return _inline(task, jobs, setup(*setup_args) if state is None else state)
     return _dask(task, jobs, setup, setup_args, scheduler)
-
-
-@contextlib.contextmanager
-def lock_folder(folder):
-    """Hold an exclusive lock on an output folder (created) while a run writes into it.
-
-    The lock ends with the process, however it ends: a killed run leaves none.
-
-    Raises
-    ------
-    drrreg.errors.OutputError
-        If another run holds the folder.
-
-    Examples
-    --------
-    >>> import tempfile
-    >>> with lock_folder(tempfile.mkdtemp()) as folder:  # doctest: +ELLIPSIS
-    ...     with lock_folder(folder):
-    ...         pass
-    Traceback (most recent call last):
-    ...
-    drrreg.errors.OutputError: ...: another drrreg run is writing into this folder; ...
-    """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    fd = os.open(folder, os.O_RDONLY)  # not inherited by the workers
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise OutputError(f"{folder}: another drrreg run is writing into this folder; wait for it to end or "
-                              "choose another output folder") from None
-        yield folder
-    finally:
-        os.close(fd)
 
 
 def _renderer(platform: str | None):

@@ -35,6 +35,7 @@ the prediction), so it writes the same poses as an uninterrupted run.
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import sys
 import time
@@ -43,11 +44,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .io.files import append_text, write_text
+from .io.files import append_text, lock_file, write_text
 from .io.images import read_mask, read_target_file
 from .io.scene import SceneError
 from .io.sequence import Bone, read_sequence
 from .registration import settings_from_options
+
+_log = logging.getLogger(__name__)
 
 __all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "FLAGS", "TrackingSettings", "Sequence", "TrackResult",
            "load_sequence", "predict_pose", "track", "read_poses", "write_poses", "smooth_poses",
@@ -417,9 +420,15 @@ def track(sequence: Sequence, out_csv, renderer, progress=None) -> TrackResult:
     ValueError
         If `out_csv` is not a track CSV of this sequence (other columns,
         bones or frames).
+    drrreg.errors.OutputError
+        If another run is writing `out_csv` (`drrreg.io.files.lock_file`).
     """
+    with lock_file(out_csv) as out:
+        return _track(sequence, out, renderer, progress)
+
+
+def _track(sequence: Sequence, out: Path, renderer, progress) -> TrackResult:
     start = time.perf_counter()
-    out = Path(out_csv)
     rows = sorted(_resume(out, sequence), key=lambda r: r["frame"])
     history = {b.name: [] for b in sequence.bones}
     for row in rows:
@@ -514,11 +523,18 @@ def _resume(out: Path, sequence: Sequence) -> list[dict]:
     if foreign:
         raise ValueError(f"{out} holds bones or frames that {sequence.path} does not have ({foreign[:5]}): it "
                          "belongs to another sequence; use another --out file, or delete it to start again")
-    by_frame = {}
+    by_frame, duplicates = {}, 0
     for row, line in zip(rows, lines):
-        by_frame.setdefault(row["frame"], []).append((row, line))
+        entries = by_frame.setdefault(row["frame"], [])
+        if any(r["bone"] == row["bone"] for r, _ in entries):
+            duplicates += 1  # an earlier run's row of the same frame and bone is kept
+            continue
+        entries.append((row, line))
+    if duplicates:
+        _log.warning("%s: %d duplicated row(s) (the same frame and bone twice) dropped; the first of each is kept",
+                     out, duplicates)
     complete = {f: entries for f, entries in by_frame.items() if {r["bone"] for r, _ in entries} == names}
-    if partial or len(complete) < len(by_frame):
+    if partial or duplicates or len(complete) < len(by_frame):
         kept = [line for entries in complete.values() for _, line in entries]
         write_text(out, ",".join(COLUMNS) + "\n" + "".join(line + "\n" for line in kept))
     return [row for entries in complete.values() for row, _ in entries]

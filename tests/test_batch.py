@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import drrreg
-from drrreg.batch import lock_folder, run_batch, run_jobs
+from drrreg.batch import run_batch, run_jobs
+from drrreg.io.files import lock_folder
 from drrreg.cli import main
 from drrreg.errors import OutputError
 from drrreg.fluoroscope import biplane

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drrreg import study
-from drrreg.batch import lock_folder
+from drrreg.io.files import lock_folder
 from drrreg.cli import main
 from drrreg.errors import OutputError
 from drrreg.pose import angles_from_rotation, rotation_from_angles

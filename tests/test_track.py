@@ -241,3 +241,20 @@ def test_bad_sequence_files_name_the_key(case, tmp_path, change, fragment):
     with pytest.raises(SceneError, match="bad.json") as info:
         load_sequence(path)
     assert fragment in str(info.value)
+
+
+def test_a_second_writer_is_refused_and_resume_drops_duplicated_rows(case, renderer, tmp_path, caplog):
+    from drrreg.errors import OutputError
+    from drrreg.io.files import lock_file
+
+    out = tmp_path / "poses.csv"
+    with lock_file(out), pytest.raises(OutputError, match="another drrreg run is writing"):
+        track(load_sequence(case["path"]), out, renderer)
+    assert not out.exists()  # refused before anything was written
+    lines = case["csv"].read_text().splitlines(keepends=True)
+    out.write_text("".join(lines) + "".join(lines[2:4]) + lines[-1])  # as two runs appending to one file
+    with caplog.at_level("WARNING", logger="drrreg.track"):
+        result = track(load_sequence(case["path"]), out, renderer)
+    assert (result.resumed, result.computed) == (FRAMES, 0)
+    assert "3 duplicated row(s)" in caplog.text
+    assert [r["frame"] for r in read_poses(out)] == list(range(FRAMES))

@@ -11,6 +11,9 @@ One implementation serves every writer in drrreg:
   interrupted run loses at most the line being written.
 - `check_writable` refuses, before any work starts, an output whose folder
   cannot be written or whose path is not a regular file.
+- `lock_folder` and `lock_file` keep a second run from writing the same
+  output while one does (``fcntl`` locks: they end with the process, however
+  it ends, so a killed run leaves none).
 
 Missing folders on the way to an output are created.
 
@@ -22,6 +25,7 @@ file (a folder, a FIFO, a device) is refused with `drrreg.errors.OutputError`.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import stat
@@ -32,7 +36,8 @@ import numpy as np
 
 from ..errors import OutputError
 
-__all__ = ["append_text", "check_writable", "json_default", "write_atomic", "write_json", "write_text"]
+__all__ = ["append_text", "check_writable", "json_default", "lock_file", "lock_folder", "write_atomic",
+           "write_json", "write_text"]
 
 
 def _regular_target(path) -> Path:
@@ -136,3 +141,73 @@ def append_text(path, text: str) -> None:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
+
+
+@contextlib.contextmanager
+def lock_folder(folder):
+    """Hold an exclusive lock on an output folder (created) while a run writes into it.
+
+    The lock ends with the process, however it ends: a killed run leaves none.
+
+    Raises
+    ------
+    drrreg.errors.OutputError
+        If another run holds the folder.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> with lock_folder(tempfile.mkdtemp()) as folder:  # doctest: +ELLIPSIS
+    ...     with lock_folder(folder):
+    ...         pass
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.OutputError: ...: another drrreg run is writing into this folder; ...
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    with _locked(os.open(folder, os.O_RDONLY), f"{folder}: another drrreg run is writing into this folder; "
+                 "wait for it to end or choose another output folder"):  # the descriptor is not inherited by workers
+        yield folder
+
+
+@contextlib.contextmanager
+def lock_file(path):
+    """Hold an exclusive lock for writing the file `path` (on a hidden ``.NAME.lock`` beside it).
+
+    The file itself is not locked because atomic rewrites replace it.
+
+    Raises
+    ------
+    drrreg.errors.OutputError
+        If another run is writing it.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "poses.csv"
+    >>> with lock_file(out):  # doctest: +ELLIPSIS
+    ...     with lock_file(out):
+    ...         pass
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.OutputError: ...poses.csv: another drrreg run is writing this file; ...
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = path.with_name(f".{path.name}.lock")
+    with _locked(os.open(lock, os.O_RDWR | os.O_CREAT, 0o644),
+                 f"{path}: another drrreg run is writing this file; wait for it to end or choose another output"):
+        yield path
+
+
+@contextlib.contextmanager
+def _locked(fd: int, busy: str):
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise OutputError(busy) from None
+        yield
+    finally:
+        os.close(fd)

@@ -8,7 +8,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..batch import lock_folder, run_jobs
+from ..batch import run_jobs
+from ..io.files import lock_folder
 from ..errors import InputError
 from .protocol import DEFAULT_MESH, Case, StudySettings, StudyWorker, read_thesis_poses, run_case, study_mesh
 from .report import write_report
@@ -80,7 +81,7 @@ def run_study(out, cases: list[Case], runs: int = 20, mesh_path=DEFAULT_MESH, se
         Bad arguments, or a ``runs.csv`` that is malformed or was made with
         other settings or another mesh.
     drrreg.errors.OutputError
-        Another study is running in `out` (`drrreg.batch.lock_folder`).
+        Another study is running in `out` (`drrreg.io.files.lock_folder`).
     ChildProcessError
         A worker process died (the finished runs are kept).
     """
