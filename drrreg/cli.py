@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import DrrregError
 from .phantoms import phantom_path
 from .render import PLATFORMS, GLUnavailableError
 
@@ -634,7 +635,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (UsageError, ValueError, OSError, GLUnavailableError) as exc:
+    except (UsageError, DrrregError, ValueError, OSError, GLUnavailableError) as exc:
         if os.environ.get("DRRREG_DEBUG"):
             raise
         print(f"drrreg: error: {exc}", file=sys.stderr)

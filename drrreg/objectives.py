@@ -924,7 +924,7 @@ def check_objectives(weights: dict, options: dict | None = None) -> None:
     ------
     drrreg.errors.InputError
         Unknown objective names or options (the message lists the known
-        ones), or weights that are not finite numbers.
+        ones), or weights that are negative or not finite numbers.
 
     Examples
     --------
@@ -948,11 +948,12 @@ def check_objectives(weights: dict, options: dict | None = None) -> None:
         OBJECTIVES[name].check_options(kwargs)
     for name, wt in weights.items():
         try:
-            finite = math.isfinite(float(wt))
-        except (TypeError, ValueError):
+            finite = math.isfinite(float(wt)) and not isinstance(wt, bool)
+        except (TypeError, ValueError, OverflowError):
             finite = False
-        if not finite:
-            raise InputError(f"weight of {name!r} must be a finite number, got {wt!r}")
+        if not finite or float(wt) < 0:
+            # a negative weight would maximise the mismatch
+            raise InputError(f"weight of {name!r} must be a finite number of at least 0, got {wt!r}")
 
 
 def evaluate(weights: dict, targets: dict, renders: dict, options: dict | None = None):

@@ -132,7 +132,10 @@ def check_rigid(T, name: str = "matrix", atol: float = 1e-6) -> np.ndarray:
         ``[0, 0, 0, 1]`` or the rotation part is not orthonormal with
         determinant +1 (a reflection or a scaling).
     """
-    T = np.asarray(T, dtype=float)
+    try:
+        T = np.asarray(T, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{name} must be a 4x4 matrix of finite numbers (4 rows of 4)") from None
     if T.shape != (4, 4):
         raise ValueError(f"{name} must be a 4x4 matrix, got shape {T.shape}")
     if not np.all(np.isfinite(T)):

@@ -196,14 +196,15 @@ class RegistrationSettings:
             self.second_stage_range = (float(second[0]), float(second[1]))
         if not (np.isfinite(self.sid_range_mm) and self.sid_range_mm > 0):
             raise ValueError(f"sid_range_mm must be positive, got {self.sid_range_mm!r}")
-        for name in ("global_max_evals", "local_max_evals", "coarse_size_px"):
+        for name, least in (("global_max_evals", 1), ("local_max_evals", 1), ("coarse_size_px", 1), ("seed", 0),
+                            ("restarts", 0)):
             value = getattr(self, name)
             try:
-                whole = int(value) == value and int(value) >= 1
+                whole = not isinstance(value, bool) and int(value) == value and least <= int(value) < 2 ** 32
             except (TypeError, ValueError, OverflowError):
                 whole = False
             if not whole:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+                raise InputError(f"{name} must be a whole number of at least {least} (below 2^32), got {value!r}")
             setattr(self, name, int(value))
 
     @property

@@ -202,3 +202,33 @@ def test_mesh_scale_for_meshes_in_metres(tmp_path, humerus, gl_platform):
     in_m, in_k = (np.load(tmp_path / d / "A_drr.npy") for d in ("m", "k"))
     np.testing.assert_allclose(in_m, in_k)
     assert 20 < in_m.max() < 80
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"optimizer": {"seed": "x"}}, "seed must be a whole number"),
+    ({"optimizer": {"seed": -1}}, "seed must be a whole number"),
+    ({"optimizer": {"restarts": -1}}, "restarts must be a whole number"),
+    ({"objective": {"iou": -1}}, "weight of 'iou' must be a finite number of at least 0"),
+    ({"serach": {"rotation_deg": 5}}, "'serach' (did you mean 'search'?)"),
+    ({"optimiser": {"seed": 1}}, "'optimiser' (did you mean 'optimizer'?)"),
+])
+def test_bad_settings_are_refused_before_any_work(tmp_path, capsys, change, fragment, gl_platform):
+    """Values that used to crash with a traceback or be ignored in silence: exit 2, naming file and key."""
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--size", "64", "--quiet", "--platform", gl_platform]) == 0
+    doc = json.loads((tmp_path / "demo" / "scene.json").read_text())
+    for key, value in change.items():
+        doc[key] = {**doc.get(key, {}), **value} if key in doc else value
+    bad = tmp_path / "demo" / "bad.json"
+    bad.write_text(json.dumps(doc))
+    capsys.readouterr()
+    assert main(["register", str(bad), "--out", str(tmp_path / "r.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("drrreg: error: ") and str(bad) in err and fragment in err, err
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_deeply_nested_json_is_refused_cleanly(tmp_path, capsys):
+    deep = tmp_path / "deep.json"
+    deep.write_text('{"a":' * 100000 + "1" + "}" * 100000)
+    assert main(["register", str(deep), "--out", str(tmp_path / "r.json")]) == 2
+    assert "nested too deeply" in capsys.readouterr().err

@@ -22,7 +22,10 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
          # or {"rotation_deg": [a, b, g], "translation_mm": [x, y, z],
          #     "convention": "thesis", "pivot": "centroid" | [x, y, z]}
       "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration
+      "truth": {"world_from_mesh": 4x4}        # optional, ignored (a synthetic case's true pose)
     }
+
+Unknown top-level keys are refused (a misspelt section would otherwise be ignored).
 
 Several bones, or a CT volume as a bone, replace ``mesh`` and
 ``initial_pose`` by a ``bones`` list::
@@ -54,6 +57,7 @@ Every error is a `SceneError` naming the file and the key to fix.
 
 from __future__ import annotations
 
+import difflib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -175,6 +179,8 @@ def _read_document(path: Path) -> dict:
             doc = yaml.safe_load(text)
         else:
             doc = json.loads(text)
+    except RecursionError:
+        raise SceneError(f"{path}: nested too deeply to read; is it a scene file?") from None
     except (json.JSONDecodeError, ValueError) as exc:
         if isinstance(exc, SceneError):
             raise
@@ -344,11 +350,19 @@ def load_scene(path, mesh_scale=None) -> Scene:
     if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
         raise SceneError(f"{where}: passes must be a whole number of at least 1, got {passes!r}")
     settings = {k: v for k, v in doc.items() if k not in SCENE_KEYS}
+    unknown = sorted(set(settings) - SETTINGS_SECTIONS)
+    if unknown:
+        hints = {k: difflib.get_close_matches(k, SCENE_KEYS | SETTINGS_SECTIONS, 1) for k in unknown}
+        said = ", ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
+        raise SceneError(f"{where}: unknown top-level key(s) {said}; known: "
+                         f"{', '.join(sorted(SCENE_KEYS | SETTINGS_SECTIONS))}")
     return Scene(path, bones, views, settings, passes)
 
 
 #: Top-level keys of a scene that are not registration settings.
-SCENE_KEYS = {"mesh", "mesh_scale", "repair_mesh", "views", "initial_pose", "bones", "passes"}
+SCENE_KEYS = {"mesh", "mesh_scale", "repair_mesh", "views", "initial_pose", "bones", "passes", "truth"}
+#: Top-level keys that hold settings (`Scene.settings`).
+SETTINGS_SECTIONS = {"search", "objective", "optimizer", "polarity"}
 BONE_KEYS = {"name", "mesh", "mesh_scale", "repair_mesh", "volume", "shell", "initial_pose", "register"}
 
 
