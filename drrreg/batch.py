@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import fcntl
+import logging
 import os
 import pickle
 import signal
@@ -51,6 +52,8 @@ from .registration import register_scene
 from .track import FLAGS, load_sequence, track
 
 __all__ = ["run_jobs", "run_job", "run_batch", "lock_folder"]
+
+logger = logging.getLogger(__name__)
 
 _LOCAL = threading.local()
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -289,7 +292,7 @@ def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None =
         write_json(out / "batch.json", summary)
         for job, outcome in finished:
             if isinstance(outcome, BaseException):
-                print(f"drrreg: error: {job.path}: {outcome}", file=sys.stderr)
+                logger.error("%s: %s", job.path, outcome)
                 outcome = {**asdict(job), "status": "error", "error": f"{type(outcome).__name__}: {outcome}"}
             entries[job.path] = outcome
             summary.update(entries=list(entries.values()), seconds=time.perf_counter() - start)

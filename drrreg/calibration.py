@@ -29,6 +29,7 @@ import numpy as np
 import scipy.optimize
 from scipy.spatial import cKDTree
 
+from .errors import GeometryError
 from .fluoroscope import PerspectiveFluoroscope
 from .io.cameras import fluoroscope_from_camera_matrix, read_calibration_points
 from .pose import rigid, rotation_from_angles
@@ -138,7 +139,10 @@ def dlt_projection_matrix(points_mm, uv_px) -> np.ndarray:
     ------
     ValueError
         For fewer than 6 points, NaN, duplicate points, collinear or coplanar
-        points, or pixel coordinates that are a mirror image of a projection.
+        points.
+    GeometryError
+        For points that determine no projection, or pixel coordinates that are
+        a mirror image of a projection (the points behind the source).
     """
     return _dlt(*_check_points(points_mm, uv_px))
 
@@ -151,17 +155,17 @@ def _dlt(pts: np.ndarray, uv: np.ndarray) -> np.ndarray:
     A = np.vstack([np.hstack([X, zero, -x[:, :1] * X]), np.hstack([zero, X, -x[:, 1:2] * X])])
     _, s, vt = np.linalg.svd(A, full_matrices=False)
     if s[-2] <= 1e-10 * s[0]:
-        raise ValueError("the calibration points do not determine a projection (a degenerate arrangement); "
+        raise GeometryError("the calibration points do not determine a projection (a degenerate arrangement); "
                          "add markers spread in 3D")
     P = np.linalg.solve(T2, vt[-1].reshape(3, 4)) @ T3
     P /= np.linalg.norm(P) * np.sign(np.linalg.det(P[:, :3]))
     w = _homogeneous(pts) @ P[2]
     if np.all(w < 0):
-        raise ValueError("the pixel coordinates are a mirror image of a projection (the points come out behind "
+        raise GeometryError("the pixel coordinates are a mirror image of a projection (the points come out behind "
                          "the source): is v measured upward from the bottom? drrreg's v runs down from the "
                          "top row; convert with v = (height - 1) - v")
     if np.any(w <= 0):
-        raise ValueError("the calibration fits no camera: the points fall on both sides of the source; "
+        raise GeometryError("the calibration fits no camera: the points fall on both sides of the source; "
                          "check that each (u, v) belongs to its (X, Y, Z)")
     return P
 
@@ -232,8 +236,10 @@ def calibrate_dlt(points_mm, uv_px, image_size_px, pixel_spacing_mm: float | Non
     ------
     ValueError
         For degenerate input (fewer than 6 points, NaN, duplicates, collinear
-        or coplanar points, points outside the image, a mirrored image
-        convention) or a non-positive pixel spacing.
+        or coplanar points, points outside the image) or a non-positive pixel
+        spacing; a `GeometryError` (a ``ValueError`` too) where the points
+        determine no camera or come out behind the source (a mirrored image
+        convention).
     """
     pts, uv = _check_points(points_mm, uv_px)
     size = _check_in_image(uv, image_size_px)
@@ -306,6 +312,8 @@ def calibrate_dlt_file(points_csv, image_size_px, pixel_spacing_mm: float | None
     pts, uv = read_calibration_points(points_csv)
     try:
         fluoro, report = calibrate_dlt(pts, uv, image_size_px, pixel_spacing_mm)
+    except GeometryError as exc:
+        raise GeometryError(f"{points_csv}: {exc}") from None
     except ValueError as exc:
         raise ValueError(f"{points_csv}: {exc}") from None
     return fluoro, {"points_csv": str(points_csv), **report}

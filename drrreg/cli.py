@@ -8,14 +8,35 @@ in one line ``drrreg: error: ...`` on stderr and exit status 2 (set
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from . import calibration
+from .batch import run_batch
+from .features import outline_contours
+from .fluoroscope import biplane
+from .io import cameras
+from .io.autoscoper import autoscoper_scene, write_tra
+from .io.files import check_writable, write_atomic, write_json
+from .io.images import read_image, read_mask, write_outline_csv
+from .io.scene import load_scene
+from .io.volumes import read_volume
+from .mesh import load_mesh, mesh_centroid
+from .model import BoneModel
+from .overlay import write_overlay
 from .phantoms import phantom_path
+from .pose import geodesic_angle_deg, world_from_mesh
+from .registration import register_bones, targets_from_scene
 from .render import PLATFORMS, GLUnavailableError
+from .segmentation import roi_from_box, segment_bone
+from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
+from .synthetic import write_case
+from .track import FLAGS, POSE_COLUMNS, load_sequence, read_poses, smooth_poses, track, write_overlays, write_poses
+from .volume import hu_to_attenuation, mesh_from_volume
 
 #: `drrreg render --kind` -> the renderer's kind; "volume_drr" is the DRR of the scene's bones
 #: (`drrreg.render.DRRRenderer`: ray-marched volumes, cortical shells, uniform meshes).
@@ -23,8 +44,27 @@ RENDER_KINDS = {"silhouette": "silhouette", "coverage": "coverage", "depth": "de
                 "volume_drr": "volume_drr"}
 
 
+logger = logging.getLogger(__name__)
+
+
 class UsageError(Exception):
     """A user-facing error: printed without a traceback, exit status 2."""
+
+
+class _StderrHandler(logging.Handler):
+    """drrreg's log records as the user reads them: ``drrreg: warning: ...`` on the current stderr.
+
+    The stream is looked up at each record (not kept), so redirecting stderr
+    (as pytest's ``capsys`` does) redirects these lines too.
+    """
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            message = record.getMessage().removeprefix("drrreg: ")  # some messages name drrreg already
+            level = {logging.WARNING: "warning: ", logging.ERROR: "error: "}.get(record.levelno, "")
+            print(f"drrreg: {level}{message}", file=sys.stderr)
+        except Exception:  # noqa: BLE001 - a broken stderr must not end the run (logging's own rule)
+            self.handleError(record)
 
 
 def _write_png(path: Path, image: np.ndarray, kind: str) -> dict:
@@ -56,7 +96,6 @@ def _renderer(platform):
 
 def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path) -> dict:
     """Render every view and kind of the posed bone models, then write them all (nothing if a render fails)."""
-    from .io.files import check_writable, write_atomic, write_json
     from .render import DRRRenderer
 
     meshes, mesh_poses = ([m.mesh for m in models], np.asarray(poses)) if len(models) > 1 else (models[0].mesh, poses[0])
@@ -71,8 +110,7 @@ def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path)
             if image.dtype == bool:
                 image = image.astype(np.float32)
             if label != "silhouette" and not np.any(image):
-                print(f"drrreg: warning: view {name!r} shows nothing of the bones (outside the field of view?)",
-                      file=sys.stderr)
+                logger.warning("view %r shows nothing of the bones (outside the field of view?)", name)
             images[f"{name}_{label}"] = (name, label, image)
     out.mkdir(parents=True, exist_ok=True)
     check_writable(out / "renders.json")
@@ -98,8 +136,6 @@ def _scale(text):
 
 
 def cmd_render(args) -> int:
-    from .io.scene import load_scene
-
     scene = load_scene(args.scene, _scale(args.mesh_scale))
     with _renderer(args.platform) as renderer:
         written = _render_views(renderer, scene.fluoroscopes, [b.model for b in scene.bones],
@@ -132,9 +168,6 @@ class _Progress:
 
 def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bool, **overrides) -> dict:
     """Register the scene's bones, write the result JSON (and overlays); ``{bone name: RegistrationResult}``."""
-    from .io.files import check_writable, write_json
-    from .registration import register_bones
-
     check_writable(out_json)
     progress = _Progress(not quiet)
     try:
@@ -152,11 +185,6 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
 
 
 def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
-    from .features import outline_contours
-    from .io.images import read_image
-    from .overlay import write_overlay
-    from .registration import targets_from_scene
-
     for bone in (b for b in scene.bones if b.name in results):
         pose = results[bone.name].world_from_mesh
         targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone, pose)
@@ -182,8 +210,6 @@ def _standard_errors_text(result) -> str:
 
 
 def cmd_register(args) -> int:
-    from .io.scene import load_scene
-
     scene = load_scene(args.scene, _scale(args.mesh_scale))
     with _renderer(args.platform) as renderer:
         results = _register_and_report(scene, renderer, Path(args.out), args.overlay, args.quiet,
@@ -200,13 +226,6 @@ def cmd_register(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .fluoroscope import biplane
-    from .mesh import load_mesh, mesh_centroid
-    from .model import BoneModel
-    from .pose import geodesic_angle_deg, world_from_mesh
-    from .io.scene import load_scene
-    from .synthetic import write_case
-
     out = Path(args.out)
     mesh_path = phantom_path("humerus")
     mesh = load_mesh(mesh_path)
@@ -235,9 +254,6 @@ def cmd_demo(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from . import calibration
-    from .io import cameras
-
     out = Path(args.out)
     sizes = [tuple(s) for s in args.image_size or []]
     unit = cameras.LENGTH_UNITS_MM[args.length_unit]
@@ -283,11 +299,7 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_import_autoscoper(args) -> int:
-    from .io.autoscoper import autoscoper_scene
-    from .io.cameras import LENGTH_UNITS_MM
-    from .io.files import write_json
-
-    scene = autoscoper_scene(args.trial, args.frame, args.pixel_spacing, LENGTH_UNITS_MM[args.length_unit])
+    scene = autoscoper_scene(args.trial, args.frame, args.pixel_spacing, cameras.LENGTH_UNITS_MM[args.length_unit])
     write_json(args.out, scene)
     print(f"imported {args.trial} (frame {args.frame}): {len(scene['views'])} view(s), "
           f"{len(scene['bones'])} volume(s) -> {args.out}")
@@ -297,9 +309,6 @@ def cmd_import_autoscoper(args) -> int:
 
 
 def cmd_export_tra(args) -> int:
-    from .io.autoscoper import write_tra
-    from .track import POSE_COLUMNS, read_poses
-
     rows = read_poses(args.poses)
     bones = sorted({r["bone"] for r in rows})
     if args.bone is None and len(bones) > 1:
@@ -320,11 +329,6 @@ def cmd_export_tra(args) -> int:
 def cmd_segment(args) -> int:
     import cv2
 
-    from .features import outline_contours
-    from .io.images import read_image, read_mask, write_outline_csv
-    from .overlay import write_overlay
-    from .segmentation import roi_from_box, segment_bone
-
     image = read_image(args.image)
     h, w = image.shape
     if (args.roi is None) == (args.roi_box is None):
@@ -344,8 +348,6 @@ def cmd_segment(args) -> int:
 
 
 def cmd_study(args) -> int:
-    from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
-
     cases = thesis_cases(args.poses, args.ranges, args.objectives, args.planes, args.projection)
     settings = StudySettings() if args.size is None else StudySettings(image_size_px=args.size)
     result = run_study(args.out, cases, args.runs, args.mesh, settings, args.jobs, args.platform,
@@ -360,8 +362,6 @@ def cmd_study(args) -> int:
 
 
 def cmd_track(args) -> int:
-    from .track import FLAGS, load_sequence, smooth_poses, track, write_overlays, write_poses
-
     if args.smooth is not None and (args.smooth < 3 or args.smooth % 2 == 0):
         raise UsageError(f"--smooth must be an odd number of frames >= 3, got {args.smooth}")
     sequence = load_sequence(args.sequence)
@@ -400,8 +400,6 @@ def cmd_track(args) -> int:
 
 
 def cmd_batch(args) -> int:
-    from .batch import run_batch
-
     summary = run_batch(args.manifest, args.out, args.scheduler, args.jobs, args.platform,
                         progress=None if args.quiet else lambda e: print(f"{e['status']}: {e['path']}",
                                                                        file=sys.stderr))
@@ -412,10 +410,6 @@ def cmd_batch(args) -> int:
 
 
 def cmd_mesh(args) -> int:
-    from .io.files import check_writable, write_atomic
-    from .io.volumes import read_volume
-    from .volume import hu_to_attenuation, mesh_from_volume
-
     if args.threshold <= -1000:
         raise UsageError(f"--threshold {args.threshold:g} HU is at or below air (-1000 HU): give a bone threshold "
                          "such as 200")
@@ -631,6 +625,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # One channel for the library's diagnostics (warnings and errors; info stays quiet), for this run only.
+    handler = _StderrHandler(logging.WARNING)
+    package_logger = logging.getLogger("drrreg")
+    package_logger.addHandler(handler)
     try:
         return args.func(args)
     except (UsageError, ValueError, OSError, GLUnavailableError) as exc:
@@ -641,6 +639,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("drrreg: interrupted", file=sys.stderr)
         return 130
+    finally:
+        package_logger.removeHandler(handler)
 
 
 if __name__ == "__main__":

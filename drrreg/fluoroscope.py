@@ -41,6 +41,7 @@ from functools import cached_property
 import numpy as np
 import scipy.linalg
 
+from .errors import GeometryError
 from .pose import check_rigid, invert_rigid, rigid
 
 __all__ = [
@@ -208,7 +209,7 @@ class PerspectiveFluoroscope:
         """Geometric magnification SID / SOD of an object at distance SOD (mm)."""
         sod = np.asarray(source_to_object_mm, dtype=float)
         if np.any(sod <= 0):
-            raise ValueError("source-to-object distance must be positive")
+            raise GeometryError("source-to-object distance must be positive")
         out = self.source_to_image_mm / sod
         return float(out) if out.ndim == 0 else out
 
@@ -471,12 +472,12 @@ def world_from_source_looking_at(source_mm, target_mm, up=(0.0, 0.0, 1.0)) -> np
     source = np.asarray(source_mm, dtype=float)
     z = np.asarray(target_mm, dtype=float) - source
     if np.linalg.norm(z) == 0:
-        raise ValueError("source and target coincide")
+        raise GeometryError("source and target coincide")
     z /= np.linalg.norm(z)
     up = np.asarray(up, dtype=float)
     y = -(up - (up @ z) * z)
     if np.linalg.norm(y) < 1e-9:
-        raise ValueError("the up direction is parallel to the central ray; choose another up")
+        raise GeometryError("the up direction is parallel to the central ray; choose another up")
     y /= np.linalg.norm(y)
     x = np.cross(y, z)
     return rigid(np.column_stack([x, y, z]), source)

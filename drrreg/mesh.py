@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import base64
 import binascii
+import logging
 import os
-import warnings
 import xml.etree.ElementTree as ET
 import zlib
 from pathlib import Path
@@ -38,7 +38,6 @@ import trimesh
 
 __all__ = [
     "MeshError",
-    "MeshWarning",
     "SUPPORTED_EXTENSIONS",
     "UNITS_MM",
     "load_mesh",
@@ -54,13 +53,11 @@ SUPPORTED_EXTENSIONS = (".stl", ".ply", ".obj", ".vtp")
 #: Unit names accepted as `load_mesh`'s ``scale``: millimetres per unit.
 UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
+logger = logging.getLogger(__name__)
+
 
 class MeshError(ValueError):
     """A mesh that cannot be used: empty, non-finite, or with degenerate faces."""
-
-
-class MeshWarning(UserWarning):
-    """A mesh that can be used with care: open, or wound inside out."""
 
 
 # --------------------------------------------------------------------------
@@ -500,11 +497,11 @@ def validate_mesh(mesh, name: str = "mesh", repair: bool = False) -> trimesh.Tri
         Empty mesh, NaN/inf vertices, faces indexing missing vertices, or
         (without `repair`) degenerate faces.
 
-    Warns
+    Notes
     -----
-    MeshWarning
-        The mesh is not watertight (after repair, if requested), its winding
-        is inconsistent, or its normals face inward and `repair` is False.
+    Logs a warning (logger ``drrreg.mesh``) where the mesh is not watertight
+    (after repair, if requested), its winding is inconsistent, or its normals
+    face inward and `repair` is False: it can be used, with care.
     """
     if not isinstance(mesh, trimesh.Trimesh):
         raise TypeError(
@@ -549,29 +546,21 @@ def validate_mesh(mesh, name: str = "mesh", repair: bool = False) -> trimesh.Tri
         trimesh.repair.fix_normals(mesh, multibody=True)
 
     if not mesh.is_watertight:
-        warnings.warn(
+        logger.warning(
             f"{name} is not watertight ({_open_edge_count(mesh)} boundary or non-manifold edges"
             f"{' left after repair' if repair else ''}): silhouettes are fine, but path-length "
             "(DRR-like) images and volume-based centroids will be wrong"
-            + ("; fill the holes in a mesh editor" if repair else "; pass repair=True to fill holes"),
-            MeshWarning,
-            stacklevel=2,
+            + ("; fill the holes in a mesh editor" if repair else "; pass repair=True to fill holes")
         )
     elif not mesh.is_winding_consistent:
-        warnings.warn(
-            f"{name} has inconsistently wound faces: some normals point inward; pass repair=True",
-            MeshWarning,
-            stacklevel=2,
-        )
+        logger.warning(f"{name} has inconsistently wound faces: some normals point inward; pass repair=True")
     elif mesh.volume < 0:
         if repair:
             mesh.invert()
         else:
-            warnings.warn(
+            logger.warning(
                 f"{name} is inside out (normals face inward, volume {mesh.volume:.6g} < 0): "
-                "back-face culling and path-length images will be wrong; pass repair=True to invert it",
-                MeshWarning,
-                stacklevel=2,
+                "back-face culling and path-length images will be wrong; pass repair=True to invert it"
             )
     return mesh
 
@@ -621,11 +610,11 @@ def levels_of_detail(mesh: trimesh.Trimesh, face_counts, name: str = "mesh") -> 
         In the order of `face_counts`.  Each decimated mesh is cleaned
         (degenerate/duplicate faces removed) and checked with `validate_mesh`.
 
-    Warns
+    Notes
     -----
-    MeshWarning
-        If decimating a watertight mesh opened it (after an attempt to fill
-        the holes), or another `validate_mesh` warning.
+    Logs a warning (logger ``drrreg.mesh``) where decimating a watertight
+    mesh opened it (after an attempt to fill the holes), or another
+    `validate_mesh` warning.
     """
     if not isinstance(mesh, trimesh.Trimesh):
         raise TypeError(f"{name} must be a trimesh.Trimesh, got {type(mesh).__name__}")

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .features import mask_from_outline
+
 __all__ = ["METHODS", "roi_from_box", "roi_from_polygon", "segment_bone"]
 
 METHODS = ("chan_vese", "geodesic", "otsu")
@@ -35,8 +37,6 @@ def roi_from_box(image_size_px, box) -> np.ndarray:
 
 def roi_from_polygon(image_size_px, points) -> np.ndarray:
     """Mask of the pixels whose centres lie inside a polygon of (u, v) points."""
-    from .features import mask_from_outline
-
     roi = mask_from_outline(np.asarray(points, dtype=float), image_size_px)
     if not roi.any():
         raise ValueError("the ROI polygon contains no pixel centre")

@@ -35,19 +35,24 @@ the prediction), so it writes the same poses as an uninterrupted run.
 from __future__ import annotations
 
 import csv
+import logging
 import math
-import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from . import objectives as obj
+from .features import outline_contours
 from .io.files import append_text, write_text
 from .io.images import read_mask, read_target_file
 from .io.scene import SceneError
 from .io.sequence import Bone, read_sequence
-from .registration import settings_from_options
+from .overlay import overlay_image
+from .pose import invert_rigid, pose_parameters, rigid
+from .registration import register, settings_from_options
+from .targets import make_target
 
 __all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "FLAGS", "TrackingSettings", "Sequence", "TrackResult",
            "load_sequence", "predict_pose", "track", "read_poses", "write_poses", "smooth_poses",
@@ -61,6 +66,8 @@ COLUMNS = ["frame", "bone", *POSE_COLUMNS, *DOF_COLUMNS, "objective", "evaluatio
 
 #: Default fallback threshold per view, px^2 of contour_distance (a converged fit of whole-pixel masks gives ~0.1).
 THRESHOLD_PER_VIEW = 0.25
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -201,8 +208,6 @@ def load_sequence(path) -> Sequence:
         pattern, naming the file and the key.  Frame files themselves are
         read while tracking (a bad one is a ``missing_frame``).
     """
-    from . import objectives as obj
-
     file = read_sequence(path)
     where, views = str(file.path), file.views
     try:
@@ -267,8 +272,6 @@ def predict_pose(history, frame: int, initial) -> np.ndarray:
     from scipy.linalg import expm, logm
     from scipy.spatial.transform import Rotation
 
-    from .pose import invert_rigid, rigid
-
     if not history:
         return np.asarray(initial, dtype=float)
     if len(history) == 1:
@@ -293,8 +296,6 @@ def _read_frame_file(frame_type: str, path: Path) -> dict:
 
 
 def _target(sequence: Sequence, view: str, data: dict, roi):
-    from .targets import make_target
-
     return make_target(sequence.fluoroscopes[view].image_size_px, roi=roi, polarity=sequence.polarity, **data)
 
 
@@ -346,8 +347,6 @@ def _narrow_settings(sequence: Sequence):
 
 
 def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag) -> dict:
-    from .pose import pose_parameters
-
     row = {"frame": int(frame), "bone": bone.name}
     if pose is None:
         row.update({c: math.nan for c in POSE_COLUMNS + DOF_COLUMNS})
@@ -361,8 +360,6 @@ def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag) -> dict
 
 def _track_frame(sequence, frame, history, renderer, narrow, views_narrow) -> list[dict]:
     """Rows of one frame, bone by bone."""
-    from .registration import register
-
     factor = sequence.tracking.downsample
     predicted = {b.name: predict_pose(history[b.name], frame, b.initial_world_from_mesh) for b in sequence.bones}
     files_read, rows = {}, []
@@ -371,8 +368,7 @@ def _track_frame(sequence, frame, history, renderer, narrow, views_narrow) -> li
         try:
             targets = _frame_targets(sequence, bone, frame, files_read, renderer, predicted)
         except FrameError as exc:
-            print(f"drrreg: warning: frame {frame}, bone {bone.name!r}: {exc}; skipped (missing_frame)",
-                  file=sys.stderr)
+            logger.warning("frame %d, bone %r: %s; skipped (missing_frame)", frame, bone.name, exc)
             rows.append(_row(frame, bone, None, math.nan, 0, time.perf_counter() - start, "missing_frame"))
             continue
         guess = predicted[bone.name]
@@ -563,8 +559,6 @@ def smooth_poses(rows, pivots: dict, window: int = 5, degree: int = 2) -> list[d
     """
     from scipy.spatial.transform import Rotation
 
-    from .pose import pose_parameters, rigid
-
     if isinstance(window, bool) or not isinstance(window, int) or window < 3 or window % 2 == 0:
         raise ValueError(f"the smoothing window must be an odd number of frames >= 3, got {window!r}")
     if isinstance(degree, bool) or not isinstance(degree, int) or not 0 <= degree < window:
@@ -605,9 +599,6 @@ FLAG_COLOURS = {"ok": (255, 255, 255), "global_fallback": (255, 200, 0), "poor":
 
 def _frame_overlay(sequence, frame, rows, view, renderer) -> np.ndarray:
     """RGB overlay of one frame and view: the frame's targets and the tracked bones' renders."""
-    from .features import outline_contours
-    from .overlay import overlay_image
-
     fluoro = sequence.fluoroscopes[view]
     w, h = fluoro.image_size_px
     target_mask, image, outlines = np.zeros((h, w), bool), None, []

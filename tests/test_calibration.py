@@ -14,6 +14,7 @@ from drrreg.calibration import (
     calibration_cage,
     dlt_projection_matrix,
 )
+from drrreg.errors import GeometryError
 from drrreg.fluoroscope import (
     PerspectiveFluoroscope,
     fluoroscope_from_dict,
@@ -148,8 +149,9 @@ def degenerate_cases(truth):
                                   "mirrored v", "shape"])
 def test_degenerate_input_is_refused(truth, case):
     pts, uv, message = degenerate_cases(truth)[case]
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(GeometryError if case == "mirrored v" else ValueError, match=message) as raised:
         calibrate_dlt(pts, uv, SIZE, SPACING)
+    assert isinstance(raised.value, GeometryError) == (case == "mirrored v")  # the points behind the source
 
 
 def test_points_outside_the_image_are_refused(truth):

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import base64
+import contextlib
+import logging
+import re
 import warnings
 import zlib
 
@@ -12,7 +15,6 @@ import trimesh
 
 from drrreg.mesh import (
     MeshError,
-    MeshWarning,
     levels_of_detail,
     load_mesh,
     mesh_centroid,
@@ -23,6 +25,26 @@ from drrreg.mesh import (
 # --------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def logs_warning(caplog, pattern):
+    """The block logs a warning on drrreg.mesh matching `pattern`."""
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="drrreg.mesh"):
+        yield
+    messages = [r.getMessage() for r in caplog.records if r.name == "drrreg.mesh" and r.levelno == logging.WARNING]
+    assert any(re.search(pattern, m) for m in messages), messages
+
+
+@contextlib.contextmanager
+def quietly(caplog):
+    """The block neither warns nor logs a warning."""
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), warnings.catch_warnings():
+        warnings.simplefilter("error")
+        yield
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING], caplog.text
 
 
 def canonical_triangles(mesh) -> np.ndarray:
@@ -210,7 +232,7 @@ def test_vtp_round_trip(tmp_path, sphere, case):
     assert same_surface(mesh, sphere)
 
 
-def test_vtp_written_by_vtk(tmp_path):
+def test_vtp_written_by_vtk(tmp_path, caplog):
     # DataArray payloads as written by VTK's vtkXMLWriter (zlib, UInt32 header, Int64 cells):
     # the unit square 0,0 1,0 1,1 0,1 as triangles (0 1 2) and (2 3 0).
     text = """<?xml version="1.0"?>
@@ -229,7 +251,7 @@ AQAAAACAAAAwAAAAFQAAAA==eAFjYEAGDfYIHoiNzmdgAAA65AL9
     vertices, faces = read_vtp(path)
     np.testing.assert_array_equal(vertices, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
     np.testing.assert_array_equal(faces, [[0, 1, 2], [2, 3, 0]])
-    with pytest.warns(MeshWarning, match="not watertight"):
+    with logs_warning(caplog, "not watertight"):
         load_mesh(path)
 
 
@@ -393,23 +415,21 @@ def test_degenerate_faces_raise_with_a_count():
         validate_mesh(_with_degenerate_faces())
 
 
-def test_degenerate_faces_are_removed_with_repair():
+def test_degenerate_faces_are_removed_with_repair(caplog):
     bad = _with_degenerate_faces()
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with quietly(caplog):
         fixed = validate_mesh(bad, repair=True)
     assert len(fixed.faces) == 12 and len(fixed.vertices) == 8
     assert fixed.is_watertight
     assert len(bad.faces) == 15  # input untouched
 
 
-def test_open_mesh_warns_and_repair_fills_the_hole(tmp_path):
+def test_open_mesh_warns_and_repair_fills_the_hole(tmp_path, caplog):
     m = open_box()
-    with pytest.warns(MeshWarning, match=r"not watertight.*path-length.*repair=True"):
+    with logs_warning(caplog, r"not watertight.*path-length.*repair=True"):
         same = validate_mesh(m, name="open box")
     assert same is m
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with quietly(caplog):
         fixed = validate_mesh(m, repair=True)
     assert fixed.is_watertight and fixed.is_winding_consistent
     assert fixed.volume == pytest.approx(6000.0)
@@ -417,26 +437,25 @@ def test_open_mesh_warns_and_repair_fills_the_hole(tmp_path):
     # the same through a file
     path = tmp_path / "open.stl"
     m.export(path)
-    with pytest.warns(MeshWarning, match="open.stl"):
+    with logs_warning(caplog, "open.stl"):
         load_mesh(path)
     assert load_mesh(path, repair=True).is_watertight
 
 
-def test_repair_cannot_close_everything():
+def test_repair_cannot_close_everything(caplog):
     # a lone triangle stays open: repair warns again instead of pretending
     tri = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], process=False)
-    with pytest.warns(MeshWarning, match="after repair"):
+    with logs_warning(caplog, "after repair"):
         validate_mesh(tri, repair=True)
 
 
-def test_inverted_winding():
+def test_inverted_winding(caplog):
     m = box()
     m.invert()
     assert m.volume < 0
-    with pytest.warns(MeshWarning, match="inside out.*repair=True"):
+    with logs_warning(caplog, "inside out.*repair=True"):
         validate_mesh(m)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with quietly(caplog):
         fixed = validate_mesh(m, repair=True)
     assert fixed.volume == pytest.approx(6000.0)
     assert m.volume < 0  # input untouched
@@ -444,20 +463,19 @@ def test_inverted_winding():
     assert np.all(np.einsum("ij,ij->i", fixed.face_normals, fixed.triangles_center) > 0)
 
 
-def test_inconsistent_winding():
+def test_inconsistent_winding(caplog):
     m = box()
     faces = m.faces.copy()
     faces[0] = faces[0][::-1]
     bad = trimesh.Trimesh(m.vertices, faces, process=False)
-    with pytest.warns(MeshWarning, match="inconsistently wound"):
+    with logs_warning(caplog, "inconsistently wound"):
         validate_mesh(bad)
     fixed = validate_mesh(bad, repair=True)
     assert fixed.is_winding_consistent and fixed.volume == pytest.approx(6000.0)
 
 
-def test_valid_mesh_passes_silently(sphere):
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+def test_valid_mesh_passes_silently(sphere, caplog):
+    with quietly(caplog):
         assert validate_mesh(sphere) is sphere
 
 
@@ -498,11 +516,10 @@ def test_levels_of_detail_face_counts_and_closure():
     assert lods[3] is m  # nothing to decimate
 
 
-def test_levels_of_detail_of_a_phantom_like_shape():
+def test_levels_of_detail_of_a_phantom_like_shape(caplog):
     # a capsule with a bump: not a sphere, so decimation really moves vertices
     m = trimesh.creation.capsule(height=60.0, radius=10.0, count=[64, 64])
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with quietly(caplog):
         (lod,) = levels_of_detail(m, [1500])
     assert abs(len(lod.faces) - 1500) <= 75
     assert lod.is_watertight

@@ -8,6 +8,7 @@ meets it where it meets some sphere in between, so every analytic quantity is
 bracketed by its values for r_in and r (plus float32 rounding of the output).
 """
 
+import logging
 import subprocess
 import sys
 import warnings
@@ -314,16 +315,19 @@ def test_duplicate_tolerance_is_small():
     assert 0 < DEDUPE_TOL_MM <= 1e-6
 
 
-def test_open_mesh_warns(sphere):
+def test_open_mesh_warns(sphere, caplog):
     open_mesh = sphere.copy()
     open_mesh.update_faces(np.arange(len(open_mesh.faces)) % 7 != 0)  # punch holes
     f = OrthographicFluoroscope(1.0, (40, 40))
-    with pytest.warns(RuntimeWarning, match="pair up"):
+    with caplog.at_level(logging.WARNING, logger="drrreg.render.reference"):
         raycast(open_mesh, f, world_from_mesh=translation([0, 0, 100.0]))
+    assert [r.levelno for r in caplog.records] == [logging.WARNING] and "pair up" in caplog.text
     # A closed mesh does not warn.
-    with warnings.catch_warnings():
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), warnings.catch_warnings():
         warnings.simplefilter("error")
         raycast(sphere, f, world_from_mesh=translation([0, 0, 100.0]))
+    assert not caplog.records, caplog.text
 
 
 # --- validation ---------------------------------------------------------------------------

@@ -36,12 +36,12 @@ entering and leaving crossings of a mesh do not pair up is cast again with
 trimesh's double-precision triangle intersector (whose tolerant
 barycentric test finds every face of an edge, duplicates then merged).  Rays
 that still do not pair up (an open mesh, or a ray starting inside a mesh)
-keep their signed sum and raise a `RuntimeWarning`.
+keep their signed sum and log a warning (logger ``drrreg.render.reference``).
 """
 
 from __future__ import annotations
 
-import warnings
+import logging
 from collections.abc import Sequence
 
 import numpy as np
@@ -64,6 +64,8 @@ except (ImportError, OSError):  # pragma: no cover - depends on the environment
     _HAVE_RTREE = False
 
 __all__ = ["KINDS", "ENGINES", "DEDUPE_TOL_MM", "available_engines", "raycast", "volume_line_integrals"]
+
+logger = logging.getLogger(__name__)
 
 #: Image kinds that `raycast` can produce.
 KINDS = ("silhouette", "depth", "path_length")
@@ -320,12 +322,11 @@ def raycast(
         pose, a length mismatch between meshes and poses or attenuations, an
         unknown kind or engine, or ``engine="embree"`` without embreex.
 
-    Warns
+    Notes
     -----
-    RuntimeWarning
-        When some rays cross a mesh an unequal number of times inward and
-        outward (an open mesh, or a ray starting inside a mesh): their path
-        length is the signed sum and may be wrong.
+    Logs a warning where some rays cross a mesh an unequal number of times
+    inward and outward (an open mesh, or a ray starting inside a mesh): their
+    path length is the signed sum and may be wrong.
 
     Examples
     --------
@@ -371,11 +372,8 @@ def raycast(
         if n_unpaired:
             unpaired.append(f"meshes[{i}]: {n_unpaired} rays")
     if unpaired:
-        warnings.warn(
-            "entering and leaving crossings do not pair up (open mesh, or ray origin inside a mesh?); "
-            "the path length of those rays may be wrong: " + ", ".join(unpaired),
-            RuntimeWarning, stacklevel=2,
-        )
+        logger.warning("entering and leaving crossings do not pair up (open mesh, or ray origin inside a mesh?); "
+                       "the path length of those rays may be wrong: %s", ", ".join(unpaired))
 
     hit = np.isfinite(first)
     out = {}

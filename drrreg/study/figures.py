@@ -15,6 +15,7 @@ from ..features import outline_contours
 from ..overlay import write_overlay
 from ..pose import world_from_mesh
 from ..registration import Problem
+from ..render.intensity import beer_lambert
 from .protocol import (AMBIGUOUS_DEG, DOFS, FOUND, OBJECTIVES, PLANES, PROJECTIONS, SYMBOLS, UNITS, StudyWorker,
                        read_thesis_poses, study_mesh, study_views, weights_text)
 from .store import case_of, far_attempts, summary_column
@@ -167,8 +168,6 @@ def ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: i
 
 
 def _overlays(folder: Path, runs, settings, mesh_path, renderer) -> list[Path]:
-    from ..render import beer_lambert
-
     mesh, poses = study_mesh(mesh_path, settings.model_faces), read_thesis_poses()
     written = []
     for pose in sorted({r["pose"] for r in runs}):

@@ -45,6 +45,7 @@ from ..fluoroscope import biplane, orthographic_views, single_plane
 from ..mesh import levels_of_detail, load_mesh, mesh_centroid
 from ..pose import geodesic_angle_deg, world_from_mesh
 from ..registration import RegistrationSettings, register
+from ..render.intensity import beer_lambert
 from ..targets import make_target
 
 __all__ = [
@@ -462,8 +463,6 @@ class StudyWorker:
 
     def targets(self, case: Case):
         """(views, targets) of a case, made once per process."""
-        from ..render import beer_lambert
-
         kind = OBJECTIVES[case.objective].target
         key = (case.projection, case.planes, case.pose, kind)
         if key not in self._cache:
