@@ -29,7 +29,7 @@ from .mesh import load_mesh, mesh_centroid
 from .model import BoneModel
 from .overlay import write_overlay
 from .phantoms import phantom_path
-from .pose import geodesic_angle_deg, world_from_mesh
+from .pose import geodesic_angle_deg, transform_points, world_from_mesh
 from .registration import register_bones, targets_from_scene
 from .render import PLATFORMS, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
@@ -244,7 +244,7 @@ def cmd_demo(args) -> int:
         (result,) = _register_and_report(scene, renderer, out / "result.json", out / "overlays", args.quiet).values()
     error_deg = geodesic_angle_deg(result.world_from_mesh, truth)
     offset = result.world_from_mesh - truth
-    error_mm = np.linalg.norm(offset[:3, :3] @ pivot + offset[:3, 3])  # at the centroid
+    error_mm = np.linalg.norm(transform_points(offset, pivot))  # at the centroid
     print(f"rendered the bundled humerus phantom ({len(mesh.faces)} faces) through a biplane fluoroscope on "
           f"{renderer.platform} ({len(written)} images in {out / 'renders'}); registered it from a start "
           f"{geodesic_angle_deg(start, truth):.1f} deg / {np.linalg.norm(start[:3, 3] - truth[:3, 3]):.1f} mm away: "

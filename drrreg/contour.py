@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .pose import invert_rigid
+from .pose import invert_rigid, transform_points
 
 __all__ = ["ContourModel", "SegmentRows", "contour_model", "cut_at_crossings", "cut_into_pieces", "projected_contour",
            "silhouette_outline", "winding_number"]
@@ -108,7 +108,7 @@ def projected_contour(model: ContourModel, fluoroscope, world_from_mesh, world_p
     T = np.asarray(world_from_mesh, dtype=float)
     mesh_from_world = invert_rigid(T)
     if fluoroscope.projection == "perspective":
-        source = mesh_from_world[:3, :3] @ fluoroscope.source_position_mm + mesh_from_world[:3, 3]
+        source = transform_points(mesh_from_world, fluoroscope.source_position_mm)
         towards_source = np.einsum("ij,ij->i", model.face_normals, source - model.face_centres) > 0
     else:
         towards_source = model.face_normals @ (mesh_from_world[:3, :3] @ fluoroscope.direction) < 0
@@ -128,7 +128,7 @@ def projected_contour(model: ContourModel, fluoroscope, world_from_mesh, world_p
     seen = np.all(np.isfinite(uv), axis=(1, 2)) & np.all(ends[:, 2].reshape(-1, 2) > 0, axis=1)
     if not world_points:
         return uv[seen]
-    world = (points @ T[:3, :3].T + T[:3, 3]).reshape(-1, 2, 3)
+    world = transform_points(T, points).reshape(-1, 2, 3)
     return uv[seen], world[seen]
 
 

@@ -42,7 +42,7 @@ import numpy as np
 import scipy.linalg
 
 from .errors import GeometryError
-from .pose import check_rigid, invert_rigid, rigid
+from .pose import check_rigid, invert_rigid, rigid, transform_points
 
 __all__ = [
     "PerspectiveFluoroscope",
@@ -92,10 +92,6 @@ def _points(points_world) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
     return pts
-
-
-def _transform(T, pts) -> np.ndarray:
-    return pts @ T[:3, :3].T + T[:3, 3]
 
 
 def pixel_grid(image_size_px) -> np.ndarray:
@@ -215,14 +211,14 @@ class PerspectiveFluoroscope:
 
     def source_to_object_mm(self, points_world) -> np.ndarray:
         """Distance along the central ray (source-frame z) of world points, mm."""
-        return _transform(self.source_from_world, _points(points_world))[:, 2]
+        return transform_points(self.source_from_world, _points(points_world))[:, 2]
 
     def project(self, points_world) -> np.ndarray:
         """Pixel coordinates ``(u, v)`` of world points, shape (N, 2).
 
         Points at or behind the source (z <= 0) give NaN.
         """
-        cam = _transform(self.source_from_world, _points(points_world))
+        cam = transform_points(self.source_from_world, _points(points_world))
         with np.errstate(divide="ignore", invalid="ignore"):
             uvw = cam @ self.pixel_from_camera.T
             uv = uvw[:, :2] / uvw[:, 2:3]
@@ -231,7 +227,7 @@ class PerspectiveFluoroscope:
 
     def depth(self, points_world) -> np.ndarray:
         """Distance from the source to world points, mm (the depth image's unit)."""
-        return np.linalg.norm(_transform(self.source_from_world, _points(points_world)), axis=1)
+        return np.linalg.norm(transform_points(self.source_from_world, _points(points_world)), axis=1)
 
     def rays(self, uv=None) -> tuple[np.ndarray, np.ndarray]:
         """World-space rays through pixel positions.
@@ -392,7 +388,7 @@ class OrthographicFluoroscope:
 
     def depth(self, points_world) -> np.ndarray:
         """Distance from the detector frame's z = 0 plane along the projection direction, mm."""
-        return _transform(self.detector_from_world, _points(points_world))[:, 2]
+        return transform_points(self.detector_from_world, _points(points_world))[:, 2]
 
     def rays(self, uv=None) -> tuple[np.ndarray, np.ndarray]:
         """World-space rays (origins on the z = 0 plane, unit directions), shape (N, 3) each."""
@@ -400,7 +396,7 @@ class OrthographicFluoroscope:
         su, sv = self.pixel_spacing_mm
         cx, cy = self.principal_point_px
         local = np.column_stack([(uv[:, 0] - cx) * su, (uv[:, 1] - cy) * sv, np.zeros(len(uv))])
-        origins = _transform(self.world_from_detector, local)
+        origins = transform_points(self.world_from_detector, local)
         return origins, np.broadcast_to(self.direction, origins.shape).copy()
 
     def downsampled(self, factor: int) -> "OrthographicFluoroscope":

@@ -31,6 +31,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .errors import InputError
+
 __all__ = [
     "CONVENTIONS",
     "rotation_from_angles",
@@ -40,6 +42,7 @@ __all__ = [
     "rigid",
     "check_rigid",
     "invert_rigid",
+    "transform_points",
     "geodesic_angle_deg",
 ]
 
@@ -154,6 +157,53 @@ def invert_rigid(T) -> np.ndarray:
     T = np.asarray(T, dtype=float)
     R = T[:3, :3]
     return rigid(R.T, -R.T @ T[:3, 3])
+
+
+def transform_points(T, points) -> np.ndarray:
+    """Map points through a 4x4 homogeneous transform: ``T[:3, :3] @ p + T[:3, 3]``.
+
+    The one place for the pivot arithmetic (where a pose puts a mesh point,
+    e.g. its rotation pivot, in the world), for any affine `T`: rigid poses
+    such as ``world_from_mesh`` or voxel grids such as ``mesh_from_voxel``.
+
+    Parameters
+    ----------
+    T : (4, 4) or (..., 4, 4) array_like
+        ``a_from_b``; a stack of transforms maps one point each.
+    points : (3,) or (..., 3) array_like
+        Points in b coordinates (mm); one point may go through a stack of
+        transforms, several points through one transform.
+
+    Returns
+    -------
+    ndarray, float64
+        The points in a coordinates: shape (3,) for one point and one
+        transform, (..., 3) otherwise.
+
+    Raises
+    ------
+    InputError
+        If `T` is not (..., 4, 4), `points` not (..., 3), or both are stacks.
+
+    Examples
+    --------
+    >>> T = world_from_mesh([0, 0, 90], [1, 0, 0], "xyz")
+    >>> transform_points(T, [1, 0, 0]).round(12).tolist()
+    [1.0, 1.0, 0.0]
+    >>> transform_points(T, [[0, 0, 0], [0, 2, 0]]).round(12).tolist()
+    [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]
+    """
+    T = np.asarray(T, dtype=float)
+    p = np.asarray(points, dtype=float)
+    if T.ndim < 2 or T.shape[-2:] != (4, 4):
+        raise InputError(f"transform_points: T must be a 4x4 matrix (or a stack of them), got shape {T.shape}")
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise InputError(f"transform_points: points must have shape (3,) or (N, 3), got {p.shape}")
+    if p.ndim == 1:
+        return T[..., :3, :3] @ p + T[..., :3, 3]
+    if T.ndim != 2:
+        raise InputError(f"transform_points: a stack of transforms {T.shape} maps one point, got points {p.shape}")
+    return p @ T[:3, :3].T + T[:3, 3]
 
 
 def world_from_mesh(rotation_deg, translation_mm, convention: str = "thesis", pivot=(0, 0, 0)):

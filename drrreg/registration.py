@@ -45,7 +45,7 @@ from .optimize import (
     least_squares,
     minimize,
 )
-from .pose import check_rigid, pose_parameters, rigid
+from .pose import check_rigid, pose_parameters, rigid, transform_points
 from .render.drr import DRRRenderer
 from .targets import RoiSpec, make_target
 from .uncertainty import covariance_from_hessian, covariance_from_residuals, hessian, pose_standard_errors
@@ -227,7 +227,7 @@ def pose_from_x(x, initial_world_from_mesh, pivot_mm) -> np.ndarray:
     T0 = np.asarray(initial_world_from_mesh, dtype=float)
     c = np.asarray(pivot_mm, dtype=float)
     R = Rotation.from_rotvec(np.radians(x[:3])).as_matrix() @ T0[:3, :3]
-    pivot_world = T0[:3, :3] @ c + T0[:3, 3] + x[3:6]
+    pivot_world = transform_points(T0, c) + x[3:6]
     return rigid(R, pivot_world - R @ c)
 
 
@@ -249,7 +249,7 @@ def points_jacobian(x, points_world, initial_world_from_mesh, pivot_mm) -> np.nd
     """
     x = np.asarray(x, dtype=float)
     T0 = np.asarray(initial_world_from_mesh, dtype=float)
-    pivot_world = T0[:3, :3] @ np.asarray(pivot_mm, dtype=float) + T0[:3, 3] + x[3:6]
+    pivot_world = transform_points(T0, pivot_mm) + x[3:6]
     arm = np.asarray(points_world, dtype=float) - pivot_world
     # a rotation omega moves X by omega x arm; omega = J dr (rad)
     columns = np.radians(_left_jacobian(np.radians(x[:3]))).T  # row k: omega per degree of r_k
@@ -669,7 +669,7 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
     fitted = refine[1].views(x)
     covariance = _covariance(refine[1], x, value) if settings.uncertainty else None
     errors = ({} if covariance is None else
-              pose_standard_errors(covariance, pose, beam_directions(fitted, pose[:3, :3] @ pivot + pose[:3, 3])))
+              pose_standard_errors(covariance, pose, beam_directions(fitted, transform_points(pose, pivot))))
     return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
                               sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
                               np.asarray(history), attempt, attempts,
@@ -746,7 +746,7 @@ def projection_roi(renderer, model, fluoroscope, world_from_mesh, margin_px: flo
     T = np.asarray(world_from_mesh, dtype=float)
     if margin_mm is not None:
         pivot = model.centroid_mm if pivot_mm is None else np.asarray(pivot_mm, dtype=float)
-        J = pixel_jacobian(fluoroscope, (T[:3, :3] @ pivot + T[:3, 3])[None])[0]  # px per mm, (2, 3)
+        J = pixel_jacobian(fluoroscope, transform_points(T, pivot)[None])[0]  # px per mm, (2, 3)
         margin_px = float(margin_mm) * float(np.mean(np.linalg.svd(J, compute_uv=False)))
     silhouette = np.asarray(renderer.render(fluoroscope, model.mesh, T, "silhouette"), dtype=bool)
     if not silhouette.any():

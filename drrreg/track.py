@@ -50,7 +50,7 @@ from .io.images import read_mask, read_target_file
 from .io.scene import SceneError
 from .io.sequence import Bone, read_sequence
 from .overlay import overlay_image
-from .pose import invert_rigid, pose_parameters, rigid
+from .pose import invert_rigid, pose_parameters, rigid, transform_points
 from .registration import register, settings_from_options
 from .targets import make_target
 
@@ -578,7 +578,7 @@ def smooth_poses(rows, pivots: dict, window: int = 5, degree: int = 2) -> list[d
         near = [(f, P) for f, P in good[row["bone"]] if abs(f - frame) <= half]
         offsets = np.array([f - frame for f, _ in near], dtype=float)
         rotvecs = Rotation.from_matrix(np.stack([T[:3, :3].T @ P[:3, :3] for _, P in near])).as_rotvec()
-        centres = np.stack([P[:3, :3] @ c + P[:3, 3] for _, P in near])
+        centres = np.stack([transform_points(P, c) for _, P in near])
         deg = min(degree, len(near) - 1)
         fit = np.polyfit(offsets, np.hstack([rotvecs, centres]), deg)[-1] if deg > 0 else np.hstack(
             [rotvecs, centres]).mean(axis=0)

@@ -52,6 +52,7 @@ from skimage.measure import marching_cubes
 
 from .errors import InputError
 from .mesh import validate_mesh
+from .pose import transform_points
 
 __all__ = [
     "MU_WATER_PER_MM",
@@ -286,7 +287,7 @@ class Volume:
         ni, nj, nk = self.shape[::-1]
         bits = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
         index = np.where(bits, np.array([ni, nj, nk]) - 0.5, -0.5)
-        return index @ self.mesh_from_voxel[:3, :3].T + self.mesh_from_voxel[:3, 3]
+        return transform_points(self.mesh_from_voxel, index)
 
     @property
     def bounds_mm(self) -> np.ndarray:
@@ -303,7 +304,7 @@ class Volume:
             raise InputError(f"{self.name}: the volume is empty (all attenuation 0): it has no centroid")
         k, j, i = (np.tensordot(mu.sum(axis=tuple(a for a in range(3) if a != axis)), np.arange(n), 1) / total
                    for axis, n in enumerate(mu.shape))
-        centroid = self.mesh_from_voxel[:3, :3] @ np.array([i, j, k]) + self.mesh_from_voxel[:3, 3]
+        centroid = transform_points(self.mesh_from_voxel, [i, j, k])
         centroid.setflags(write=False)
         return centroid
 
@@ -329,7 +330,7 @@ class Volume:
         [1.0, 1.0, 0.0]
         """
         points = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-        ijk = points @ self.voxel_from_mesh[:3, :3].T + self.voxel_from_mesh[:3, 3]
+        ijk = transform_points(self.voxel_from_mesh, points)
         n = np.array(self.shape[::-1], dtype=np.float64)
         inside = np.all((ijk >= -0.5) & (ijk <= n - 0.5), axis=1)
         clamped = np.clip(ijk, 0.0, n - 1.0)
@@ -402,14 +403,14 @@ def _inside_mesh(mesh, mesh_from_voxel, shape, where: str) -> np.ndarray:
                          "frame")
     matrix = _checked_matrix(mesh_from_voxel, where)
     # only the voxels in the mesh's bounding box (in index space) are tested
-    ijk = mesh.vertices @ np.linalg.inv(matrix)[:3, :3].T + np.linalg.inv(matrix)[:3, 3]
+    ijk = transform_points(np.linalg.inv(matrix), mesh.vertices)
     n = np.array(shape[::-1])
     lo = np.clip(np.floor(ijk.min(axis=0)).astype(int), 0, n)
     hi = np.clip(np.ceil(ijk.max(axis=0)).astype(int) + 1, 0, n)
     keep = np.zeros(shape, bool)
     if np.all(hi > lo):
         k, j, i = np.meshgrid(*(np.arange(a, b) for a, b in zip(lo[::-1], hi[::-1])), indexing="ij")
-        centres = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1) @ matrix[:3, :3].T + matrix[:3, 3]
+        centres = transform_points(matrix, np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1))
         keep[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]] = mesh.contains(centres).reshape(k.shape)
     if not keep.any():
         raise InputError(f"{where}: no voxel centre lies inside the mask mesh; is the mesh in the volume's mm frame?")
@@ -516,9 +517,9 @@ def _surface(values: np.ndarray, voxel_from_grid: np.ndarray, volume: Volume, le
     # attenuation steps to 0: on the face of the box it fills, half a voxel beyond the last centres.
     n = np.array(values.shape[::-1])
     grid = np.where(grid < 0, -0.5, np.where(grid > n - 1, n - 0.5, grid))
-    ijk = np.clip(grid @ voxel_from_grid[:3, :3].T + voxel_from_grid[:3, 3], -0.5, np.array(volume.shape[::-1]) - 0.5)
+    ijk = np.clip(transform_points(voxel_from_grid, grid), -0.5, np.array(volume.shape[::-1]) - 0.5)
     m = volume.mesh_from_voxel
-    mesh = _largest_piece(trimesh.Trimesh(vertices=ijk @ m[:3, :3].T + m[:3, 3], faces=faces, process=False))
+    mesh = _largest_piece(trimesh.Trimesh(vertices=transform_points(m, ijk), faces=faces, process=False))
     if mesh.volume < 0:  # mesh_from_voxel mirrors the index axes
         mesh.invert()
     return validate_mesh(mesh, name=name)

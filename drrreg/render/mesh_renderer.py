@@ -42,6 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import GeometryError
+from ..pose import transform_points
 from .resources import GLResources
 from .views import clip_from_camera, draw_tiles, pose_batch, view_list
 
@@ -184,7 +185,7 @@ class Renderer:
             for mesh, camera_from_mesh, weight in zip(gpu, camera_from_meshes, weights):
                 GL.glUniformMatrix4fv(loc["camera_from_mesh"], 1, GL.GL_TRUE, camera_from_mesh.astype(np.float32))
                 if blend:
-                    centre = camera_from_mesh[:3, :3] @ mesh.centre_mm + camera_from_mesh[:3, 3]
+                    centre = transform_points(camera_from_mesh, mesh.centre_mm)
                     GL.glUniform1f(loc["attenuation"], weight)
                     GL.glUniform1f(loc["reference_mm"], np.linalg.norm(centre) if perspective else centre[2])
                 GL.glBindVertexArray(mesh.vao)

@@ -50,7 +50,7 @@ import trimesh
 from trimesh.ray import ray_triangle
 
 from ..fluoroscope import OrthographicFluoroscope, PerspectiveFluoroscope
-from ..pose import check_rigid
+from ..pose import check_rigid, transform_points
 
 try:  # embreex is optional (x86_64 wheels only)
     from trimesh.ray import ray_pyembree as _ray_pyembree
@@ -440,7 +440,7 @@ def volume_line_integrals(volumes, fluoroscope, world_from_mesh=None, step_voxel
         values = np.asarray(volume.attenuation_per_mm, dtype=np.float64)
         M = np.asarray(volume.mesh_from_voxel, dtype=float)
         voxel_from_world = np.linalg.inv(T @ M)
-        origins = origins_w @ voxel_from_world[:3, :3].T + voxel_from_world[:3, 3]
+        origins = transform_points(voxel_from_world, origins_w)
         directions = directions_w @ voxel_from_world[:3, :3].T  # voxels per mm travelled
         lo, hi = -0.5, np.array(values.shape[::-1], dtype=float) - 0.5
         with np.errstate(divide="ignore", invalid="ignore"):

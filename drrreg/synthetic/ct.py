@@ -46,7 +46,7 @@ from skimage.measure import marching_cubes
 
 from ..errors import InputError
 from ..phantoms import load_phantom
-from ..pose import rotation_from_angles
+from ..pose import rotation_from_angles, transform_points
 from ..volume import Volume
 
 __all__ = [
@@ -496,7 +496,7 @@ def target_model(ct: PhantomCT, spacing_mm: float = 0.8, rotation_deg=(6.0, -4.0
     k, j, i = np.nonzero(segmented)
     ct_from_voxel = np.asarray(ct.volume.mesh_from_voxel, dtype=float)
     corners = np.array([[a, b, c] for a in (i.min(), i.max()) for b in (j.min(), j.max()) for c in (k.min(), k.max())])
-    corners_mm = corners @ ct_from_voxel[:3, :3].T + ct_from_voxel[:3, 3]
+    corners_mm = transform_points(ct_from_voxel, corners)
     # The model grid's axes are the rotated ones; it spans the segmentation with two empty voxels around.
     in_model_axes = corners_mm @ rotation
     pad = 2.0 * spacing + float(np.linalg.norm(ct_from_voxel[:3, :3], axis=0).max())  # beyond the CT's voxels
@@ -523,7 +523,7 @@ def target_model(ct: PhantomCT, spacing_mm: float = 0.8, rotation_deg=(6.0, -4.0
         fraction[kk] = ndimage.map_coordinates(inside, where, order=1, cval=0.0).reshape(nj, ni)
     # Marching cubes works in array order [k, j, i]; the vertices go to (i, j, k) and then to mm.
     verts, faces, _, _ = marching_cubes(fraction, level=0.5, allow_degenerate=False)
-    verts_mm = verts[:, ::-1] @ mesh_from_voxel[:3, :3].T + mesh_from_voxel[:3, 3]
+    verts_mm = transform_points(mesh_from_voxel, verts[:, ::-1])
     mesh = trimesh.Trimesh(verts_mm, faces, process=True)
     if mesh.volume < 0:
         mesh.invert()

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from ..distortion import distort_image
+from ..pose import transform_points
 
 __all__ = ["SimulatedImage", "soft_tissue_body", "simulate_fluoroscopy", "nominal_geometry"]
 
@@ -116,7 +117,7 @@ def simulate_fluoroscopy(renderer, mesh, world_from_mesh, true_fluoroscope, othe
     pose = np.asarray(world_from_mesh, dtype=float)
     if body is None:
         top = (pose[:3, :3] @ mesh.vertices.T).T[:, 2].argmax()
-        head = pose[:3, :3] @ mesh.vertices[top] + pose[:3, 3]
+        head = transform_points(pose, mesh.vertices[top])
         body = soft_tissue_body(head - [40.0, 0.0, 80.0])
     meshes = [mesh, body] + [m for m, _, _ in others]
     poses = np.stack([pose, np.eye(4)] + [np.asarray(p, dtype=float) for _, p, _ in others])
