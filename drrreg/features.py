@@ -22,11 +22,18 @@ import math
 import numpy as np
 from skimage.measure import find_contours
 
+from . import checks
+
 __all__ = [
     "outline_contours",
     "outline_from_mask",
     "level_crossings",
     "level_segments",
+    "crossing_points",
+    "crossing_segments",
+    "nonzero_bbox",
+    "grow_bbox",
+    "polygon_pieces",
     "resample_polyline",
     "mask_from_outline",
     "coverage_from_outline",
@@ -49,7 +56,7 @@ def _as_image(coverage, name: str = "coverage") -> np.ndarray:
     return arr
 
 
-def _nonzero_bbox(arr: np.ndarray):
+def nonzero_bbox(arr: np.ndarray):
     """``(r0, r1, c0, c1)`` (half-open) of the nonzero pixels, or None if there are none."""
     rows = np.flatnonzero(arr.any(axis=1))
     if rows.size == 0:
@@ -81,7 +88,7 @@ def outline_contours(coverage, level: float = 0.5) -> list[np.ndarray]:
         Empty list for an empty silhouette.
     """
     arr = _as_image(coverage)
-    bbox = _nonzero_bbox(arr)
+    bbox = nonzero_bbox(arr)
     if bbox is None:
         return []
     r0, r1, c0, c1 = bbox
@@ -146,14 +153,15 @@ def level_crossings(coverage, level: float = 0.5) -> np.ndarray:
     """
     arr = _as_image(coverage)
     above = arr > level
-    bbox = _nonzero_bbox(above)
+    bbox = nonzero_bbox(above)
     if bbox is None:
         return np.zeros((0, 2))
-    r0, r1, c0, c1 = _grow_bbox(bbox, arr.shape)
-    return _crossings(arr[r0:r1, c0:c1], above[r0:r1, c0:c1], level, c0, r0)
+    r0, r1, c0, c1 = grow_bbox(bbox, arr.shape)
+    return crossing_points(arr[r0:r1, c0:c1], above[r0:r1, c0:c1], level, c0, r0)
 
 
-def _grow_bbox(bbox, shape):
+def grow_bbox(bbox, shape):
+    """`nonzero_bbox`'s ``(r0, r1, c0, c1)`` grown by one pixel each way, clipped to an image of `shape`."""
     r0, r1, c0, c1 = bbox
     return max(r0 - 1, 0), min(r1 + 1, shape[0]), max(c0 - 1, 0), min(c1 + 1, shape[1])
 
@@ -163,7 +171,11 @@ def _nonzero2(a: np.ndarray):
     return np.divmod(np.flatnonzero(a), a.shape[1])
 
 
-def _crossings(vals, above, level, u0, v0) -> np.ndarray:
+def crossing_points(vals, above, level, u0, v0) -> np.ndarray:
+    """`level_crossings` of a window ``vals`` (``above = vals > level``) whose top-left pixel is ``(u0, v0)``.
+
+    For callers that keep `above` and the window from an earlier step.
+    """
     hr, hc = _nonzero2(above[:, 1:] != above[:, :-1])  # between (r, c) and (r, c + 1)
     vr, vc = _nonzero2(above[1:, :] != above[:-1, :])  # between (r, c) and (r + 1, c)
     a = vals[hr, hc].astype(float)
@@ -202,14 +214,15 @@ def level_segments(coverage, level: float = 0.5) -> tuple[np.ndarray, np.ndarray
     """
     arr = _as_image(coverage)
     above = arr > level
-    bbox = _nonzero_bbox(above)
+    bbox = nonzero_bbox(above)
     if bbox is None:
         return np.zeros((0, 2)), np.zeros((0, 2))
-    r0, r1, c0, c1 = _grow_bbox(bbox, arr.shape)
-    return _segments(arr[r0:r1, c0:c1], above[r0:r1, c0:c1], level, c0, r0)
+    r0, r1, c0, c1 = grow_bbox(bbox, arr.shape)
+    return crossing_segments(arr[r0:r1, c0:c1], above[r0:r1, c0:c1], level, c0, r0)
 
 
-def _segments(vals, above, level, u0, v0):
+def crossing_segments(vals, above, level, u0, v0):
+    """`level_segments` of a window ``vals`` (``above = vals > level``) whose top-left pixel is ``(u0, v0)``."""
     H = above[:, 1:] != above[:, :-1]
     V = above[1:, :] != above[:-1, :]
     if H.shape[0] < 2 or V.shape[1] < 2:
@@ -300,7 +313,8 @@ def resample_polyline(points, step_px: float, closed: bool = True) -> np.ndarray
     return np.column_stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])])
 
 
-def _polygon_pieces(points) -> list[np.ndarray]:
+def polygon_pieces(points) -> list[np.ndarray]:
+    """An outline as a list of ``(N_i, 2)`` float arrays: one array, or a list of pieces; checked finite."""
     if isinstance(points, (list, tuple)) and len(points) and np.ndim(points[0]) == 2:
         pieces = [np.asarray(p, dtype=float) for p in points]
     else:
@@ -355,8 +369,8 @@ def mask_from_outline(points, image_size_px) -> np.ndarray:
     -------
     ndarray of bool, shape (height, width)
     """
-    w, h = _size(image_size_px)
-    return _even_odd_fill(_polygon_pieces(points), w, h)
+    w, h = checks.image_size_px(image_size_px)
+    return _even_odd_fill(polygon_pieces(points), w, h)
 
 
 def coverage_from_outline(points, image_size_px, supersample: int = 4) -> np.ndarray:
@@ -366,20 +380,12 @@ def coverage_from_outline(points, image_size_px, supersample: int = 4) -> np.nda
     result (float32, multiples of ``1 / supersample**2``) approximates the
     fraction of the pixel inside the polygon, like the renderer's coverage.
     """
-    w, h = _size(image_size_px)
+    w, h = checks.image_size_px(image_size_px)
     s = int(supersample)
     if s < 1:
         raise ValueError(f"supersample must be a positive integer, got {supersample!r}")
-    fine = [(p + 0.5) * s - 0.5 for p in _polygon_pieces(points)]
+    fine = [(p + 0.5) * s - 0.5 for p in polygon_pieces(points)]
     return downsample_image(_even_odd_fill(fine, w * s, h * s), s)
-
-
-def _size(image_size_px) -> tuple[int, int]:
-    arr = np.asarray(image_size_px)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr.astype(float))) or np.any(arr <= 0) \
-            or np.any(arr != np.round(arr)):
-        raise ValueError(f"image_size_px must be (width, height), two positive integers, got {image_size_px!r}")
-    return int(arr[0]), int(arr[1])
 
 
 # --------------------------------------------------------------------------
@@ -493,7 +499,7 @@ def downsample_image(img, factor: int) -> np.ndarray:
         float64 for float64 input, float32 otherwise.
     """
     arr = _as_image(img, "image")
-    f = _factor(factor, arr.shape)
+    f = checks.downsampling_factor(factor, arr.shape[::-1])
     h, w = arr.shape[0] // f, arr.shape[1] // f
     dtype = np.float64 if arr.dtype == np.float64 else np.float32
     block = arr[: h * f, : w * f].reshape(h, f, w, f)
@@ -507,10 +513,3 @@ def downsample_points(points, factor: int) -> np.ndarray:
     return (np.asarray(points, dtype=float) + 0.5) / int(factor) - 0.5
 
 
-def _factor(factor, shape) -> int:
-    if isinstance(factor, bool) or int(factor) != factor or factor < 1:
-        raise ValueError(f"downsampling factor must be a positive integer, got {factor!r}")
-    factor = int(factor)
-    if min(shape) // factor < 1:
-        raise ValueError(f"downsampling by {factor} leaves no pixel of a {shape[1]}x{shape[0]} image")
-    return factor

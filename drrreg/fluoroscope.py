@@ -41,6 +41,7 @@ from functools import cached_property
 import numpy as np
 import scipy.linalg
 
+from .checks import downsampling_factor, positive_pair
 from .errors import GeometryError
 from .pose import check_rigid, invert_rigid, rigid, transform_points
 
@@ -55,27 +56,11 @@ __all__ = [
     "orthographic_views",
     "fluoroscope_from_dict",
     "pixel_grid",
-    "positive_pair",
 ]
-
-_MAX_IMAGE_SIZE = 16384
-
 
 def _read_only(a: np.ndarray) -> np.ndarray:
     a.flags.writeable = False
     return a
-
-
-def positive_pair(values, name: str, integer: bool = False) -> tuple:
-    """Validate a (u, v) pair of positive finite numbers (whole pixels with `integer`); a scalar is used twice."""
-    arr = np.broadcast_to(np.asarray(values, dtype=float), (2,)) if np.ndim(values) == 0 else np.asarray(values, dtype=float)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"{name} must be two positive finite numbers, got {values!r}")
-    if integer:
-        if np.any(arr != np.round(arr)) or np.any(arr > _MAX_IMAGE_SIZE):
-            raise ValueError(f"{name} must be two whole numbers of pixels <= {_MAX_IMAGE_SIZE}, got {values!r}")
-        return (int(arr[0]), int(arr[1]))
-    return (float(arr[0]), float(arr[1]))
 
 
 def _principal_point(values, image_size_px) -> tuple[float, float]:
@@ -104,15 +89,6 @@ def pixel_grid(image_size_px) -> np.ndarray:
 def _downsampled_principal_point(pp, factor: int) -> tuple[float, float]:
     # A coarse pixel covers factor x factor fine pixels: u_c = (u_f + 0.5) / f - 0.5.
     return ((pp[0] + 0.5) / factor - 0.5, (pp[1] + 0.5) / factor - 0.5)
-
-
-def _check_factor(factor, image_size_px) -> int:
-    if int(factor) != factor or factor < 1:
-        raise ValueError(f"downsampling factor must be a positive integer, got {factor!r}")
-    factor = int(factor)
-    if min(image_size_px) // factor < 1:
-        raise ValueError(f"downsampling by {factor} leaves no pixel of a {image_size_px} image")
-    return factor
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,7 +228,7 @@ class PerspectiveFluoroscope:
     # --- derived fluoroscopes --------------------------------------------
     def downsampled(self, factor: int) -> "PerspectiveFluoroscope":
         """The same fluoroscope with pixels binned ``factor x factor`` (image pyramid)."""
-        factor = _check_factor(factor, self.image_size_px)
+        factor = downsampling_factor(factor, self.image_size_px)
         w, h = self.image_size_px
         return replace(
             self,
@@ -401,7 +377,7 @@ class OrthographicFluoroscope:
 
     def downsampled(self, factor: int) -> "OrthographicFluoroscope":
         """The same projection with pixels binned ``factor x factor``."""
-        factor = _check_factor(factor, self.image_size_px)
+        factor = downsampling_factor(factor, self.image_size_px)
         w, h = self.image_size_px
         return replace(
             self,

@@ -236,10 +236,10 @@ def _see_coverage(target: ViewTarget, coverage, name: str) -> _Seen:
         return 1.0 - _intersection(target, cov) / target.area_px
 
     above = cov > OUTLINE_LEVEL
-    bbox = F._nonzero_bbox(above)
+    bbox = F.nonzero_bbox(above)
     if bbox is None or target.leaves_view(cov, BORDER_COVERAGE):
         return _Seen(cov, False, False, away)
-    return _Seen(cov, True, True, away, above, F._grow_bbox(bbox, cov.shape))
+    return _Seen(cov, True, True, away, above, F.grow_bbox(bbox, cov.shape))
 
 
 def _see_path_length(target: ViewTarget, path_length, name: str) -> _Seen:
@@ -313,7 +313,7 @@ def _distance_bound(target: ViewTarget, **_) -> float:
 # --------------------------------------------------------------------------
 def _render_points(seen: _Seen) -> np.ndarray:
     r0, r1, c0, c1 = seen.bbox
-    return F._crossings(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
+    return F.crossing_points(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
 
 
 def _robust(d2: np.ndarray, loss: str, scale_px: float) -> np.ndarray:
@@ -398,7 +398,7 @@ def _symmetric_bound(target: ViewTarget) -> float:
 def _symmetric_distance(target: ViewTarget, seen: _Seen) -> float:
     r0, r1, c0, c1 = seen.bbox
     pts = _render_points(seen)
-    p0, p1 = F._segments(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
+    p0, p1 = F.crossing_segments(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
     if len(pts) == 0 or len(p0) == 0:
         return math.nan
     d, _ = target.tree.query(pts)
@@ -742,7 +742,7 @@ def inertia(target: ViewTarget, coverage, centroid_weight: float = 1.0) -> float
 
 def _inertia(target: ViewTarget, seen: _Seen, centroid_weight: float) -> float:
     r0, r1, c0, c1 = seen.bbox
-    p0, p1 = F._segments(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
+    p0, p1 = F.crossing_segments(seen.data[r0:r1, c0:c1], seen.above[r0:r1, c0:c1], OUTLINE_LEVEL, c0, r0)
     if len(p0) == 0:
         return math.nan
     return _inertia_value(target, F.segment_inertia(p0, p1, normalise=True), centroid_weight)

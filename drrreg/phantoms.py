@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from .checks import unit_vector
 from .mesh import load_mesh, validate_mesh
 
 __all__ = [
@@ -77,11 +78,6 @@ _HUMERUS_CENTROID_DESIGN = np.array([-1.7332, 0.3351, 171.8418])
 # --------------------------------------------------------------------------
 # signed distance primitives (points p: array (..., 3); negative inside)
 # --------------------------------------------------------------------------
-
-
-def _unit(v) -> np.ndarray:
-    v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v)
 
 
 def _sphere(p, center, radius):
@@ -348,8 +344,8 @@ def _scapula_sdf(q):
 def _plate(p, verts, half_thickness):
     """Thick planar convex polygon through 3D vertices (projected onto the plane of the first three)."""
     v = np.asarray(verts, float)
-    e1 = _unit(v[1] - v[0])
-    n = _unit(np.cross(v[1] - v[0], v[2] - v[0]))
+    e1 = unit_vector(v[1] - v[0], "edge")
+    n = unit_vector(np.cross(v[1] - v[0], v[2] - v[0]), "normal")
     e2 = np.cross(n, e1)
     q = p - v[0]
     x, y, z = q @ e1, q @ e2, q @ n

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import checks
 from . import features as F
 from .contour import SegmentRows
 from .preparation import Preparation, prepare_image
@@ -218,7 +219,7 @@ class ViewTarget:
         that of ``fluoroscope.downsampled(factor)``.  Open sides are kept (and
         sides the coarse target touches are added).
         """
-        f = F._factor(factor, self.image_size_px[::-1])
+        f = checks.downsampling_factor(factor, self.image_size_px)
         if f == 1:
             return self
         w, h = self.image_size_px
@@ -286,7 +287,7 @@ def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, po
     >>> t.mask.shape, round(t.area_px)
     ((48, 64), 600)
     """
-    size = F._size(image_size_px)
+    size = checks.image_size_px(image_size_px)
     if mask is None and outline is None and image is None:
         raise ValueError("make_target needs a mask, an outline or an image")
     if polarity not in POLARITIES:
@@ -304,7 +305,7 @@ def make_target(image_size_px, mask=None, outline=None, image=None, roi=None, po
             cov = (m != 0).astype(np.float32)
     pieces = None
     if outline is not None:
-        pieces = F._polygon_pieces(outline)
+        pieces = F.polygon_pieces(outline)
         if sum(len(p) for p in pieces) < 3 or any(len(p) < 3 for p in pieces):
             raise ValueError("an outline needs at least 3 points per piece")
         if cov is None:
@@ -362,7 +363,7 @@ def _build(size, cov, bin_mask, pieces, img, roi, polarity, sides) -> ViewTarget
         keep = _in_box(p0, size) & _in_box(p1, size)
         if np.any(keep):
             inert = F.segment_inertia(p0[keep], p1[keep], normalise=True)
-        r0, r1, c0, c1 = F._nonzero_bbox(cov > 0)
+        r0, r1, c0, c1 = F.nonzero_bbox(cov > 0)
         support = (slice(r0, r1), slice(c0, c1))
     intensity = None if img is None else _intensity_samples(img, roi)
     return ViewTarget(
@@ -507,7 +508,7 @@ def _intensity_samples(img, roi) -> IntensitySamples:
     if roi is None:
         r0, r1, c0, c1, inner = 0, h, 0, w, None
     else:
-        r0, r1, c0, c1 = F._nonzero_bbox(roi)
+        r0, r1, c0, c1 = F.nonzero_bbox(roi)
         inner = roi[r0:r1, c0:c1]
         inner = None if inner.all() else inner.copy()
     box = (slice(r0, r1), slice(c0, c1))

@@ -50,6 +50,7 @@ import trimesh
 from scipy.ndimage import map_coordinates
 from skimage.measure import marching_cubes
 
+from . import checks
 from .errors import InputError
 from .mesh import validate_mesh
 from .pose import transform_points
@@ -228,9 +229,9 @@ class Volume:
             raise InputError(f"{where}: {int(bad.sum())} of {ct.size} voxels are NaN or infinite; "
                              "fix or mask them before use")
         if value_unit == "hu":
-            mu = hu_to_attenuation(ct, _positive(mu_water_per_mm, f"{where}: mu_water_per_mm"))
+            mu = hu_to_attenuation(ct, checks.positive(mu_water_per_mm, f"{where}: mu_water_per_mm"))
             if bone_only is not None:
-                mu = np.maximum(mu - hu_to_attenuation(_finite(bone_only, f"{where}: bone_only"), mu_water_per_mm),
+                mu = np.maximum(mu - hu_to_attenuation(checks.finite(bone_only, f"{where}: bone_only"), mu_water_per_mm),
                                 0.0)
         elif value_unit == "per_mm":
             if bone_only is not None:
@@ -242,7 +243,7 @@ class Volume:
         else:
             raise InputError(f"{where}: value_unit must be 'hu' or 'per_mm', got {value_unit!r}")
         if threshold is not None:
-            mu = np.where(ct >= _finite(threshold, f"{where}: threshold"), mu, 0.0)
+            mu = np.where(ct >= checks.finite(threshold, f"{where}: threshold"), mu, 0.0)
         if mask is not None:
             mu = np.where(_mask_keep(mask, label, raw.shape, where), mu, 0.0)
         elif label is not None:
@@ -359,27 +360,10 @@ def _checked_matrix(matrix, where: str) -> np.ndarray:
     return m
 
 
-def _finite(value, what: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError, OverflowError):
-        raise InputError(f"{what} must be a number, got {value!r}") from None
-    if not np.isfinite(x):
-        raise InputError(f"{what} must be finite, got {value!r}")
-    return x
-
-
-def _positive(value, what: str) -> float:
-    x = _finite(value, what)
-    if x <= 0:
-        raise InputError(f"{what} must be > 0, got {value!r}")
-    return x
-
-
 def _pair(value, what: str) -> tuple[float, float]:
     if isinstance(value, (str, bytes)) or np.ndim(value) != 1 or len(value) != 2:
         raise InputError(f"{what} must be [slope, intercept], got {value!r}")
-    return _finite(value[0], what), _finite(value[1], what)
+    return checks.finite(value[0], what), checks.finite(value[1], what)
 
 
 def _mask_keep(mask, label, shape, where: str) -> np.ndarray:
@@ -390,7 +374,7 @@ def _mask_keep(mask, label, shape, where: str) -> np.ndarray:
     if label is None:
         keep = m != 0
     else:
-        keep = m == _finite(label, f"{where}: label")
+        keep = m == checks.finite(label, f"{where}: label")
     if not keep.any():
         raise InputError(f"{where}: the mask selects no voxel" + ("" if label is None else f" with label {label}"))
     return keep
@@ -457,7 +441,7 @@ def mesh_from_volume(volume: Volume, threshold: float, max_faces: int | None = N
     drrreg.errors.InputError
         A threshold that no voxel reaches, or that every voxel does.
     """
-    level = _finite(threshold, f"{volume.name}: threshold")
+    level = checks.finite(threshold, f"{volume.name}: threshold")
     top = float(volume.attenuation_per_mm.max())
     if not 0 < level < top:
         raise InputError(f"{volume.name}: threshold {level:.6g}/mm must lie between 0 and the volume's maximum "

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.polynomial.polynomial as npoly
 
-from ..fluoroscope import positive_pair
+from ..checks import positive_pair
 from .points import finite_pair, fit_similarity, rotate_uv, transform_uv, uv_points
 
 __all__ = [

@@ -14,7 +14,8 @@ import functools
 import cv2
 import numpy as np
 
-from ..fluoroscope import pixel_grid, positive_pair
+from ..checks import positive_pair
+from ..fluoroscope import pixel_grid
 
 __all__ = ["distort_image", "remap_tables", "undistort_image"]
 

@@ -12,7 +12,8 @@ import math
 import numpy as np
 
 from ..distortion.points import rotate_uv
-from ..fluoroscope import pixel_grid, positive_pair
+from ..checks import positive_pair
+from ..fluoroscope import pixel_grid
 
 __all__ = ["bead_plate_image", "line_grid_image"]
 

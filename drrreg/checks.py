@@ -1,0 +1,156 @@
+"""Validation of the numbers at drrreg's interfaces, shared by every module.
+
+Each check returns the value in the form the caller works with and raises
+`drrreg.errors.InputError` (a ``ValueError``) naming the argument (`name`) and
+what was given, so the caller's message says what to fix.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["MAX_IMAGE_SIZE_PX", "finite", "positive", "positive_pair", "image_size_px", "downsampling_factor",
+           "unit_vector"]
+
+#: Largest image side, px, a fluoroscope or image may have (far beyond any detector).
+MAX_IMAGE_SIZE_PX = 16384
+
+
+def finite(value, name: str) -> float:
+    """A finite number as float.
+
+    Examples
+    --------
+    >>> finite("2.5", "level")
+    2.5
+    >>> finite(float("nan"), "level")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: level must be finite, got nan
+    """
+    try:
+        x = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(x):
+        raise InputError(f"{name} must be finite, got {value!r}")
+    return x
+
+
+def positive(value, name: str) -> float:
+    """A finite number > 0 as float.
+
+    Examples
+    --------
+    >>> positive(3, "spacing_mm")
+    3.0
+    >>> positive(0, "spacing_mm")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: spacing_mm must be > 0, got 0
+    """
+    x = finite(value, name)
+    if x <= 0:
+        raise InputError(f"{name} must be > 0, got {value!r}")
+    return x
+
+
+def positive_pair(values, name: str, integer: bool = False) -> tuple:
+    """A (u, v) pair of positive finite numbers (whole pixels with `integer`); a scalar is used twice.
+
+    Examples
+    --------
+    >>> positive_pair(0.3, "pixel_spacing_mm")
+    (0.3, 0.3)
+    >>> positive_pair((640, 480), "image_size_px", integer=True)
+    (640, 480)
+    >>> positive_pair((640, 0), "image_size_px")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: image_size_px must be two positive finite numbers, got (640, 0)
+    """
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be two positive finite numbers, got {values!r}") from None
+    arr = np.broadcast_to(arr, (2,)) if arr.ndim == 0 else arr
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise InputError(f"{name} must be two positive finite numbers, got {values!r}")
+    if integer:
+        if np.any(arr != np.round(arr)) or np.any(arr > MAX_IMAGE_SIZE_PX):
+            raise InputError(f"{name} must be two whole numbers of pixels <= {MAX_IMAGE_SIZE_PX}, got {values!r}")
+        return (int(arr[0]), int(arr[1]))
+    return (float(arr[0]), float(arr[1]))
+
+
+def image_size_px(values, name: str = "image_size_px") -> tuple[int, int]:
+    """``(width, height)`` of an image: two positive whole numbers of pixels.
+
+    Examples
+    --------
+    >>> image_size_px([64.0, 48])
+    (64, 48)
+    >>> image_size_px([64, 48.5])
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: image_size_px must be (width, height), two positive integers, got [64, 48.5]
+    """
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0) or np.any(arr != np.round(arr)):
+        raise InputError(f"{name} must be (width, height), two positive integers, got {values!r}")
+    return int(arr[0]), int(arr[1])
+
+
+def downsampling_factor(factor, image_size_px) -> int:
+    """A whole downsampling factor >= 1 that leaves at least one pixel of a ``(width, height)`` image.
+
+    Examples
+    --------
+    >>> downsampling_factor(2.0, (64, 48))
+    2
+    >>> downsampling_factor(64, (64, 48))
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: downsampling by 64 leaves no pixel of a 64x48 image
+    """
+    try:
+        whole = not isinstance(factor, bool) and int(factor) == factor and factor >= 1
+    except (TypeError, ValueError, OverflowError):
+        whole = False
+    if not whole:
+        raise InputError(f"downsampling factor must be a positive integer, got {factor!r}")
+    factor = int(factor)
+    if min(image_size_px) // factor < 1:
+        raise InputError(f"downsampling by {factor} leaves no pixel of a {image_size_px[0]}x{image_size_px[1]} image")
+    return factor
+
+
+def unit_vector(values, name: str, size: int = 3) -> np.ndarray:
+    """`values` scaled to length 1: `size` finite numbers, not all zero.
+
+    Examples
+    --------
+    >>> unit_vector([0, 3, 4], "direction").tolist()
+    [0.0, 0.6, 0.8]
+    >>> unit_vector([0, 0, 0], "direction")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: direction must not be the zero vector
+    """
+    try:
+        v = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be {size} numbers, got {values!r}") from None
+    if v.shape != (size,):
+        raise InputError(f"{name} must have {size} values, got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise InputError(f"{name} must be finite, got {v.tolist()}")
+    length = np.linalg.norm(v)
+    if length == 0:
+        raise InputError(f"{name} must not be the zero vector")
+    return v / length
