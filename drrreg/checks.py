@@ -11,8 +11,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MAX_IMAGE_SIZE_PX", "finite", "positive", "positive_pair", "image_size_px", "downsampling_factor",
-           "unit_vector"]
+__all__ = ["MAX_IMAGE_SIZE_PX", "finite", "positive", "finite_pair", "finite_vector", "positive_pair", "image_size_px",
+           "downsampling_factor", "unit_vector"]
 
 #: Largest image side, px, a fluoroscope or image may have (far beyond any detector).
 MAX_IMAGE_SIZE_PX = 16384
@@ -55,6 +55,50 @@ def positive(value, name: str) -> float:
     if x <= 0:
         raise InputError(f"{name} must be > 0, got {value!r}")
     return x
+
+
+def finite_pair(values, name: str) -> tuple[float, float]:
+    """Two finite numbers ``(u, v)`` in pixels as floats.
+
+    Examples
+    --------
+    >>> finite_pair([511.5, 383], "principal_point_px")
+    (511.5, 383.0)
+    >>> finite_pair([1, float("inf")], "centre_px")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: centre_px must be two finite numbers (u, v) in pixels, got [1, inf]
+    """
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be two finite numbers (u, v) in pixels, got {values!r}")
+    return (float(arr[0]), float(arr[1]))
+
+
+def finite_vector(values, name: str, size: int = 3) -> np.ndarray:
+    """`size` finite numbers as a float64 array (a point or translation in mm, angles in degrees).
+
+    Examples
+    --------
+    >>> finite_vector([1, 2, 3], "translation_mm").tolist()
+    [1.0, 2.0, 3.0]
+    >>> finite_vector([1, 2], "pivot")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: pivot must have 3 values, got shape (2,)
+    """
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be {size} numbers, got {values!r}") from None
+    if arr.shape != (size,):
+        raise InputError(f"{name} must have {size} values, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
 
 
 def positive_pair(values, name: str, integer: bool = False) -> tuple:
@@ -142,14 +186,7 @@ def unit_vector(values, name: str, size: int = 3) -> np.ndarray:
     ...
     drrreg.errors.InputError: direction must not be the zero vector
     """
-    try:
-        v = np.asarray(values, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be {size} numbers, got {values!r}") from None
-    if v.shape != (size,):
-        raise InputError(f"{name} must have {size} values, got shape {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise InputError(f"{name} must be finite, got {v.tolist()}")
+    v = finite_vector(values, name, size)
     length = np.linalg.norm(v)
     if length == 0:
         raise InputError(f"{name} must not be the zero vector")

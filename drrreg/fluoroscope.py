@@ -41,7 +41,7 @@ from functools import cached_property
 import numpy as np
 import scipy.linalg
 
-from .checks import downsampling_factor, positive_pair
+from .checks import downsampling_factor, finite_pair, positive_pair
 from .errors import GeometryError
 from .pose import check_rigid, invert_rigid, rigid, transform_points
 
@@ -66,10 +66,7 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 def _principal_point(values, image_size_px) -> tuple[float, float]:
     if values is None:
         return ((image_size_px[0] - 1) / 2.0, (image_size_px[1] - 1) / 2.0)
-    arr = np.asarray(values, dtype=float)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"principal_point_px must be two finite numbers, got {values!r}")
-    return (float(arr[0]), float(arr[1]))
+    return finite_pair(values, "principal_point_px")
 
 
 def _points(points_world) -> np.ndarray:

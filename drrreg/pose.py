@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .checks import finite_vector
 from .errors import InputError
 
 __all__ = [
@@ -67,15 +68,6 @@ def _check_convention(convention: str) -> None:
     )
 
 
-def _finite_vector(values, name: str, size: int = 3) -> np.ndarray:
-    arr = np.asarray(values, dtype=float)
-    if arr.shape != (size,):
-        raise ValueError(f"{name} must have {size} values, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
-    return arr
-
-
 def rotation_from_angles(angles_deg, convention: str = "thesis") -> np.ndarray:
     """Rotation matrix from three angles in degrees.
 
@@ -92,7 +84,7 @@ def rotation_from_angles(angles_deg, convention: str = "thesis") -> np.ndarray:
     R : ndarray, shape (3, 3), float64
     """
     _check_convention(convention)
-    angles = _finite_vector(angles_deg, "rotation angles")
+    angles = finite_vector(angles_deg, "rotation angles")
     if convention == "rotvec":
         return Rotation.from_rotvec(np.radians(angles)).as_matrix()
     if convention == "thesis":
@@ -231,8 +223,8 @@ def world_from_mesh(rotation_deg, translation_mm, convention: str = "thesis", pi
     array([ 0.,  0., 11.,  1.])
     """
     R = rotation_from_angles(rotation_deg, convention)
-    t = _finite_vector(translation_mm, "translation_mm")
-    c = _finite_vector(pivot, "pivot")
+    t = finite_vector(translation_mm, "translation_mm")
+    c = finite_vector(pivot, "pivot")
     return rigid(R, c + t - R @ c)
 
 
@@ -245,7 +237,7 @@ def pose_parameters(world_from_mesh, convention: str = "thesis", pivot=(0, 0, 0)
     translation_mm : ndarray, shape (3,)
     """
     T = check_rigid(world_from_mesh, "world_from_mesh")
-    c = _finite_vector(pivot, "pivot")
+    c = finite_vector(pivot, "pivot")
     R = T[:3, :3]
     return angles_from_rotation(R, convention), T[:3, 3] - c + R @ c
 

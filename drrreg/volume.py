@@ -231,8 +231,8 @@ class Volume:
         if value_unit == "hu":
             mu = hu_to_attenuation(ct, checks.positive(mu_water_per_mm, f"{where}: mu_water_per_mm"))
             if bone_only is not None:
-                mu = np.maximum(mu - hu_to_attenuation(checks.finite(bone_only, f"{where}: bone_only"), mu_water_per_mm),
-                                0.0)
+                bone_only_hu = checks.finite(bone_only, f"{where}: bone_only")
+                mu = np.maximum(mu - hu_to_attenuation(bone_only_hu, mu_water_per_mm), 0.0)
         elif value_unit == "per_mm":
             if bone_only is not None:
                 raise InputError(f"{where}: bone_only is a CT number (HU) and needs value_unit='hu'")

@@ -23,7 +23,8 @@ from skimage.filters import threshold_otsu
 
 from ..fluoroscope import pixel_grid
 from .models import FitReport, PolynomialDistortion, fit_distortion, min_correspondences
-from .points import finite_pair, fit_similarity, transform_uv, uv_points
+from ..checks import finite_pair
+from .points import fit_similarity, transform_uv, uv_points
 
 __all__ = ["CalibrationReport", "calibrate_from_grid_image", "detect_beads", "match_grid"]
 

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.polynomial.polynomial as npoly
 
-from ..checks import positive_pair
-from .points import finite_pair, fit_similarity, rotate_uv, transform_uv, uv_points
+from ..checks import finite, finite_pair, positive_pair
+from .points import fit_similarity, rotate_uv, transform_uv, uv_points
 
 __all__ = [
     "FitReport",
@@ -33,12 +33,6 @@ _NEWTON_ITERATIONS = 50
 _NEWTON_STEP_PX = 1e-10  # iterate until every step is below this...
 _CONVERGED_PX = 1e-7  # ...and call a point converged when its residual is below this
 _MAX_DEGREE = 7
-
-
-def _finite(value, name: str) -> float:
-    if not np.isscalar(value) or not np.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    return float(value)
 
 
 # --- the physical model: radial + S-distortion ---------------------------------
@@ -96,12 +90,12 @@ class RadialDistortion:
     def __post_init__(self):
         set_ = object.__setattr__
         set_(self, "centre_px", finite_pair(self.centre_px, "centre_px"))
-        radius = _finite(self.radius_px, "radius_px")
+        radius = finite(self.radius_px, "radius_px")
         if radius <= 0:
             raise ValueError(f"radius_px must be a positive number of pixels, got {self.radius_px!r}")
         set_(self, "radius_px", radius)
         for name in ("k1", "k2", "s"):
-            set_(self, name, _finite(getattr(self, name), name))
+            set_(self, name, finite(getattr(self, name), name))
 
     @classmethod
     def centred(cls, image_size_px, k1: float = 0.0, k2: float = 0.0, s: float = 0.0) -> RadialDistortion:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["finite_pair", "fit_similarity", "rotate_uv", "transform_uv", "uv_points"]
+__all__ = ["fit_similarity", "rotate_uv", "transform_uv", "uv_points"]
 
 
 def uv_points(points, name: str) -> np.ndarray:
@@ -18,14 +18,6 @@ def uv_points(points, name: str) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ValueError(f"{name} must be an (N, 2) array of (u, v) pixels, got shape {pts.shape}")
     return pts
-
-
-def finite_pair(values, name: str) -> tuple[float, float]:
-    """``values`` as two finite floats ``(u, v)``; ValueError naming ``name`` otherwise."""
-    arr = np.asarray(values, dtype=float)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be two finite numbers (u, v) in pixels, got {values!r}")
-    return (float(arr[0]), float(arr[1]))
 
 
 def rotate_uv(d: np.ndarray, angle) -> np.ndarray:
