@@ -223,7 +223,7 @@ def _pixel_from_dlt_pixel(origin: str, height: int) -> np.ndarray:
     raise InputError(f"origin must be one of {', '.join(DLT_ORIGINS)}, got {origin!r}")
 
 
-def _length_unit_mm(length_unit_mm) -> float:
+def _length_unit(length_unit_mm) -> float:
     if not (np.isfinite(length_unit_mm) and length_unit_mm > 0):
         raise InputError(f"length_unit_mm must be positive (mm per length unit of the file, 10 for cm), "
                          f"got {length_unit_mm!r}")
@@ -260,8 +260,9 @@ def fluoroscope_from_dlt(coefficients, image_size_px, pixel_spacing_mm: float = 
         raise InputError(f"DLT coefficients must be 11 finite numbers (L1..L11), got {np.size(coefficients)}")
     size = PerspectiveFluoroscope(1.0, 1.0, image_size_px).image_size_px  # validated as a fluoroscope does
     P = _pixel_from_dlt_pixel(origin, size[1]) @ np.append(L, 1.0).reshape(3, 4)
-    fluoro = PerspectiveFluoroscope.from_projection_matrix(P @ np.diag([1.0 / _length_unit_mm(length_unit_mm)] * 3 + [1.0]),
-                                                           size, pixel_spacing_mm)
+    mm_per_unit = _length_unit(length_unit_mm)
+    fluoro = PerspectiveFluoroscope.from_projection_matrix(P @ np.diag([1.0 / mm_per_unit] * 3 + [1.0]), size,
+                                                           pixel_spacing_mm)
     # L12 = 1 gives the world origin a homogeneous depth of +1: in front of the
     # source, unless the image convention is mirrored (the decomposition then
     # flips the sign of P to keep a proper rotation and positive focal lengths).
@@ -283,7 +284,7 @@ def dlt_coefficients(fluoroscope: PerspectiveFluoroscope, origin: str = "bottom-
         the detector (the coefficients normalise its depth to 1).
     """
     P = np.linalg.solve(_pixel_from_dlt_pixel(origin, fluoroscope.image_size_px[1]), fluoroscope.projection_matrix)
-    P = P @ np.diag([_length_unit_mm(length_unit_mm)] * 3 + [1.0])
+    P = P @ np.diag([_length_unit(length_unit_mm)] * 3 + [1.0])
     if abs(P[2, 3]) <= 1e-9 * np.linalg.norm(P[2, :3]):
         raise InputError("the world origin lies in the source's plane parallel to the detector: DLT coefficients "
                          "cannot express this camera; move the world origin toward the imaged object")
@@ -435,7 +436,7 @@ def read_mayacam(path, pixel_spacing_mm: float = 1.0, length_unit_mm: float = 1.
         For a malformed file (the message names file and line or section).
     """
     p, lines = _text_lines(path)
-    unit = _length_unit_mm(length_unit_mm)
+    unit = _length_unit(length_unit_mm)
     version, sections = _mayacam_sections(p, lines)
     if sections.get(_UNDISTORTION):
         logger.warning("%s: the 'undistortion' section (OpenCV lens-model coefficients %s) is not applied: use "
@@ -577,7 +578,7 @@ def read_vtkcam(path, pixel_spacing_mm: float = 1.0, length_unit_mm: float = 1.0
 
     if numbers("version", 1) != 1.0:
         raise InputError(f"{p}: VTKCam 'version' {values['version']!r} is not supported (Autoscoper reads 1.0)")
-    unit = _length_unit_mm(length_unit_mm)
+    unit = _length_unit(length_unit_mm)
     position, focal, up = (unit * numbers(k, 3) for k in ("camera-position", "focal-point", "view-up"))
     angle, w, h = numbers("view-angle", 1), numbers("image-width", 1), numbers("image-height", 1)
     if not 0 < angle < 180:
@@ -640,7 +641,7 @@ def write_mayacam(path, fluoroscope: PerspectiveFluoroscope, version: int = 2, l
     Version 1 has one focal length and no skew: a fluoroscope with non-square
     pixels or skew is refused (write version 2).
     """
-    unit = _length_unit_mm(length_unit_mm)
+    unit = _length_unit(length_unit_mm)
     K = fluoroscope.pixel_from_camera
     w, h = fluoroscope.image_size_px
     if version == 2:
