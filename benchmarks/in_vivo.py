@@ -67,10 +67,9 @@ def _case(renderer, humerus, scapula, seed: int):
 
 
 def _errors(found, truth, pivot, view=None):
-    from drrreg.pose import geodesic_angle_deg
+    from drrreg.pose import geodesic_angle_deg, transform_points
 
-    centre = lambda T: T[:3, :3] @ pivot + T[:3, 3]  # noqa: E731
-    d = centre(found) - centre(truth)
+    d = transform_points(found, pivot) - transform_points(truth, pivot)
     out = {"rotation_deg": geodesic_angle_deg(found, truth), "translation_mm": float(np.linalg.norm(d))}
     if view is not None:  # as the thesis: along the central beam (out of plane) and across it (in plane)
         from scipy.spatial.transform import Rotation
@@ -90,7 +89,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from drrreg.mesh import levels_of_detail, mesh_centroid
     from drrreg.phantoms import load_phantom
-    from drrreg.pose import world_from_mesh
+    from drrreg.pose import transform_points, world_from_mesh
     from drrreg.registration import RegistrationSettings, register
     from drrreg.render import Renderer
 
@@ -103,7 +102,7 @@ def main(argv=None) -> int:
             truth, views, targets, iou = _case(renderer, humerus, scapula, seed)
             rng = np.random.default_rng(100 + seed)
             start = world_from_mesh(rng.uniform(-8, 8, 3), rng.uniform(-8, 8, 3), "rotvec",
-                                    truth[:3, :3] @ pivot + truth[:3, 3]) @ truth
+                                    transform_points(truth, pivot)) @ truth
             wrong = {n: replace(f, source_to_image_mm=1.2 * f.source_to_image_mm) for n, f in views.items()}
             uncertain = {n: replace(f, source_to_image_mm=f.source_to_image_mm * (1.05, 0.96)[i])
                          for i, (n, f) in enumerate(views.items())}

@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     parser.add_argument("--range", type=float, default=20.0)
     parser.add_argument("--csv", default="benchmarks/optimizers.csv")
     args = parser.parse_args(argv)
-    from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
+    from drrreg.pose import geodesic_angle_deg, pose_parameters, transform_points, world_from_mesh
     from drrreg.registration import RegistrationSettings, register
 
     case._setup(1024, 10000)
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     for seed in range(args.runs):
         rng = np.random.default_rng(seed)
         start = world_from_mesh(rng.uniform(-args.range, args.range, 3), rng.uniform(-args.range, args.range, 3),
-                                "rotvec", truth[:3, :3] @ pivot + truth[:3, 3]) @ truth
+                                "rotvec", transform_points(truth, pivot)) @ truth
         for name in ("GN_CRS2_LM", "GN_ISRES", "GA (thesis settings)"):
             if name.startswith("GA"):
                 result, evaluations, seconds = _ga_then_refine(start, args.range, seed)

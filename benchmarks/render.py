@@ -153,10 +153,12 @@ def _surface(volume):
     import trimesh
     from skimage.measure import marching_cubes
 
+    from drrreg.pose import transform_points
+
     values = np.pad(volume.attenuation_per_mm, 1)  # closed where the bone touches the box
     verts, faces, _, _ = marching_cubes(values, level=float(values.max()) / 3)
     ijk = verts[:, ::-1] - 1.0
-    mesh = trimesh.Trimesh(ijk @ volume.mesh_from_voxel[:3, :3].T + volume.mesh_from_voxel[:3, 3], faces[:, ::-1])
+    mesh = trimesh.Trimesh(transform_points(volume.mesh_from_voxel, ijk), faces[:, ::-1])
     return max(mesh.split(only_watertight=True), key=lambda m: len(m.faces))
 
 

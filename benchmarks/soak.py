@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     from drrreg.fluoroscope import biplane
     from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
     from drrreg.targets import make_target
-    from drrreg.pose import world_from_mesh
+    from drrreg.pose import transform_points, world_from_mesh
     from drrreg.registration import RegistrationSettings, register
     from drrreg.render import Renderer
 
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     pivot = mesh_centroid(full)
     rigs = [biplane(1000.0, 700.0, 512 / size, (size, size), 90.0) for size in (128, 256)]
     truth = world_from_mesh([10.0, -20.0, 5.0], [2.0, -3.0, 4.0], "thesis", pivot)
-    centre = truth[:3, :3] @ pivot + truth[:3, 3]
+    centre = transform_points(truth, pivot)
     rng = np.random.default_rng(0)
     renderer = Renderer()
     report(f"renderer on {renderer.platform}", start)

@@ -40,10 +40,10 @@ PHASES = np.array([[0.0, 1.0, 2.0], [0.5, 1.5, 3.0]])
 
 def motion(frames: int, step: float, pivot) -> np.ndarray:
     """(frames, 4, 4) true poses whose largest frame-to-frame step is `step` deg and `step` mm."""
-    from drrreg.pose import geodesic_angle_deg, world_from_mesh
+    from drrreg.pose import geodesic_angle_deg, transform_points, world_from_mesh
 
     base = world_from_mesh(*BASE_POSE, "thesis", pivot)
-    centre = base[:3, :3] @ pivot + base[:3, 3]
+    centre = transform_points(base, pivot)
     k = np.arange(frames)[:, None]
     waves = np.sin(2 * np.pi * k[None] / PERIODS[:, None, :] + PHASES[:, None, :])  # (2, frames, 3)
     scale = np.ones(2)
@@ -51,17 +51,17 @@ def motion(frames: int, step: float, pivot) -> np.ndarray:
         poses = np.stack([world_from_mesh(scale[0] * r, scale[1] * d, "rotvec", centre) @ base
                           for r, d in zip(*waves)])
         rot = max(geodesic_angle_deg(a, b) for a, b in zip(poses[:-1], poses[1:]))
-        mm = np.linalg.norm(np.diff(poses[:, :3, :3] @ pivot + poses[:, :3, 3], axis=0), axis=1).max()
+        mm = np.linalg.norm(np.diff(transform_points(poses, pivot), axis=0), axis=1).max()
         scale *= step / np.array([rot, mm])
     return poses
 
 
 def errors(poses, truth, pivot) -> dict:
-    from drrreg.pose import geodesic_angle_deg, pose_parameters
+    from drrreg.pose import geodesic_angle_deg, pose_parameters, transform_points
 
     found = np.r_[pose_parameters(poses, "thesis", pivot)]
     true = np.r_[pose_parameters(truth, "thesis", pivot)]
-    d = (poses - truth)[:3, :3] @ pivot + (poses - truth)[:3, 3]
+    d = transform_points(poses, pivot) - transform_points(truth, pivot)
     return {"geodesic_deg": geodesic_angle_deg(poses, truth), "centroid_mm": float(np.linalg.norm(d)),
             **dict(zip(["alpha", "beta", "gamma", "x", "y", "z"], np.abs(found - true)))}
 
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
 def run(args, out: Path) -> int:
     from drrreg.fluoroscope import biplane
     from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
-    from drrreg.pose import world_from_mesh
+    from drrreg.pose import transform_points, world_from_mesh
     from drrreg.render import Renderer
     from drrreg.synthetic import write_synthetic_sequence
     from drrreg.track import POSE_COLUMNS, load_sequence, smooth_poses, track
@@ -108,7 +108,7 @@ def run(args, out: Path) -> int:
     pivot = mesh_centroid(load_mesh(model_path))
     views = biplane(1000.0, 700.0, 0.5 * 1024 / args.size, (args.size, args.size), 90.0)
     truth = motion(args.frames + 1, args.step, pivot)  # one more frame, for the profile
-    centre = truth[0, :3, :3] @ pivot + truth[0, :3, 3]
+    centre = transform_points(truth[0], pivot)
     start = world_from_mesh([1.0, -0.5, 0.5], [0.5, 0.5, -0.5], "rotvec", centre) @ truth[0]
     renderer = Renderer()
     write_synthetic_sequence(out / "case", views, {"humerus": (model_path, full)}, {"humerus": truth}, renderer,
@@ -123,7 +123,7 @@ def run(args, out: Path) -> int:
     result = track(sequence, csv, renderer)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     rows = [r for r in result.rows if r["flag"] != "missing_frame"]
-    step_mm = np.linalg.norm(np.diff(truth[:, :3, :3] @ pivot + truth[:, :3, 3], axis=0), axis=1).max()
+    step_mm = np.linalg.norm(np.diff(transform_points(truth, pivot), axis=0), axis=1).max()
     print(f"biplane {args.size} px, model {args.faces} faces ({'soft' if args.soft_masks else 'binary'} masks from the "
           f"full {len(full.faces)}), "
           f"{args.frames} frames, largest step {args.step:g} deg / {step_mm:.2f} mm, tracking at 1/{args.downsample} "
