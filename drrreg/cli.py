@@ -86,7 +86,7 @@ def _write_png(path: Path, image: np.ndarray, kind: str) -> dict:
 
 
 def _renderer(platform):
-    from .render import Renderer
+    from .render import Renderer  # GL: imported where used
 
     try:
         return Renderer(platform)
@@ -96,7 +96,7 @@ def _renderer(platform):
 
 def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path) -> dict:
     """Render every view and kind of the posed bone models, then write them all (nothing if a render fails)."""
-    from .render import DRRRenderer
+    from .render import DRRRenderer  # GL: imported where used
 
     meshes, mesh_poses = ([m.mesh for m in models], np.asarray(poses)) if len(models) > 1 else (models[0].mesh, poses[0])
     drr = DRRRenderer(renderer)
