@@ -11,11 +11,31 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MAX_IMAGE_SIZE_PX", "finite", "positive", "finite_pair", "finite_vector", "positive_pair", "image_size_px",
+__all__ = ["MAX_IMAGE_SIZE_PX", "all_finite", "finite", "positive", "finite_pair", "finite_vector", "positive_pair", "image_size_px",
            "downsampling_factor", "unit_vector"]
 
 #: Largest image side, px, a fluoroscope or image may have (far beyond any detector).
 MAX_IMAGE_SIZE_PX = 16384
+
+
+def all_finite(value) -> bool:
+    """Whether every number in a JSON value (nested lists and objects included) is a finite float.
+
+    Examples
+    --------
+    >>> all_finite({"bounds": [1, 2.5], "name": "a"}), all_finite([1, [float("nan")]]), all_finite(10**400)
+    (True, False, False)
+    """
+    if isinstance(value, dict):
+        return all(all_finite(v) for v in value.values())
+    if isinstance(value, list):
+        return all(all_finite(v) for v in value)
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        try:
+            return bool(np.isfinite(float(value)))
+        except OverflowError:
+            return False
+    return True
 
 
 def finite(value, name: str) -> float:

@@ -60,6 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import all_finite
 from ..errors import InputError
 from ..fluoroscope import fluoroscope_from_dict
 from ..mesh import load_mesh
@@ -476,21 +477,7 @@ def registration_options(settings: dict, where: str = "scene") -> dict:
         kwargs.update({keys[k]: v for k, v in spec.items() if keys[k] is not None})
     for section in SETTINGS_KEYS:
         for key, value in (settings.get(section) or {}).items():
-            if not _finite_numbers(value):
+            if not all_finite(value):
                 raise SceneError(f"{where}: {section}.{key}: numbers must be finite (no NaN, Infinity or values "
                                  f"beyond float range), got {value!r}")
     return kwargs
-
-
-def _finite_numbers(value) -> bool:
-    """Whether every number in a JSON value (nested lists and objects included) is a finite float."""
-    if isinstance(value, dict):
-        return all(_finite_numbers(v) for v in value.values())
-    if isinstance(value, list):
-        return all(_finite_numbers(v) for v in value)
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        try:
-            return bool(np.isfinite(float(value)))
-        except OverflowError:
-            return False
-    return True
