@@ -96,7 +96,7 @@ from scipy.spatial import cKDTree
 from . import features as F
 from . import similarity
 from .contour import cut_at_crossings, cut_into_pieces, winding_number
-from .errors import InputError
+from .errors import GeometryError, InputError
 from .targets import (BORDER_COVERAGE, OUTLINE_LEVEL, ViewTarget, check_image, sobel_gradients,
                       zero_mean_unit)
 
@@ -520,14 +520,17 @@ def contour_residuals(target: ViewTarget, contour, loss: str = "squared", scale_
     Raises
     ------
     ValueError
-        As `contour_distance`; also when the contour is empty (nothing of
-        the bone projects in front of the source).
+        As `contour_distance`.
+    GeometryError
+        When the contour is empty (nothing of the bone projects in front of
+        the source); a ``ValueError`` too.
     """
     _require(target, OBJECTIVES["contour_distance"])
     segments = _contour_segments(contour)
     points = contour_points(target)
     if len(segments) == 0:
-        raise ValueError("the contour render is empty: no residuals")
+        raise GeometryError("the contour render is empty (nothing of the bone projects in front of the source): "
+                            "no residuals")
     if len(points) == 0:
         return np.zeros(0), np.zeros(0, int), np.zeros(0), np.zeros((0, 2))
     d2, index, t = _nearest_segments(points, segments)
