@@ -14,7 +14,8 @@ from drrreg.contour import (
     silhouette_outline,
     winding_number,
 )
-from drrreg.fluoroscope import biplane, orthographic_views, pixel_jacobian
+from drrreg.errors import GeometryError
+from drrreg.fluoroscope import PerspectiveFluoroscope, biplane, orthographic_views, pixel_jacobian
 from drrreg.pose import rigid, world_from_mesh
 
 VIEWS = {**biplane(1000.0, 700.0, 0.5, (512, 512), 90.0), **orthographic_views(("XZ", "YZ"), 0.5, (512, 512))}
@@ -115,6 +116,16 @@ def test_contour_residuals_sum_to_the_objective(loss):
     f, index, t, df_dc = O.contour_residuals(target, contour, loss=loss, scale_px=0.5)
     assert float(f @ f) == pytest.approx(O.contour_distance(target, contour, loss=loss, scale_px=0.5), rel=1e-12)
     assert np.all((t >= 0) & (t <= 1)) and index.max() < len(contour)
+
+
+def test_a_bone_behind_the_source_has_no_residuals_and_says_so_by_type():
+    fluoro = PerspectiveFluoroscope(1000.0, 1.0, (64, 64))  # source at the origin, looking along +z
+    model = contour_model(trimesh.creation.icosphere(2, 10.0))
+    in_front = projected_contour(model, fluoro, rigid(np.eye(3), [0.0, 0.0, 200.0]))
+    behind = projected_contour(model, fluoro, rigid(np.eye(3), [0.0, 0.0, -200.0]))
+    assert len(in_front) > 0 and len(behind) == 0
+    with pytest.raises(GeometryError, match="in front of the source"):
+        O.contour_residuals(square_target(), behind)
 
 
 def test_contour_residuals_are_signed_and_their_derivative_is_the_motion_of_the_contour():
