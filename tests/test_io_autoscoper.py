@@ -168,8 +168,12 @@ def test_tra_round_trips_with_a_model_frame(tmp_path):
 def test_cli_import_autoscoper_and_export_tra(trial_dir, tmp_path, capsys):
     out = tmp_path / "scene.json"
     assert main(["import-autoscoper", str(trial_dir / "trial.cfg"), "--frame", "2", "--out", str(out)]) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "2 view(s), 2 volume(s)" in printed and "SID in pixels" in printed
+    # the reader's logged warnings reach the user through the CLI's one handler, one line each
+    warned = [line for line in captured.err.splitlines() if "unknown key 'NewKey'" in line]
+    assert len(warned) == 1 and warned[0].startswith("drrreg: warning: ") and "trial.cfg: line" in warned[0]
     scene = json.loads(out.read_text())
     assert scene["views"][0]["image"].endswith("cam01.0002.tif")
     from drrreg.track import COLUMNS, POSE_COLUMNS, write_poses

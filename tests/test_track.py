@@ -2,6 +2,7 @@
 
 import gc
 import json
+import logging
 import shutil
 
 import cv2
@@ -142,12 +143,13 @@ def test_resume_after_interruption_gives_the_same_csv(case, renderer, tmp_path):
 
 
 @pytest.mark.slow
-def test_missing_and_corrupt_frames_are_flagged_and_skipped(case, renderer, tmp_path, capsys):
+def test_missing_and_corrupt_frames_are_flagged_and_skipped(case, renderer, tmp_path, caplog):
     folder = shutil.copytree(case["path"].parent, tmp_path / "case")
     (folder / "A" / "humerus_00002.png").unlink()
     (folder / "B" / "humerus_00004.png").write_bytes(b"not a PNG")
-    result = track(load_sequence(folder / "sequence.json"), tmp_path / "poses.csv", renderer)
-    err = capsys.readouterr().err
+    with caplog.at_level(logging.WARNING, logger="drrreg.track"):
+        result = track(load_sequence(folder / "sequence.json"), tmp_path / "poses.csv", renderer)
+    err = caplog.text
     assert "frame 2" in err and "frame 4" in err and "missing_frame" in err
     flags = {r["frame"]: r["flag"] for r in result.rows}
     assert flags == {0: "ok", 1: "ok", 2: "missing_frame", 3: "ok", 4: "missing_frame", 5: "ok"}
