@@ -41,7 +41,9 @@ from functools import cached_property
 import numpy as np
 import scipy.linalg
 
-from .pose import check_rigid, invert_rigid, rigid
+from .checks import downsampling_factor, finite_pair, positive_pair
+from .errors import GeometryError
+from .pose import check_rigid, invert_rigid, rigid, transform_points
 
 __all__ = [
     "PerspectiveFluoroscope",
@@ -54,36 +56,17 @@ __all__ = [
     "orthographic_views",
     "fluoroscope_from_dict",
     "pixel_grid",
-    "positive_pair",
 ]
-
-_MAX_IMAGE_SIZE = 16384
-
 
 def _read_only(a: np.ndarray) -> np.ndarray:
     a.flags.writeable = False
     return a
 
 
-def positive_pair(values, name: str, integer: bool = False) -> tuple:
-    """Validate a (u, v) pair of positive finite numbers (whole pixels with `integer`); a scalar is used twice."""
-    arr = np.broadcast_to(np.asarray(values, dtype=float), (2,)) if np.ndim(values) == 0 else np.asarray(values, dtype=float)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"{name} must be two positive finite numbers, got {values!r}")
-    if integer:
-        if np.any(arr != np.round(arr)) or np.any(arr > _MAX_IMAGE_SIZE):
-            raise ValueError(f"{name} must be two whole numbers of pixels <= {_MAX_IMAGE_SIZE}, got {values!r}")
-        return (int(arr[0]), int(arr[1]))
-    return (float(arr[0]), float(arr[1]))
-
-
 def _principal_point(values, image_size_px) -> tuple[float, float]:
     if values is None:
         return ((image_size_px[0] - 1) / 2.0, (image_size_px[1] - 1) / 2.0)
-    arr = np.asarray(values, dtype=float)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"principal_point_px must be two finite numbers, got {values!r}")
-    return (float(arr[0]), float(arr[1]))
+    return finite_pair(values, "principal_point_px")
 
 
 def _points(points_world) -> np.ndarray:
@@ -91,10 +74,6 @@ def _points(points_world) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
     return pts
-
-
-def _transform(T, pts) -> np.ndarray:
-    return pts @ T[:3, :3].T + T[:3, 3]
 
 
 def pixel_grid(image_size_px) -> np.ndarray:
@@ -107,15 +86,6 @@ def pixel_grid(image_size_px) -> np.ndarray:
 def _downsampled_principal_point(pp, factor: int) -> tuple[float, float]:
     # A coarse pixel covers factor x factor fine pixels: u_c = (u_f + 0.5) / f - 0.5.
     return ((pp[0] + 0.5) / factor - 0.5, (pp[1] + 0.5) / factor - 0.5)
-
-
-def _check_factor(factor, image_size_px) -> int:
-    if int(factor) != factor or factor < 1:
-        raise ValueError(f"downsampling factor must be a positive integer, got {factor!r}")
-    factor = int(factor)
-    if min(image_size_px) // factor < 1:
-        raise ValueError(f"downsampling by {factor} leaves no pixel of a {image_size_px} image")
-    return factor
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,20 +178,20 @@ class PerspectiveFluoroscope:
         """Geometric magnification SID / SOD of an object at distance SOD (mm)."""
         sod = np.asarray(source_to_object_mm, dtype=float)
         if np.any(sod <= 0):
-            raise ValueError("source-to-object distance must be positive")
+            raise GeometryError("source-to-object distance must be positive")
         out = self.source_to_image_mm / sod
         return float(out) if out.ndim == 0 else out
 
     def source_to_object_mm(self, points_world) -> np.ndarray:
         """Distance along the central ray (source-frame z) of world points, mm."""
-        return _transform(self.source_from_world, _points(points_world))[:, 2]
+        return transform_points(self.source_from_world, _points(points_world))[:, 2]
 
     def project(self, points_world) -> np.ndarray:
         """Pixel coordinates ``(u, v)`` of world points, shape (N, 2).
 
         Points at or behind the source (z <= 0) give NaN.
         """
-        cam = _transform(self.source_from_world, _points(points_world))
+        cam = transform_points(self.source_from_world, _points(points_world))
         with np.errstate(divide="ignore", invalid="ignore"):
             uvw = cam @ self.pixel_from_camera.T
             uv = uvw[:, :2] / uvw[:, 2:3]
@@ -230,7 +200,7 @@ class PerspectiveFluoroscope:
 
     def depth(self, points_world) -> np.ndarray:
         """Distance from the source to world points, mm (the depth image's unit)."""
-        return np.linalg.norm(_transform(self.source_from_world, _points(points_world)), axis=1)
+        return np.linalg.norm(transform_points(self.source_from_world, _points(points_world)), axis=1)
 
     def rays(self, uv=None) -> tuple[np.ndarray, np.ndarray]:
         """World-space rays through pixel positions.
@@ -255,7 +225,7 @@ class PerspectiveFluoroscope:
     # --- derived fluoroscopes --------------------------------------------
     def downsampled(self, factor: int) -> "PerspectiveFluoroscope":
         """The same fluoroscope with pixels binned ``factor x factor`` (image pyramid)."""
-        factor = _check_factor(factor, self.image_size_px)
+        factor = downsampling_factor(factor, self.image_size_px)
         w, h = self.image_size_px
         return replace(
             self,
@@ -391,7 +361,7 @@ class OrthographicFluoroscope:
 
     def depth(self, points_world) -> np.ndarray:
         """Distance from the detector frame's z = 0 plane along the projection direction, mm."""
-        return _transform(self.detector_from_world, _points(points_world))[:, 2]
+        return transform_points(self.detector_from_world, _points(points_world))[:, 2]
 
     def rays(self, uv=None) -> tuple[np.ndarray, np.ndarray]:
         """World-space rays (origins on the z = 0 plane, unit directions), shape (N, 3) each."""
@@ -399,12 +369,12 @@ class OrthographicFluoroscope:
         su, sv = self.pixel_spacing_mm
         cx, cy = self.principal_point_px
         local = np.column_stack([(uv[:, 0] - cx) * su, (uv[:, 1] - cy) * sv, np.zeros(len(uv))])
-        origins = _transform(self.world_from_detector, local)
+        origins = transform_points(self.world_from_detector, local)
         return origins, np.broadcast_to(self.direction, origins.shape).copy()
 
     def downsampled(self, factor: int) -> "OrthographicFluoroscope":
         """The same projection with pixels binned ``factor x factor``."""
-        factor = _check_factor(factor, self.image_size_px)
+        factor = downsampling_factor(factor, self.image_size_px)
         w, h = self.image_size_px
         return replace(
             self,
@@ -471,12 +441,12 @@ def world_from_source_looking_at(source_mm, target_mm, up=(0.0, 0.0, 1.0)) -> np
     source = np.asarray(source_mm, dtype=float)
     z = np.asarray(target_mm, dtype=float) - source
     if np.linalg.norm(z) == 0:
-        raise ValueError("source and target coincide")
+        raise GeometryError("source and target coincide")
     z /= np.linalg.norm(z)
     up = np.asarray(up, dtype=float)
     y = -(up - (up @ z) * z)
     if np.linalg.norm(y) < 1e-9:
-        raise ValueError("the up direction is parallel to the central ray; choose another up")
+        raise GeometryError("the up direction is parallel to the central ray; choose another up")
     y /= np.linalg.norm(y)
     x = np.cross(y, z)
     return rigid(np.column_stack([x, y, z]), source)

@@ -31,6 +31,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .checks import finite_vector
+from .errors import InputError
+
 __all__ = [
     "CONVENTIONS",
     "rotation_from_angles",
@@ -40,6 +43,7 @@ __all__ = [
     "rigid",
     "check_rigid",
     "invert_rigid",
+    "transform_points",
     "geodesic_angle_deg",
 ]
 
@@ -64,15 +68,6 @@ def _check_convention(convention: str) -> None:
     )
 
 
-def _finite_vector(values, name: str, size: int = 3) -> np.ndarray:
-    arr = np.asarray(values, dtype=float)
-    if arr.shape != (size,):
-        raise ValueError(f"{name} must have {size} values, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
-    return arr
-
-
 def rotation_from_angles(angles_deg, convention: str = "thesis") -> np.ndarray:
     """Rotation matrix from three angles in degrees.
 
@@ -89,7 +84,7 @@ def rotation_from_angles(angles_deg, convention: str = "thesis") -> np.ndarray:
     R : ndarray, shape (3, 3), float64
     """
     _check_convention(convention)
-    angles = _finite_vector(angles_deg, "rotation angles")
+    angles = finite_vector(angles_deg, "rotation angles")
     if convention == "rotvec":
         return Rotation.from_rotvec(np.radians(angles)).as_matrix()
     if convention == "thesis":
@@ -159,6 +154,53 @@ def invert_rigid(T) -> np.ndarray:
     return rigid(R.T, -R.T @ T[:3, 3])
 
 
+def transform_points(T, points) -> np.ndarray:
+    """Map points through a 4x4 homogeneous transform: ``T[:3, :3] @ p + T[:3, 3]``.
+
+    The one place for the pivot arithmetic (where a pose puts a mesh point,
+    e.g. its rotation pivot, in the world), for any affine `T`: rigid poses
+    such as ``world_from_mesh`` or voxel grids such as ``mesh_from_voxel``.
+
+    Parameters
+    ----------
+    T : (4, 4) or (..., 4, 4) array_like
+        ``a_from_b``; a stack of transforms maps one point each.
+    points : (3,) or (..., 3) array_like
+        Points in b coordinates (mm); one point may go through a stack of
+        transforms, several points through one transform.
+
+    Returns
+    -------
+    ndarray, float64
+        The points in a coordinates: shape (3,) for one point and one
+        transform, (..., 3) otherwise.
+
+    Raises
+    ------
+    InputError
+        If `T` is not (..., 4, 4), `points` not (..., 3), or both are stacks.
+
+    Examples
+    --------
+    >>> T = world_from_mesh([0, 0, 90], [1, 0, 0], "xyz")
+    >>> transform_points(T, [1, 0, 0]).round(12).tolist()
+    [1.0, 1.0, 0.0]
+    >>> transform_points(T, [[0, 0, 0], [0, 2, 0]]).round(12).tolist()
+    [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]
+    """
+    T = np.asarray(T, dtype=float)
+    p = np.asarray(points, dtype=float)
+    if T.ndim < 2 or T.shape[-2:] != (4, 4):
+        raise InputError(f"transform_points: T must be a 4x4 matrix (or a stack of them), got shape {T.shape}")
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise InputError(f"transform_points: points must have shape (3,) or (N, 3), got {p.shape}")
+    if p.ndim == 1:
+        return T[..., :3, :3] @ p + T[..., :3, 3]
+    if T.ndim != 2:
+        raise InputError(f"transform_points: a stack of transforms {T.shape} maps one point, got points {p.shape}")
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
 def world_from_mesh(rotation_deg, translation_mm, convention: str = "thesis", pivot=(0, 0, 0)):
     """4x4 pose from 6-DOF parameters, rotating about `pivot`.
 
@@ -184,8 +226,8 @@ def world_from_mesh(rotation_deg, translation_mm, convention: str = "thesis", pi
     array([ 0.,  0., 11.,  1.])
     """
     R = rotation_from_angles(rotation_deg, convention)
-    t = _finite_vector(translation_mm, "translation_mm")
-    c = _finite_vector(pivot, "pivot")
+    t = finite_vector(translation_mm, "translation_mm")
+    c = finite_vector(pivot, "pivot")
     return rigid(R, c + t - R @ c)
 
 
@@ -198,7 +240,7 @@ def pose_parameters(world_from_mesh, convention: str = "thesis", pivot=(0, 0, 0)
     translation_mm : ndarray, shape (3,)
     """
     T = check_rigid(world_from_mesh, "world_from_mesh")
-    c = _finite_vector(pivot, "pivot")
+    c = finite_vector(pivot, "pivot")
     R = T[:3, :3]
     return angles_from_rotation(R, convention), T[:3, 3] - c + R @ c
 

@@ -37,18 +37,22 @@ from __future__ import annotations
 import csv
 import logging
 import math
-import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from . import objectives as obj
+from .features import outline_contours
 from .io.files import append_text, lock_file, write_text
 from .io.images import read_mask, read_target_file
 from .io.scene import SceneError
 from .io.sequence import Bone, read_sequence
-from .registration import settings_from_options
+from .overlay import overlay_image
+from .pose import invert_rigid, pose_parameters, rigid, transform_points
+from .registration import register, settings_from_options
+from .targets import make_target
 
 _log = logging.getLogger(__name__)
 
@@ -64,6 +68,8 @@ COLUMNS = ["frame", "bone", *POSE_COLUMNS, *DOF_COLUMNS, "objective", "evaluatio
 
 #: Default fallback threshold per view, px^2 of contour_distance (a converged fit of whole-pixel masks gives ~0.1).
 THRESHOLD_PER_VIEW = 0.25
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -204,8 +210,6 @@ def load_sequence(path) -> Sequence:
         pattern, naming the file and the key.  Frame files themselves are
         read while tracking (a bad one is a ``missing_frame``).
     """
-    from . import objectives as obj
-
     file = read_sequence(path)
     where, views = str(file.path), file.views
     try:
@@ -270,8 +274,6 @@ def predict_pose(history, frame: int, initial) -> np.ndarray:
     from scipy.linalg import expm, logm
     from scipy.spatial.transform import Rotation
 
-    from .pose import invert_rigid, rigid
-
     if not history:
         return np.asarray(initial, dtype=float)
     if len(history) == 1:
@@ -296,8 +298,6 @@ def _read_frame_file(frame_type: str, path: Path) -> dict:
 
 
 def _target(sequence: Sequence, view: str, data: dict, roi):
-    from .targets import make_target
-
     return make_target(sequence.fluoroscopes[view].image_size_px, roi=roi, polarity=sequence.polarity, **data)
 
 
@@ -349,8 +349,6 @@ def _narrow_settings(sequence: Sequence):
 
 
 def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag) -> dict:
-    from .pose import pose_parameters
-
     row = {"frame": int(frame), "bone": bone.name}
     if pose is None:
         row.update({c: math.nan for c in POSE_COLUMNS + DOF_COLUMNS})
@@ -364,8 +362,6 @@ def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag) -> dict
 
 def _track_frame(sequence, frame, history, renderer, narrow, views_narrow) -> list[dict]:
     """Rows of one frame, bone by bone."""
-    from .registration import register
-
     factor = sequence.tracking.downsample
     predicted = {b.name: predict_pose(history[b.name], frame, b.initial_world_from_mesh) for b in sequence.bones}
     files_read, rows = {}, []
@@ -374,8 +370,7 @@ def _track_frame(sequence, frame, history, renderer, narrow, views_narrow) -> li
         try:
             targets = _frame_targets(sequence, bone, frame, files_read, renderer, predicted)
         except FrameError as exc:
-            print(f"drrreg: warning: frame {frame}, bone {bone.name!r}: {exc}; skipped (missing_frame)",
-                  file=sys.stderr)
+            logger.warning("frame %d, bone %r: %s; skipped (missing_frame)", frame, bone.name, exc)
             rows.append(_row(frame, bone, None, math.nan, 0, time.perf_counter() - start, "missing_frame"))
             continue
         guess = predicted[bone.name]
@@ -579,8 +574,6 @@ def smooth_poses(rows, pivots: dict, window: int = 5, degree: int = 2) -> list[d
     """
     from scipy.spatial.transform import Rotation
 
-    from .pose import pose_parameters, rigid
-
     if isinstance(window, bool) or not isinstance(window, int) or window < 3 or window % 2 == 0:
         raise ValueError(f"the smoothing window must be an odd number of frames >= 3, got {window!r}")
     if isinstance(degree, bool) or not isinstance(degree, int) or not 0 <= degree < window:
@@ -600,7 +593,7 @@ def smooth_poses(rows, pivots: dict, window: int = 5, degree: int = 2) -> list[d
         near = [(f, P) for f, P in good[row["bone"]] if abs(f - frame) <= half]
         offsets = np.array([f - frame for f, _ in near], dtype=float)
         rotvecs = Rotation.from_matrix(np.stack([T[:3, :3].T @ P[:3, :3] for _, P in near])).as_rotvec()
-        centres = np.stack([P[:3, :3] @ c + P[:3, 3] for _, P in near])
+        centres = np.stack([transform_points(P, c) for _, P in near])
         deg = min(degree, len(near) - 1)
         fit = np.polyfit(offsets, np.hstack([rotvecs, centres]), deg)[-1] if deg > 0 else np.hstack(
             [rotvecs, centres]).mean(axis=0)
@@ -621,9 +614,6 @@ FLAG_COLOURS = {"ok": (255, 255, 255), "global_fallback": (255, 200, 0), "poor":
 
 def _frame_overlay(sequence, frame, rows, view, renderer) -> np.ndarray:
     """RGB overlay of one frame and view: the frame's targets and the tracked bones' renders."""
-    from .features import outline_contours
-    from .overlay import overlay_image
-
     fluoro = sequence.fluoroscopes[view]
     w, h = fluoro.image_size_px
     target_mask, image, outlines = np.zeros((h, w), bool), None, []

@@ -50,8 +50,10 @@ import trimesh
 from scipy.ndimage import map_coordinates
 from skimage.measure import marching_cubes
 
+from . import checks
 from .errors import InputError
 from .mesh import validate_mesh
+from .pose import transform_points
 
 __all__ = [
     "MU_WATER_PER_MM",
@@ -227,10 +229,10 @@ class Volume:
             raise InputError(f"{where}: {int(bad.sum())} of {ct.size} voxels are NaN or infinite; "
                              "fix or mask them before use")
         if value_unit == "hu":
-            mu = hu_to_attenuation(ct, _positive(mu_water_per_mm, f"{where}: mu_water_per_mm"))
+            mu = hu_to_attenuation(ct, checks.positive(mu_water_per_mm, f"{where}: mu_water_per_mm"))
             if bone_only is not None:
-                mu = np.maximum(mu - hu_to_attenuation(_finite(bone_only, f"{where}: bone_only"), mu_water_per_mm),
-                                0.0)
+                bone_only_hu = checks.finite(bone_only, f"{where}: bone_only")
+                mu = np.maximum(mu - hu_to_attenuation(bone_only_hu, mu_water_per_mm), 0.0)
         elif value_unit == "per_mm":
             if bone_only is not None:
                 raise InputError(f"{where}: bone_only is a CT number (HU) and needs value_unit='hu'")
@@ -241,7 +243,7 @@ class Volume:
         else:
             raise InputError(f"{where}: value_unit must be 'hu' or 'per_mm', got {value_unit!r}")
         if threshold is not None:
-            mu = np.where(ct >= _finite(threshold, f"{where}: threshold"), mu, 0.0)
+            mu = np.where(ct >= checks.finite(threshold, f"{where}: threshold"), mu, 0.0)
         if mask is not None:
             mu = np.where(_mask_keep(mask, label, raw.shape, where), mu, 0.0)
         elif label is not None:
@@ -286,7 +288,7 @@ class Volume:
         ni, nj, nk = self.shape[::-1]
         bits = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
         index = np.where(bits, np.array([ni, nj, nk]) - 0.5, -0.5)
-        return index @ self.mesh_from_voxel[:3, :3].T + self.mesh_from_voxel[:3, 3]
+        return transform_points(self.mesh_from_voxel, index)
 
     @property
     def bounds_mm(self) -> np.ndarray:
@@ -303,7 +305,7 @@ class Volume:
             raise InputError(f"{self.name}: the volume is empty (all attenuation 0): it has no centroid")
         k, j, i = (np.tensordot(mu.sum(axis=tuple(a for a in range(3) if a != axis)), np.arange(n), 1) / total
                    for axis, n in enumerate(mu.shape))
-        centroid = self.mesh_from_voxel[:3, :3] @ np.array([i, j, k]) + self.mesh_from_voxel[:3, 3]
+        centroid = transform_points(self.mesh_from_voxel, [i, j, k])
         centroid.setflags(write=False)
         return centroid
 
@@ -329,7 +331,7 @@ class Volume:
         [1.0, 1.0, 0.0]
         """
         points = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-        ijk = points @ self.voxel_from_mesh[:3, :3].T + self.voxel_from_mesh[:3, 3]
+        ijk = transform_points(self.voxel_from_mesh, points)
         n = np.array(self.shape[::-1], dtype=np.float64)
         inside = np.all((ijk >= -0.5) & (ijk <= n - 0.5), axis=1)
         clamped = np.clip(ijk, 0.0, n - 1.0)
@@ -358,27 +360,10 @@ def _checked_matrix(matrix, where: str) -> np.ndarray:
     return m
 
 
-def _finite(value, what: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError, OverflowError):
-        raise InputError(f"{what} must be a number, got {value!r}") from None
-    if not np.isfinite(x):
-        raise InputError(f"{what} must be finite, got {value!r}")
-    return x
-
-
-def _positive(value, what: str) -> float:
-    x = _finite(value, what)
-    if x <= 0:
-        raise InputError(f"{what} must be > 0, got {value!r}")
-    return x
-
-
 def _pair(value, what: str) -> tuple[float, float]:
     if isinstance(value, (str, bytes)) or np.ndim(value) != 1 or len(value) != 2:
         raise InputError(f"{what} must be [slope, intercept], got {value!r}")
-    return _finite(value[0], what), _finite(value[1], what)
+    return checks.finite(value[0], what), checks.finite(value[1], what)
 
 
 def _mask_keep(mask, label, shape, where: str) -> np.ndarray:
@@ -389,7 +374,7 @@ def _mask_keep(mask, label, shape, where: str) -> np.ndarray:
     if label is None:
         keep = m != 0
     else:
-        keep = m == _finite(label, f"{where}: label")
+        keep = m == checks.finite(label, f"{where}: label")
     if not keep.any():
         raise InputError(f"{where}: the mask selects no voxel" + ("" if label is None else f" with label {label}"))
     return keep
@@ -402,14 +387,14 @@ def _inside_mesh(mesh, mesh_from_voxel, shape, where: str) -> np.ndarray:
                          "frame")
     matrix = _checked_matrix(mesh_from_voxel, where)
     # only the voxels in the mesh's bounding box (in index space) are tested
-    ijk = mesh.vertices @ np.linalg.inv(matrix)[:3, :3].T + np.linalg.inv(matrix)[:3, 3]
+    ijk = transform_points(np.linalg.inv(matrix), mesh.vertices)
     n = np.array(shape[::-1])
     lo = np.clip(np.floor(ijk.min(axis=0)).astype(int), 0, n)
     hi = np.clip(np.ceil(ijk.max(axis=0)).astype(int) + 1, 0, n)
     keep = np.zeros(shape, bool)
     if np.all(hi > lo):
         k, j, i = np.meshgrid(*(np.arange(a, b) for a, b in zip(lo[::-1], hi[::-1])), indexing="ij")
-        centres = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1) @ matrix[:3, :3].T + matrix[:3, 3]
+        centres = transform_points(matrix, np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1))
         keep[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]] = mesh.contains(centres).reshape(k.shape)
     if not keep.any():
         raise InputError(f"{where}: no voxel centre lies inside the mask mesh; is the mesh in the volume's mm frame?")
@@ -456,7 +441,7 @@ def mesh_from_volume(volume: Volume, threshold: float, max_faces: int | None = N
     drrreg.errors.InputError
         A threshold that no voxel reaches, or that every voxel does.
     """
-    level = _finite(threshold, f"{volume.name}: threshold")
+    level = checks.finite(threshold, f"{volume.name}: threshold")
     top = float(volume.attenuation_per_mm.max())
     if not 0 < level < top:
         raise InputError(f"{volume.name}: threshold {level:.6g}/mm must lie between 0 and the volume's maximum "
@@ -516,9 +501,9 @@ def _surface(values: np.ndarray, voxel_from_grid: np.ndarray, volume: Volume, le
     # attenuation steps to 0: on the face of the box it fills, half a voxel beyond the last centres.
     n = np.array(values.shape[::-1])
     grid = np.where(grid < 0, -0.5, np.where(grid > n - 1, n - 0.5, grid))
-    ijk = np.clip(grid @ voxel_from_grid[:3, :3].T + voxel_from_grid[:3, 3], -0.5, np.array(volume.shape[::-1]) - 0.5)
+    ijk = np.clip(transform_points(voxel_from_grid, grid), -0.5, np.array(volume.shape[::-1]) - 0.5)
     m = volume.mesh_from_voxel
-    mesh = _largest_piece(trimesh.Trimesh(vertices=ijk @ m[:3, :3].T + m[:3, 3], faces=faces, process=False))
+    mesh = _largest_piece(trimesh.Trimesh(vertices=transform_points(m, ijk), faces=faces, process=False))
     if mesh.volume < 0:  # mesh_from_voxel mirrors the index axes
         mesh.invert()
     return validate_mesh(mesh, name=name)
