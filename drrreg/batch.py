@@ -42,7 +42,7 @@ from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
 
-from .errors import InputError, OutputError
+from .errors import InputError
 from .io.files import lock_folder, write_json
 from .io.manifest import Job, read_manifest
 from .io.scene import load_scene

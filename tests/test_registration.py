@@ -130,7 +130,9 @@ def test_mismatched_targets_are_refused(renderer, case):
     ({"global_algorithm": "GA"}, "unknown global algorithm"),
     ({"local_algorithm": "LN_FOO"}, "unknown local algorithm"),
     ({"global_algorithm": None, "local_algorithm": None}, "global or a local"),
-    ({"global_max_evals": 0}, "positive integer"),
+    ({"global_max_evals": 0}, "whole number of at least 1"),
+    ({"seed": -1}, "seed must be a whole number of at least 0"),
+    ({"restarts": 1.5}, "restarts must be a whole number"),
     ({"objective": {"iou": 1}, "local_algorithm": "least_squares"}, "refines contour_distance alone"),
 ])
 def test_bad_settings(kwargs, message):
