@@ -20,7 +20,11 @@ and keeps it for its life:
   worker thread makes its state on its first task and keeps it.  Workers must
   have drrreg installed, and see the input files and outputs at the same paths
   (a shared file system), since they read the inputs and write the outputs
-  themselves.
+  themselves.  A state holds a renderer, i.e. a GL context owned by its
+  thread and released on it: start workers with one thread each
+  (``dask worker --nthreads 1``; ``LocalCluster(threads_per_worker=1)``) and
+  as many workers as cores, since llvmpipe already renders on every core and
+  each extra thread would hold another context and its uploads.
 
 `drrreg.io.files.lock_folder` keeps a second run (of either) out of an output folder while one
 writes into it.

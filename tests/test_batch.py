@@ -68,7 +68,7 @@ def outputs(summary):
 
 
 @pytest.mark.slow
-def test_dask_cluster_gives_the_same_results_as_the_local_pool(manifest, tmp_path, gl_platform, monkeypatch):
+def test_dask_cluster_gives_the_same_results_as_the_local_pool(manifest, tmp_path, gl_platform, monkeypatch, capfd):
     from dask.distributed import LocalCluster
 
     monkeypatch.setenv("PYOPENGL_PLATFORM", gl_platform)  # inherited by the spawned workers
@@ -80,6 +80,9 @@ def test_dask_cluster_gives_the_same_results_as_the_local_pool(manifest, tmp_pat
     assert outputs(dask) == expected
     assert len(expected["walk__sequence.csv"]) == 1 + 3
     assert json.loads((tmp_path / "dask" / "batch.json").read_text())["scheduler"] == cluster.scheduler_address
+    # GL resources are released on the thread that owns their context: no clean-up error from any worker
+    err = capfd.readouterr().err
+    assert "Exception ignored" not in err and "cannot be made current" not in err
 
 
 @pytest.mark.slow
