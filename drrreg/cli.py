@@ -21,7 +21,7 @@ from .errors import DrrregError
 from .features import outline_contours
 from .fluoroscope import biplane
 from .io import cameras
-from .io.autoscoper import autoscoper_scene, write_tra
+from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_writable, write_atomic, write_json
 from .io.images import read_image, read_mask, write_outline_csv
 from .io.scene import load_scene
@@ -302,6 +302,23 @@ def cmd_calibrate(args) -> int:
 
 def cmd_import_autoscoper(args) -> int:
     scene = autoscoper_scene(args.trial, args.frame, args.pixel_spacing, cameras.LENGTH_UNITS_MM[args.length_unit])
+    poses = {}
+    for spec in args.initial_tra or ():
+        bone, sep, path = spec.partition("=")
+        if not sep or bone not in {b["name"] for b in scene["bones"]}:
+            raise UsageError(f"--initial-tra {spec!r}: give BONE=FILE.tra with BONE one of "
+                             f"{', '.join(b['name'] for b in scene['bones'])}")
+        frames = read_tra(path)
+        if args.frame >= len(frames) or frames[args.frame] is None:
+            raise UsageError(f"--initial-tra {spec!r}: {path} has no pose for frame {args.frame}")
+        poses[bone] = frames[args.frame]
+    for bone in scene["bones"]:
+        if bone["name"] in poses:
+            bone["initial_pose"] = {"world_from_mesh": poses[bone["name"]].tolist()}
+    missing = [b["name"] for b in scene["bones"] if "initial_pose" not in b]
+    if missing:
+        scene["notes"].append(f"bones without an initial pose ({', '.join(missing)}): give each one an "
+                              "'initial_pose' (or --initial-tra BONE=FILE.tra) before registering")
     write_json(args.out, scene)
     print(f"imported {args.trial} (frame {args.frame}): {len(scene['views'])} view(s), "
           f"{len(scene['bones'])} volume(s) -> {args.out}")
@@ -501,6 +518,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="nominal detector pixel spacing, mm (gives SID in mm; without it SID is in pixels)")
     p.add_argument("--length-unit", choices=["mm", "cm", "m"], default="mm",
                    help="length unit of the camera files (default: %(default)s)")
+    p.add_argument("--initial-tra", nargs="+", metavar="BONE=FILE",
+                   help="initial poses from Autoscoper .tra files (the pose at --frame), e.g. radius=rad.tra")
     p.add_argument("--out", required=True, help="scene JSON to write")
     p.set_defaults(func=cmd_import_autoscoper)
 

@@ -236,3 +236,29 @@ def test_the_shared_wrist_cameras_make_a_scene(tmp_path):
     assert [Path(v["image"]).name for v in scene["views"]] == ["xr_rad_uln_cam01_UND.0002.tif",
                                                                "xr_rad_uln_cam02_UND.0002.tif"]
     assert fluoroscope_from_dict(scene["views"][0]["fluoroscope"]).image_size_px == (1760, 1760)
+
+
+def test_an_imported_trial_with_initial_tra_poses_loads_as_a_scene(trial_dir, tmp_path, capsys):
+    import tifffile
+
+    from drrreg.io.scene import load_scene
+
+    (trial_dir / "Volumes").mkdir()
+    for name in ("rad", "uln"):
+        tifffile.imwrite(trial_dir / "Volumes" / f"{name}.tif", np.full((4, 5, 6), 1500, np.uint16),
+                         photometric="minisblack")
+    pose = rigid(Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix(), [5.0, -3.0, 800.0])
+    write_tra(tmp_path / "rad.tra", [None, None, pose])
+    out = tmp_path / "scene.json"
+    assert main(["import-autoscoper", str(trial_dir / "trial.cfg"), "--frame", "2",
+                 "--initial-tra", f"rad={tmp_path / 'rad.tra'}", "--out", str(out)]) == 0
+    assert "bones without an initial pose (uln)" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    doc["bones"][1]["initial_pose"] = {"world_from_mesh": np.eye(4).tolist()}
+    out.write_text(json.dumps(doc))
+    scene = load_scene(out)
+    np.testing.assert_allclose(scene.bones[0].initial_world_from_mesh, pose, atol=1e-12)
+    assert scene.bones[0].model.volume.shape == (4, 5, 6)
+    assert main(["import-autoscoper", str(trial_dir / "trial.cfg"), "--initial-tra", "femur=x.tra",
+                 "--out", str(out)]) == 2
+    assert "BONE one of rad, uln" in capsys.readouterr().err

@@ -23,6 +23,7 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
          #     "convention": "thesis", "pivot": "centroid" | [x, y, z]}
       "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration
       "truth": {"world_from_mesh": 4x4}        # optional, ignored (a synthetic case's true pose)
+      "notes": [...], "autoscoper": {...}      # optional, ignored (what `drrreg import-autoscoper` records)
     }
 
 Unknown top-level keys are refused (a misspelt section would otherwise be ignored).
@@ -361,7 +362,8 @@ def load_scene(path, mesh_scale=None) -> Scene:
 
 
 #: Top-level keys of a scene that are not registration settings.
-SCENE_KEYS = {"mesh", "mesh_scale", "repair_mesh", "views", "initial_pose", "bones", "passes", "truth"}
+SCENE_KEYS = {"mesh", "mesh_scale", "repair_mesh", "views", "initial_pose", "bones", "passes", "truth", "notes",
+              "autoscoper"}
 #: Top-level keys that hold settings (`Scene.settings`).
 SETTINGS_SECTIONS = {"search", "objective", "optimizer", "polarity"}
 BONE_KEYS = {"name", "mesh", "mesh_scale", "repair_mesh", "volume", "shell", "initial_pose", "register"}
