@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse
+import scipy.sparse.csgraph
 import trimesh
 
 __all__ = [
@@ -471,6 +472,29 @@ def _drop_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> None:
     mesh.remove_unreferenced_vertices()
 
 
+def _collapse_faces(mesh: trimesh.Trimesh, collapse: np.ndarray) -> None:
+    """Merge each masked face's vertices into their centroid, and drop the faces that leaves degenerate.
+
+    Dropping a sliver would open a hole that `trimesh.repair.fill_holes` fills
+    with the same sliver; collapsing it to a point keeps the surface closed.
+    """
+    faces = np.asarray(mesh.faces)
+    n = len(mesh.vertices)
+    ends = faces[collapse][:, [0, 1, 1, 2]].reshape(-1, 2)
+    graph = scipy.sparse.coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])), shape=(n, n))
+    count, group = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    first = np.full(count, n)
+    np.minimum.at(first, group, np.arange(n))
+    size = np.bincount(group, minlength=count)
+    vertices = np.asarray(mesh.vertices, dtype=float)
+    centroid = np.stack([np.bincount(group, vertices[:, a], count) for a in range(3)], axis=1) / size[:, None]
+    vertices = vertices.copy()
+    vertices[first] = centroid
+    mesh.vertices = vertices
+    mesh.faces = first[group][faces]
+    _drop_faces(mesh, ~_degenerate_faces(mesh) & mesh.unique_faces())
+
+
 def validate_mesh(mesh, name: str = "mesh", repair: bool = False) -> trimesh.Trimesh:
     """Check that a mesh can be rendered as a solid bone, optionally repairing it.
 
@@ -641,7 +665,10 @@ def levels_of_detail(mesh: trimesh.Trimesh, face_counts, name: str = "mesh") -> 
             out.append(mesh)
             continue
         lod = mesh.simplify_quadric_decimation(face_count=count)
-        keep = ~_degenerate_faces(lod) & lod.unique_faces()
+        degenerate = _degenerate_faces(lod)
+        if degenerate.any():
+            _collapse_faces(lod, degenerate)
+        keep = lod.unique_faces()
         if not keep.all():
             _drop_faces(lod, keep)
         if closed and not lod.is_watertight:

@@ -517,3 +517,14 @@ def test_levels_of_detail_bad_counts(bad, sphere):
 def test_levels_of_detail_needs_a_sequence(sphere):
     with pytest.raises(TypeError, match="sequence"):
         levels_of_detail(sphere, 100)
+
+
+def test_decimated_marching_cubes_mesh_stays_closed_without_slivers():
+    # Decimation leaves sub-micron triangles that dropping (and refilling) could not remove: they are collapsed.
+    from drrreg.synthetic import phantom_ct, target_model
+
+    ct = phantom_ct("humerus", spacing_mm=1.5, seed=0, other_bone=False, n_ribs=0)
+    _, mesh = target_model(ct, spacing_mm=1.5)
+    lod = levels_of_detail(mesh, [40000])[0]
+    assert lod.is_watertight and len(lod.faces) <= 40000
+    assert validate_mesh(lod) is not None

@@ -58,8 +58,14 @@ class DRRRenderer:
                 weights.append(1.0)
         w, h = views[0].image_size_px
         out = np.zeros((len(views), h, w), np.float32)
-        if meshes:
-            out += self.mesh.render(views, meshes, _poses(mesh_poses), "path_length", weights)
+        # The mesh renderer takes non-negative attenuations: a shell's inner surface (marrow - cortex < 0)
+        # renders apart and is subtracted.
+        for sign in (1.0, -1.0):
+            part = [i for i, weight in enumerate(weights) if sign * weight > 0]
+            if part:
+                out += np.float32(sign) * self.mesh.render(views, [meshes[i] for i in part],
+                                                           _poses([mesh_poses[i] for i in part]), "path_length",
+                                                           [sign * weights[i] for i in part])
         if volumes:
             out += self.volume.render(views, volumes, _poses(volume_poses))
         return out
