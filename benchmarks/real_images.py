@@ -13,12 +13,22 @@ a Gaussian detector PSF, electronic noise, and 8-bit quantisation, bone dark.
 
 The models registered are what a user would have (`drrreg.synthetic.target_model`),
 not the generator's voxels: ``volume``, the bone segmented from the CT and
-resampled to a rotated grid; ``mesh``, its marching-cubes surface, decimated,
+resampled to a rotated grid, shown against soft tissue as a DRR's transfer
+function would (the muscle attenuation it displaces subtracted, ``--background``:
+without it the marrow, barely denser than muscle in the radiograph, is a
+solid bone in the model, and the fit is biased by ~0.3 deg about the long
+axis and ~0.15 mm along it); ``mesh``, its marching-cubes surface, decimated,
 of uniform density; ``mesh+shell``, that mesh with a cortical shell
 (`drrreg.model.CorticalShell`).  Neither the other bone nor the ribs nor the
 soft tissue is modelled: they are clutter.  Each view's target is prepared
-as a user would (log, background flattening, contrast normalisation) inside
-the bone's projection at the *start* pose dilated by a margin.
+as a user would (log of the raw intensity, optional background flattening,
+contrast normalisation) inside the bone's projection at the *start* pose
+dilated by a margin (15 mm: it must hold the bone wherever the start put it).
+Flattening (``--flatten``) helps ``ncc`` against the soft tissue's trend but
+removes the bone's own low frequencies that the model's DRR keeps, so it is
+off by default.  The axial rotation of the humerus (about its long axis,
+world Z here) is the weakly seen direction: its objective is nearly flat at
+the coarse levels, so the full-resolution refinement carries it.
 
 Starts are drawn uniformly within +/-RANGE deg (rotation vector) and
 +/-RANGE mm of the truth (seeded); the search box around each start covers
@@ -260,8 +270,8 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--margin", type=float, default=15.0, help="ROI margin around the start's projection, mm")
     g.add_argument("--flatten", type=float, default=0.0, help="background flattening sigma, px (0: none)")
     g.add_argument("--coarse", type=int, default=64, help="image side at the global stage, px (default: %(default)s)")
-    g.add_argument("--global-evals", type=int, default=200, help="global search budget (default: %(default)s)")
-    g.add_argument("--local-evals", type=int, default=60, help="budget of each local stage (default: %(default)s)")
+    g.add_argument("--global-evals", type=int, default=150, help="global search budget (default: %(default)s)")
+    g.add_argument("--local-evals", type=int, default=100, help="budget of each local stage (default: %(default)s)")
     g.add_argument("--restarts", type=int, default=1, help="extra global searches where the fit is poor")
     g.add_argument("--restart-threshold", type=json.loads, default={"gradient_correlation": 0.95},
                    help='JSON objective -> final value above which to restart, e.g. \'{"gradient_correlation": 0.6}\'')
