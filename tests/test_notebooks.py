@@ -34,6 +34,13 @@ NOTEBOOKS = sorted(p for p in NOTEBOOK_DIR.rglob("*.ipynb") if ".ipynb_checkpoin
 PLATFORM = os.environ.get("DRRREG_TEST_PLATFORM", "egl")
 CELL_TIMEOUT_S = int(os.environ.get("DRRREG_NOTEBOOK_CELL_TIMEOUT", "600"))
 KERNEL_NAME = "drrreg-test-python"
+# the repository's ../shared, or where $DRRREG_SHARED points (a worktree elsewhere)
+SHARED = Path(os.environ.get("DRRREG_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+WRIST_DATA = SHARED / "data" / "autoscoper_wrist"
+# Per notebook, environment variables of its kernel: smaller runs than the stored outputs'.
+NOTEBOOK_ENV = {"real_wrist_biplane.ipynb": {"DRRREG_SHARED": str(SHARED), "WRIST_STARTS": "3", "WRIST_FACTOR": "8"}}
+# Notebooks that need data outside the repository, and why they skip without it.
+NEEDS = {"real_wrist_biplane.ipynb": (WRIST_DATA, "the shared Autoscoper wrist data is absent")}
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
@@ -58,7 +65,8 @@ def _execute(path: Path):
     import tempfile
 
     nb = nbformat.read(path, as_version=4)
-    env = {**os.environ, "PYOPENGL_PLATFORM": PLATFORM, "PYDEVD_DISABLE_FILE_VALIDATION": "1"}
+    env = {**os.environ, "PYOPENGL_PLATFORM": PLATFORM, "PYDEVD_DISABLE_FILE_VALIDATION": "1",
+           **NOTEBOOK_ENV.get(path.name, {})}
     env.pop("MPLBACKEND", None)  # let the kernel use matplotlib-inline
     with tempfile.TemporaryDirectory(prefix="drrreg-kernels-") as tmp:
         client = nbclient.NotebookClient(nb, km=_kernel_manager(Path(tmp)), timeout=CELL_TIMEOUT_S,
@@ -68,6 +76,12 @@ def _execute(path: Path):
         except (CellControlSignal, DeadKernelError, RuntimeError, TimeoutError) as exc:  # a cell's error, timeouts
             return exc
     return nb
+
+
+def _skip_without_data(path: Path) -> None:
+    folder, why = NEEDS.get(path.name, (None, ""))
+    if folder is not None and not folder.is_dir():
+        pytest.skip(f"{why} ({folder}): {path.name} not executed")
 
 
 def _outputs(nb, output_type=None):
@@ -89,6 +103,7 @@ def _figures(nb) -> int:
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[str(p.relative_to(NOTEBOOK_DIR)) for p in NOTEBOOKS])
 def test_notebook_executes_without_error(path):
+    _skip_without_data(path)
     nb = _execute(path)
     if isinstance(nb, Exception):
         pytest.fail(f"{path.name} failed to execute:\n{ANSI.sub('', str(nb))}", pytrace=False)
@@ -101,6 +116,7 @@ def test_notebook_executes_without_error(path):
 def _executed_with_summary(path):
     """The executed notebook and the JSON its last code cell prints after 'SUMMARY '."""
     assert path in NOTEBOOKS, f"{path} is missing"
+    _skip_without_data(path)
     nb = _execute(path)
     if isinstance(nb, Exception):
         pytest.fail(f"{path.name} failed to execute:\n{ANSI.sub('', str(nb))}", pytrace=False)
@@ -213,3 +229,40 @@ def test_calibration_beats_a_wrong_magnification_and_estimation_recovers_the_sid
         for sid in fitted:
             assert abs(sid / true - 1) < 0.02, (view, sid)                # within 2% (started 4-5% off)
             assert abs(sid - true) < 0.5 * abs(nominal - true), (view, sid, nominal)
+
+
+# --- notebooks/real_wrist_biplane.ipynb (needs ../shared) -----------------------------------------
+WRIST = NOTEBOOK_DIR / "real_wrist_biplane.ipynb"
+# The radius's spread (std) over the test's 3 starts at 1/8 resolution (220 px, 1.4 mm a pixel at the
+# bone): measured 0.17 deg and 0.01 mm at most; the full run (20 starts, 440 px) is in the stored notebook.
+RADIUS_DEG, RADIUS_MM = 0.5, 0.1
+
+
+@pytest.fixture(scope="module")
+def wrist():
+    return _executed_with_summary(WRIST)
+
+
+def test_real_wrist_registers_radius_and_ulna_repeatably(wrist):
+    nb, s = wrist
+    _check_platform_and_figures(nb, 2)
+    assert s["starts"] == 3 and s["factor"] == 8       # the test's small run (NOTEBOOK_ENV)
+    radius, ulna = s["multistart"]["radius"], s["multistart"]["ulna"]
+    # Gradient correlation of the two-bone DRR with the prepared radiograph: GC ~0.3-0.4 per view.
+    for bone in (radius, ulna):
+        assert bone["objective_registered"] < 1.5, bone
+    # From +/-5 deg / 5 mm starts the radius comes back to its registered pose: translations to a
+    # fraction of a mm at this coarse level (1 px = 1.4 mm at the bone), rotations to about a degree.
+    spread = radius["spread"]
+    for key, value in spread.items():
+        assert value < (RADIUS_DEG if "deg" in key else RADIUS_MM), (key, spread)
+    for key, value in radius["standard_errors"].items():
+        assert 0 < value < 1.0, (key, radius["standard_errors"])
+
+
+def test_real_wrist_radius_turns_about_the_forearm_axis(wrist):
+    _, s = wrist
+    # Both volumes are crops of one CT: the radius-in-ulna rotation is forearm rotation, about an
+    # axis near the ulna's long axis.
+    assert s["relative_axis_off_long_axis_deg"] < 15.0, s
+    assert 90.0 < abs(s["pronation_supination_deg"]) < 170.0, s
