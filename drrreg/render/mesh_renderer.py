@@ -43,7 +43,7 @@ import numpy as np
 
 from ..errors import GeometryError
 from ..pose import transform_points
-from .resources import GLResources
+from .resources import DrawingHalf, GLResources
 from .views import clip_from_camera, draw_tiles, pose_batch, view_list
 
 __all__ = ["KINDS", "Renderer"]
@@ -56,7 +56,7 @@ _FRAGMENT = {"silhouette": "silhouette.frag", "coverage": "silhouette.frag", "de
 _FORMAT = {"silhouette": "r8", "coverage": "r8", "depth": "r32f", "path_length": "r32f"}
 
 
-class Renderer:
+class Renderer(DrawingHalf):
     """Headless renderer of meshes through fluoroscopes; one GL context, reused.
 
     Parameters
@@ -92,12 +92,7 @@ class Renderer:
 
     def __init__(self, platform: str | None = None, max_framebuffer_px: int = 4096,
                  resources: GLResources | None = None):
-        self._owns_resources = resources is None
-        self.resources = GLResources(platform, max_framebuffer_px) if resources is None else resources
-
-    @property
-    def platform(self) -> str:
-        return self.resources.platform
+        super().__init__(platform, max_framebuffer_px, resources)
 
     @property
     def coverage_samples(self) -> int:
@@ -204,17 +199,6 @@ class Renderer:
             return out * np.float32(1 / 255)
         return out
 
-    # --- lifetime ---------------------------------------------------------
-    def close(self) -> None:
-        """Release GPU resources and the GL context (idempotent); shared resources stay with their owner."""
-        if self._owns_resources:
-            self.resources.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def _attenuations(attenuation, mesh_count: int) -> np.ndarray:

@@ -29,7 +29,7 @@ from trimesh.caching import TrackedArray
 
 from .context import ContextLostError, GLUnavailableError, create_context
 
-__all__ = ["GLResources", "MeshBuffers", "VolumeTexture", "Framebuffer", "Program", "content_key", "occupied_boxes",
+__all__ = ["GLResources", "DrawingHalf", "MeshBuffers", "VolumeTexture", "Framebuffer", "Program", "content_key", "occupied_boxes",
            "shader_source"]
 
 _log = logging.getLogger(__name__)
@@ -586,6 +586,35 @@ class GLResources:
         except Exception:  # interpreter shutdown: GL may already be gone
             pass
 
+
+
+class DrawingHalf:
+    """What the drawing halves (`Renderer`, `VolumeRenderer`) share: `GLResources` they own or borrow.
+
+    Given ``resources`` (another renderer's), they draw on its context and
+    caches, and `close` leaves them to their owner; otherwise they make their
+    own on `platform`.
+    """
+
+    def __init__(self, platform: str | None = None, max_framebuffer_px: int = 4096,
+                 resources: GLResources | None = None):
+        self._owns_resources = resources is None
+        self.resources = GLResources(platform, max_framebuffer_px) if resources is None else resources
+
+    @property
+    def platform(self) -> str:
+        return self.resources.platform
+
+    def close(self) -> None:
+        """Release GPU resources and the GL context (idempotent); shared resources stay with their owner."""
+        if self._owns_resources:
+            self.resources.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 def _describe(exc: BaseException) -> str:
     """An exception on one line (PyOpenGL's errors print over several)."""

@@ -47,7 +47,7 @@ import numpy as np
 from ..errors import GeometryError, InputError
 from ..volume import Volume
 from .intensity import beer_lambert
-from .resources import GLResources
+from .resources import DrawingHalf, GLResources
 from .views import clip_from_camera, pose_batch, view_list
 
 __all__ = ["VOLUME_KINDS", "VolumeRenderer", "texture_from_voxel"]
@@ -78,7 +78,7 @@ def _check_volume(volume, index: int):
     return volume.attenuation_per_mm, volume.mesh_from_voxel
 
 
-class VolumeRenderer:
+class VolumeRenderer(DrawingHalf):
     """Headless ray marcher of CT volumes through fluoroscopes; one GL context, reused.
 
     Parameters
@@ -105,13 +105,8 @@ class VolumeRenderer:
                  resources: GLResources | None = None, brick_voxels: int = BRICK_VOXELS):
         if int(brick_voxels) < 1:
             raise InputError(f"brick_voxels must be a positive whole number, got {brick_voxels!r}")
-        self._owns_resources = resources is None
-        self.resources = GLResources(platform, max_framebuffer_px) if resources is None else resources
+        super().__init__(platform, max_framebuffer_px, resources)
         self.brick_voxels = int(brick_voxels)
-
-    @property
-    def platform(self) -> str:
-        return self.resources.platform
 
     def render(self, fluoroscope, volumes, world_from_mesh, kind: str = "line_integral", polarity: str = "dark",
                step_voxels: float = 0.5) -> np.ndarray:
@@ -281,17 +276,6 @@ class VolumeRenderer:
         res.check_errors("'line_integral'")
         return out
 
-    # --- lifetime ---------------------------------------------------------
-    def close(self) -> None:
-        """Release GPU resources and the GL context (idempotent); shared resources stay with their owner."""
-        if self._owns_resources:
-            self.resources.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def _camera_ray_from_pixel(view) -> tuple[np.ndarray, np.ndarray]:
