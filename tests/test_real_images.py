@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import trimesh
 
 from drrreg.fluoroscope import orthographic_views
@@ -36,6 +37,7 @@ def test_shell_drr_is_the_weighted_path_lengths_of_both_surfaces(renderer):
     np.testing.assert_allclose(drr, outer - 0.7 * inner, atol=2e-3 * outer.max())
 
 
+@pytest.mark.slow
 def test_volume_model_converges_on_a_tiny_realistic_case(tmp_path, renderer):
     bench = _benchmark()
     args = bench.parser().parse_args(["--ct-spacing", "1.5", "--model-spacing", "1.5", "--faces", "5000",

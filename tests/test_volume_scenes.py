@@ -90,6 +90,7 @@ def test_render_volume_drr_matches_the_cpu_reference(case, tmp_path):
     assert json.loads((tmp_path / "renders.json").read_text())[f"{name}_volume_drr"]["kind"] == "volume_drr"
 
 
+@pytest.mark.slow
 def test_register_a_volume_bone_with_the_other_in_the_drr(case, tmp_path):
     folder, _, _, truth, _, start, pivot = case
     out = tmp_path / "result.json"
@@ -103,6 +104,7 @@ def test_register_a_volume_bone_with_the_other_in_the_drr(case, tmp_path):
     assert len(errors["rotation_bone_deg"]) == 3 and set(errors["views"]) == {"A", "B"}
 
 
+@pytest.mark.slow
 def test_a_following_roi_moves_with_the_bone_and_registers(case, tmp_path):
     from drrreg.registration import Problem, register_bones, targets_from_scene
     from drrreg.render import Renderer
