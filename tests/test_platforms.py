@@ -16,7 +16,7 @@ OTHER = {"egl": "osmesa", "osmesa": "egl"}[os.environ.get("DRRREG_TEST_PLATFORM"
 def platform_works(name: str) -> bool:
     """Whether a fresh process can create a GL context on platform `name`."""
     env = {**os.environ, "PYOPENGL_PLATFORM": name}
-    code = f"from drrreg.gl import create_context; create_context({name!r})"
+    code = f"from drrreg.render.context import create_context; create_context({name!r})"
     return subprocess.run([sys.executable, "-c", code], capture_output=True, env=env).returncode == 0
 
 
@@ -24,7 +24,7 @@ def platform_works(name: str) -> bool:
 def test_render_tests_pass_on_the_other_platform():
     # PyOpenGL binds one platform per process: run the GL tests again in a fresh one.
     if not platform_works(OTHER):
-        pytest.skip(f"no {OTHER} GL context on this machine (python -m drrreg.gl --check says why)")
+        pytest.skip(f"no {OTHER} GL context on this machine (python -m drrreg.render.context --check says why)")
     env = {**os.environ, "DRRREG_TEST_PLATFORM": OTHER, "PYOPENGL_PLATFORM": OTHER}
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                            str(HERE / "test_render.py"), str(HERE / "test_volume_render.py")], capture_output=True, text=True, env=env, cwd=HERE.parent)
@@ -50,7 +50,7 @@ def _run_child(code: str, env: dict) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 def test_automatic_choice_prefers_egl_and_needs_no_variable():
     if not platform_works("egl"):
-        pytest.skip("no EGL context on this machine (python -m drrreg.gl --check says why)")
+        pytest.skip("no EGL context on this machine (python -m drrreg.render.context --check says why)")
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
     proc = _run_child("from drrreg.render import Renderer; print(Renderer().platform)", env)
     assert proc.returncode == 0, proc.stderr
