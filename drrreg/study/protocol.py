@@ -263,9 +263,10 @@ class StudySettings:
         options = {"global_max_evals": self.global_max_evals[float(range_deg_mm)],
                    "local_max_evals": self.local_max_evals, "coarse_size_px": self.coarse_size_px,
                    "global_faces": self.global_faces, "restarts": self.restarts, **spec.options}
+        # the study measures each run's error against the truth: no covariance (a Hessian's 73 renders)
         return RegistrationSettings(
             rotation_range_deg=range_deg_mm, translation_range_mm=range_deg_mm, objective=dict(spec.search),
-            refine_objective=dict(spec.refine), seed=seed, convention="thesis", **options)
+            refine_objective=dict(spec.refine), seed=seed, convention="thesis", uncertainty=False, **options)
 
 
 @dataclass(frozen=True, order=True)
