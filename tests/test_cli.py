@@ -204,6 +204,15 @@ def test_mesh_scale_for_meshes_in_metres(tmp_path, humerus, gl_platform):
     assert 20 < in_m.max() < 80
 
 
+@pytest.fixture(scope="module")
+def demo_scene(tmp_path_factory, renderer, humerus):
+    """A small scene file with its masks, made once."""
+    pivot = mesh_centroid(humerus)
+    truth = world_from_mesh([10, -20, 5], [2, -3, 4], "thesis", pivot)
+    return write_case(tmp_path_factory.mktemp("small"), MESH, humerus, biplane(1000, 700, 5.0, (64, 64)), truth,
+                      truth, renderer, target="mask", optimizer={"seed": 0})
+
+
 @pytest.mark.parametrize("change, fragment", [
     ({"optimizer": {"seed": "x"}}, "seed must be a whole number"),
     ({"optimizer": {"seed": -1}}, "seed must be a whole number"),
@@ -212,13 +221,12 @@ def test_mesh_scale_for_meshes_in_metres(tmp_path, humerus, gl_platform):
     ({"serach": {"rotation_deg": 5}}, "'serach' (did you mean 'search'?)"),
     ({"optimiser": {"seed": 1}}, "'optimiser' (did you mean 'optimizer'?)"),
 ])
-def test_bad_settings_are_refused_before_any_work(tmp_path, capsys, change, fragment, gl_platform):
+def test_bad_settings_are_refused_before_any_work(demo_scene, tmp_path, capsys, change, fragment):
     """Values that used to crash with a traceback or be ignored in silence: exit 2, naming file and key."""
-    assert main(["demo", "--out", str(tmp_path / "demo"), "--size", "64", "--quiet", "--platform", gl_platform]) == 0
-    doc = json.loads((tmp_path / "demo" / "scene.json").read_text())
+    doc = json.loads(demo_scene.read_text())
     for key, value in change.items():
         doc[key] = {**doc.get(key, {}), **value} if key in doc else value
-    bad = tmp_path / "demo" / "bad.json"
+    bad = demo_scene.with_name(f"bad_{abs(hash(fragment))}.json")
     bad.write_text(json.dumps(doc))
     capsys.readouterr()
     assert main(["register", str(bad), "--out", str(tmp_path / "r.json"), "--quiet"]) == 2

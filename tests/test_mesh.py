@@ -536,6 +536,7 @@ def test_levels_of_detail_needs_a_sequence(sphere):
         levels_of_detail(sphere, 100)
 
 
+@pytest.mark.slow
 def test_decimated_marching_cubes_mesh_stays_closed_without_slivers():
     # Decimation leaves sub-micron triangles that dropping (and refilling) could not remove: they are collapsed.
     from drrreg.synthetic import phantom_ct, target_model

@@ -82,6 +82,7 @@ def test_bones_have_the_meshes_volumes(ct, humerus):
     assert ct.mask("rib").sum() > 0 and ct.mask("soft_tissue").sum() > ct.mask("humerus").sum()
 
 
+@pytest.mark.slow
 def test_seeded():
     a, b = (phantom_ct("scapula", spacing_mm=2.5, seed=11, n_ribs=2) for _ in range(2))
     assert np.array_equal(a.volume.attenuation_per_mm, b.volume.attenuation_per_mm)
@@ -95,6 +96,7 @@ def test_without_other_bone_or_ribs():
     assert not ct.mask("scapula").any() and not ct.mask("rib").any() and ct.mask("humerus").any()
 
 
+@pytest.mark.slow
 def test_target_model_is_resampled_and_keeps_the_mass(ct, humerus):
     volume, mesh = target_model(ct, spacing_mm=0.8, rotation_deg=(6.0, -4.0, 3.0))
     model_axes = volume.mesh_from_voxel[:3, :3]

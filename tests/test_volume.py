@@ -383,6 +383,7 @@ def test_volume_from_dict(tmp_path):
 
 
 @pytest.mark.skipif(not WRIST.is_dir(), reason="../shared/data/autoscoper_wrist is not present")
+@pytest.mark.slow
 def test_wrist_volumes_load_in_autoscopers_frame():
     expected = {"rad_dcm_cropped.tif": (128, 86, 68), "uln_dcm_cropped.tif": (112, 45, 65),
                 "mc3_dcm_cropped.tif": (116, 59, 60), "mc2_mc3_dcm_cropped.tif": (116, 112, 65)}
@@ -464,6 +465,7 @@ def support_along_z(volume, threshold, grid_x, grid_y):
     return best >= threshold
 
 
+@pytest.mark.slow
 def test_mesh_silhouette_matches_the_volume_support():
     volume = ellipsoid_volume()
     grid = np.arange(-12.0, 14.0, 0.2)

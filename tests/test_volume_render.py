@@ -200,6 +200,7 @@ def test_bad_input_gives_clear_errors(volume_renderer):
 
 
 @pytest.mark.skipif(WRIST_RADIUS is None, reason="the autoscoper_wrist data (../shared) is absent")
+@pytest.mark.slow
 def test_the_wrist_radius_ct_matches_the_reference(volume_renderer):
     import tifffile
 
