@@ -203,13 +203,15 @@ def settings_for(objective: str, args, seed: int, overrides: dict):
 def run_one(case: Case, kind: str, objective: str, seed: int, args, renderer, overrides: dict) -> dict:
     """One biplane registration from a seeded start; its errors, time and evaluations."""
     from drrreg.registration import register
+    from drrreg.targets import RoiSpec
 
     model = case.models[kind]
     start = start_pose(case, seed, args.range)
     t0, cpu0 = time.perf_counter(), time.process_time()
     targets = targets_at(case, model, start, renderer, args.margin, args.flatten)
+    follow = {name: RoiSpec(margin_mm=args.follow_margin) for name in case.views} if args.follow_margin else {}
     result = register(model, case.views, targets, start, case.pivot_mm, settings_for(objective, args, seed, overrides),
-                      renderer)
+                      renderer, follow_roi=follow)
     seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - cpu0
     start_rotation, start_moved = pose_errors(case, start)
     rotation, moved = pose_errors(case, result.world_from_mesh)
@@ -268,6 +270,9 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--heel", type=float, default=0.1, help="smooth exposure trend, +/- fraction (default: %(default)s)")
     g = p.add_argument_group("search")
     g.add_argument("--margin", type=float, default=15.0, help="ROI margin around the start's projection, mm")
+    g.add_argument("--follow-margin", type=float, default=0.0,
+                   help="re-make the ROI before each refinement stage from the projection at the current estimate, "
+                        "dilated by this, mm (0: keep the start's ROI; default: %(default)s)")
     g.add_argument("--flatten", type=float, default=0.0, help="background flattening sigma, px (0: none)")
     g.add_argument("--coarse", type=int, default=128, help="image side at the global stage, px (default: %(default)s)")
     g.add_argument("--global-evals", type=int, default=150, help="global search budget (default: %(default)s)")
@@ -307,7 +312,7 @@ def main(argv=None) -> int:
           f"{args.fov:g} mm field, {args.angle:g} deg apart; {args.photons:g} quanta/px, PSF {args.psf:g} px, 8 bits; "
           f"starts +/-{args.range:g} deg/mm, {args.runs} runs per cell, one process on {os.cpu_count()} cores "
           f"(load {os.getloadavg()[0]:.1f}); search: global {args.global_evals} evals at {args.coarse} px, "
-          f"local {args.local_evals}/level, ROI margin {args.margin:g} mm, flatten {args.flatten} px, {overrides}")
+          f"local {args.local_evals}/level, ROI margin {args.margin:g} mm then {args.follow_margin:g} mm, flatten {args.flatten} px, {overrides}")
     print(f"{'model':11} {'objective':21} {'success':>8} {'med deg':>8} {'p95 deg':>8} {'med mm':>8} {'p95 mm':>8} "
           f"{'evals':>6} {'s/reg':>6} {'cpu s':>6}")
     for kind, objective in cells:

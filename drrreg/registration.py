@@ -296,11 +296,14 @@ class Problem:
         Other bones drawn into the ``path_length`` render (the DRR) at fixed poses.
     follow_roi : sequence of str
         Views whose ROI moves with the bone: shifted by the whole pixels its
-        pivot's projection moved from the initial pose (otherwise fixed).
+        pivot's projection moved from `roi_world_from_mesh` (otherwise fixed).
+    roi_world_from_mesh : (4, 4) array_like, optional
+        The pose whose projection the following ROIs were made at (default:
+        `initial_world_from_mesh`).
     """
 
     def __init__(self, renderer, model, fluoroscopes, targets, weights, initial_world_from_mesh, pivot_mm,
-                 options=None, antialias=False, sid_views=(), fixed=(), follow_roi=()):
+                 options=None, antialias=False, sid_views=(), fixed=(), follow_roi=(), roi_world_from_mesh=None):
         model = model if isinstance(model, BoneModel) else BoneModel(mesh=model)
         self.renderer, self.model, self.fluoroscopes, self.targets = renderer, model, fluoroscopes, targets
         self.weights, self.options = weights, options or {}
@@ -311,7 +314,8 @@ class Problem:
         self._contour = contour_model(model.mesh) if {"contour", "outline"} & set(self.kinds) else None
         self._drr = DRRRenderer(renderer) if "path_length" in self.kinds else None
         self.follow_roi = tuple(v for v in follow_roi if targets[v].roi is not None)
-        self._pivot_px = {v: self._pivot_projection(initial_world_from_mesh, fluoroscopes[v]) for v in self.follow_roi}
+        roi_pose = initial_world_from_mesh if roi_world_from_mesh is None else roi_world_from_mesh
+        self._pivot_px = {v: self._pivot_projection(roi_pose, fluoroscopes[v]) for v in self.follow_roi}
         self._followed = {}
         sizes = {f.image_size_px for f in fluoroscopes.values()}
         # Views of one size render in one call (tiles of one framebuffer).
@@ -588,8 +592,13 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
     fixed : sequence of (BoneModel, (4, 4) array_like)
         Other bones drawn into the DRR at fixed poses (their overlap with the
         bone is then explained, not noise).
-    follow_roi : sequence of str
-        Views whose ROI moves with the bone (see `Problem`).
+    follow_roi : dict[str, drrreg.targets.RoiSpec]
+        Views whose ROI follows the bone: re-made from its projection at the
+        current estimate, dilated by the spec's margin, before every stage of
+        the search, and shifted with its pivot's projection within a stage
+        (see `Problem`).  A ROI made once at the start is offset from the
+        bone's projection at the optimum by the start's error, and its edges
+        bias the weakly seen directions (a long bone's axial rotation).
 
     Returns
     -------
@@ -603,6 +612,9 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
         raise ValueError(f"start_x must be 6 finite values inside the search box +/-{settings.bounds.tolist()}, "
                          f"got {np.asarray(start_x).tolist()}")
     pivot = model.centroid_mm if pivot_mm is None else np.asarray(pivot_mm, dtype=float)
+    follow_roi = dict(follow_roi)
+    if not set(follow_roi) <= set(targets) or not all(isinstance(spec, RoiSpec) for spec in follow_roi.values()):
+        raise ValueError(f"follow_roi must map view names of the targets to RoiSpecs, got {follow_roi!r}")
     fixed = [(m if isinstance(m, BoneModel) else BoneModel(mesh=m), check_rigid(T, "fixed bone's world_from_mesh"))
              for m, T in fixed]
     if set(fluoroscopes) != set(targets):
@@ -645,16 +657,30 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
         light = BoneModel(mesh=levels_of_detail(model.mesh, [settings.global_faces])[0], volume=model.volume,
                           shell=model.shell, name=model.name)
     views = {f: {n: v.downsampled(f) for n, v in fluoroscopes.items()} for f in levels}
-    pyramid = {f: {n: t.downsampled(f) for n, t in targets.items()} for f in levels}
 
     sid_views = [n for n, f in fluoroscopes.items() if f.projection == "perspective"] if settings.estimate_sid else []
 
-    def problem(level, weights):
-        return Problem(renderer, light if level > 1 else model, views[level], pyramid[level], weights, T0, pivot,
-                       settings.objective_options, settings.antialias, sid_views, fixed, follow_roi)
+    def problem(level, weights, level_targets=targets, roi_pose=None):
+        return Problem(renderer, light if level > 1 else model, views[level],
+                       {n: t.downsampled(level) for n, t in level_targets.items()}, weights, T0, pivot,
+                       settings.objective_options, settings.antialias, sid_views, fixed, list(follow_roi), roi_pose)
 
     search = problem(levels[0], settings.objective)
     refine = {f: problem(f, settings.refine_objective) for f in levels}
+
+    def refine_at(level, x):
+        """The refinement problem of a level, its following ROIs re-made at x."""
+        if not follow_roi:
+            return refine[level]
+        pose = pose_from_x(x, T0, pivot)
+        moved = dict(targets)
+        for name, spec in follow_roi.items():
+            try:
+                roi = projection_roi(renderer, model, fluoroscopes[name], pose, spec.margin_px, spec.margin_mm, pivot)
+                moved[name] = targets[name].with_roi(roi)
+            except (GeometryError, ValueError):  # out of the view, or nothing left after exclusions: keep the ROI
+                pass
+        return problem(level, settings.refine_objective, moved, pose)
     extra = len(sid_views)
     upper = np.r_[settings.bounds, [settings.sid_range_mm] * extra]
     lower = -upper
@@ -707,19 +733,22 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
             for level in levels + ([] if settings.local_algorithm == LEAST_SQUARES else [1]):
                 # SID moves the image 1/magnification as much as the bone: ten times the step.
                 step = np.minimum(upper / 4, np.r_[np.full(6, 0.5 * level), np.full(extra, 5.0 * level)])
-                x = run(refine[level], level, settings.local_algorithm, x, settings.local_max_evals,
+                final = refine_at(level, x)
+                x = run(final, level, settings.local_algorithm, x, settings.local_max_evals,
                         settings.seed + attempt, step).x
+        else:
+            final = refine_at(1, x)
         pose = pose_from_x(x, T0, pivot)
-        value, terms = refine[1].terms(pose, refine[1].views(x))
+        value, terms = final.terms(pose, final.views(x))
         attempts.append({"objective": float(value), "x": np.asarray(x, dtype=float).tolist()})
         if best is None or value < best[0]:
-            best = (value, terms, pose, x)
+            best = (value, terms, pose, x, final)
         if settings.restart_threshold is None or best[0] <= settings.restart_threshold:
             break
-    value, terms, pose, x = best
+    value, terms, pose, x, final = best
     rotation, translation = pose_parameters(pose, settings.convention, pivot)
-    fitted = refine[1].views(x)
-    covariance = _covariance(refine[1], x, value) if settings.uncertainty else None
+    fitted = final.views(x)
+    covariance = _covariance(final, x, value) if settings.uncertainty else None
     errors = ({} if covariance is None else
               pose_standard_errors(covariance, pose, beam_directions(fitted, transform_points(pose, pivot))))
     on_bound = bool(np.any(np.abs(np.asarray(x)[:6]) >= 0.999 * settings.bounds))
@@ -729,7 +758,7 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
                               sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
                               np.asarray(history), attempt, attempts,
                               sid_mm={n: fitted[n].source_to_image_mm for n in sid_views},
-                              sid_profiles={n: _sid_profile(refine[1], x, 6 + i, lower, upper)
+                              sid_profiles={n: _sid_profile(final, x, 6 + i, lower, upper)
                                             for i, n in enumerate(sid_views)},
                               covariance=covariance, standard_errors=errors, quality=quality)
 
@@ -806,8 +835,11 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> Non
                          "add a second view or trust the in-plane pose only", view["translation_along_beam_mm"])
 
 
-#: Finite-difference steps of the Hessian: rotation deg, translation mm, SID mm.
-_HESSIAN_STEP = (0.05, 0.05, 0.5)
+#: Finite-difference steps of the Hessian: rotation deg, translation mm, SID mm.  Wide enough that
+#: the renders' sampling noise (about 3e-5 in a volume DRR's gradient correlation) stays small against
+#: the second differences of the flattest direction: at 0.05 deg it made a humerus's axial rotation
+#: look 3x better determined than it is; 0.25 and 0.5 agree within 2%.
+_HESSIAN_STEP = (0.25, 0.25, 0.5)
 
 
 def _covariance(problem: Problem, x, value: float) -> np.ndarray:
@@ -950,7 +982,7 @@ def register_bones(scene, renderer=None, progress=None, **overrides) -> dict:
                                          "need a mask or contour, or use the intensity objectives ('ncc', "
                                          "'gradient_correlation', 'local_ncc', 'mutual_information')")
                 fixed = [(b.model, poses[b.name]) for b in scene.bones if b is not bone]
-                follow = [n for n, v in scene.views.items() if isinstance(v.roi, RoiSpec) and v.roi.follow]
+                follow = {n: v.roi for n, v in scene.views.items() if isinstance(v.roi, RoiSpec) and v.roi.follow}
                 result = register(bone.model, scene.fluoroscopes, targets, poses[bone.name], bone.pivot_mm,
                                   settings, renderer, progress, fixed=fixed, follow_roi=follow)
                 poses[bone.name] = result.world_from_mesh
