@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import calibration
+from . import calibration, checks
 from .batch import run_batch
-from .errors import DrrregError
+from .errors import DrrregError, InputError
 from .features import outline_contours
 from .fluoroscope import biplane
 from .io import cameras
@@ -255,6 +255,49 @@ def cmd_demo(args) -> int:
     return 0
 
 
+#: The frame of `drrreg rig`'s views, said in its help and written into the rig file.
+RIG_FRAME = ("world frame (mm): origin at the isocentre, +Z vertical (up in every image); view 1 looks along "
+             "+Y (image: +X right, +Z up), each further view is turned by --angle more about +Z (right-handed: "
+             "with 90 deg view 2 looks along -X)")
+
+
+def cmd_rig(args) -> int:
+    if args.views is not None and args.views < 1:
+        raise UsageError(f"--views must be at least 1, got {args.views}")
+    if args.views is not None and args.names and len(args.names) != args.views:
+        raise UsageError(f"--views {args.views} but --names gives {len(args.names)} name(s): give as many names "
+                         "as views (or leave one of them out)")
+    count = 2 if args.views is None else args.views
+    names = args.names or [chr(ord("A") + i) if i < 26 else f"view{i}" for i in range(count)]
+    if len(set(names)) < len(names) or not all(names):
+        raise UsageError(f"--names must be distinct, non-empty view names, got {' '.join(names)}")
+    sid, sod = checks.positive(args.sid, "--sid"), checks.positive(args.sod, "--sod")
+    if sod >= sid:
+        raise UsageError(f"--sod {sod:g} must be less than --sid {sid:g}: the isocentre lies between the source "
+                         "and the detector")
+    if len(args.pixel_spacing) > 2:
+        raise UsageError("--pixel-spacing takes one value (square pixels) or two (along u, along v), mm")
+    spacing = checks.positive_pair(args.pixel_spacing if len(args.pixel_spacing) == 2 else args.pixel_spacing[0],
+                                   "--pixel-spacing")
+    size = checks.positive_pair(args.image_size, "--image-size", integer=True)
+    angle = checks.finite(args.angle, "--angle")
+    try:
+        views = biplane(sid, sod, spacing, size, angle, names=names)
+    except InputError as exc:  # --sid and --sod are checked above: two views along one line
+        raise UsageError(f"--angle: {exc}; give an inter-beam angle such as 60 or 90") from None
+    doc = {"views": [{"name": name, "fluoroscope": f.to_dict()} for name, f in views.items()],
+           "rig": {"source_to_image_mm": sid, "source_to_isocentre_mm": sod, "pixel_spacing_mm": list(spacing),
+                   "image_size_px": list(size), "inter_beam_angle_deg": angle, "magnification_at_isocentre": sid / sod,
+                   "field_of_view_at_isocentre_mm": [n * s * sod / sid for n, s in zip(size, spacing)],
+                   "frame": RIG_FRAME}}
+    write_json(args.out, doc)
+    fov = doc["rig"]["field_of_view_at_isocentre_mm"]
+    print(f"{len(views)} view(s) ({', '.join(names)}), SID {sid:g} mm, isocentre at {sod:g} mm (magnification "
+          f"{sid / sod:.3f}), {size[0]}x{size[1]} px seeing {fov[0]:.0f} x {fov[1]:.0f} mm at the isocentre"
+          f"{f', beams {angle:g} deg apart' if len(views) > 1 else ''} -> {args.out}")
+    return 0
+
+
 def cmd_calibrate(args) -> int:
     out = Path(args.out)
     sizes = [tuple(s) for s in args.image_size or []]
@@ -485,6 +528,27 @@ def build_parser() -> argparse.ArgumentParser:
     platform_option(p)
     scale_option(p)
     p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("rig", help="write the fluoroscope views of a single-plane, biplane or N-view rig",
+                       description="Write the views (name and fluoroscope, the form scene and sequence files take: "
+                                   "paste the \"views\" list into one, adding each view's target or frames) of "
+                                   "perspective views whose central rays cross at the isocentre, from the "
+                                   "source-to-image distance, the source-to-isocentre distance, the detector's "
+                                   "pixel spacing and size, and the angle between neighbouring beams. Frame: "
+                                   + RIG_FRAME + ". Each principal point is the image centre.")
+    p.add_argument("--sid", type=float, required=True, metavar="MM", help="source-to-image distance (SID), mm")
+    p.add_argument("--sod", type=float, required=True, metavar="MM",
+                   help="source-to-isocentre (source-to-object) distance, mm; less than --sid (magnification SID/SOD)")
+    p.add_argument("--pixel-spacing", type=float, nargs="+", required=True, metavar="MM",
+                   help="detector pixel spacing, mm: one value, or two (along image columns u, along rows v)")
+    p.add_argument("--image-size", type=int, nargs=2, required=True, metavar=("W", "H"), help="image size, px")
+    p.add_argument("--angle", type=float, default=90.0, metavar="DEG",
+                   help="angle between neighbouring beams about the vertical axis, deg (default: %(default)s; "
+                        "not a multiple of 180 with several views)")
+    p.add_argument("--views", type=int, metavar="N", help="number of views (default: 2, or as many as --names)")
+    p.add_argument("--names", nargs="+", metavar="NAME", help="view names (default: A, B, C, ...)")
+    p.add_argument("--out", required=True, help="rig JSON file (written atomically)")
+    p.set_defaults(func=cmd_rig)
 
     p = sub.add_parser("calibrate", help="a fluoroscope from a calibration object, XMALab DLT or Autoscoper MayaCam",
                        description="dlt: fit P to markers of a 3D calibration object (CSV columns X,Y,Z,u,v; mm, "

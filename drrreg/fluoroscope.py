@@ -35,6 +35,7 @@ Build one from a scene-file dictionary with `fluoroscope_from_dict`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 
@@ -42,7 +43,7 @@ import numpy as np
 import scipy.linalg
 
 from .checks import downsampling_factor, finite_pair, positive_pair
-from .errors import GeometryError
+from .errors import GeometryError, InputError
 from .pose import check_rigid, invert_rigid, rigid, transform_points
 
 __all__ = [
@@ -103,7 +104,10 @@ class PerspectiveFluoroscope:
     principal_point_px : (float, float), optional
         ``(cx, cy)``; defaults to the image centre ``((w - 1) / 2, (h - 1) / 2)``.
     world_from_source : (4, 4) array_like, optional
-        Pose of the source frame in the world (rigid); identity by default.
+        Pose of the source frame in the world (rigid).  The identity by
+        default, deliberately for Python use (the source at the world origin
+        looking along +z, as in the examples); files must give it
+        (`fluoroscope_from_dict` refuses one without it).
     skew_px : float, optional
         ``K[0, 1]``; zero for a real detector, kept so that a calibrated
         projection matrix recomposes exactly.
@@ -481,12 +485,30 @@ def biplane(
 
     View ``names[0]`` looks along world +Y; each further view is turned by
     `inter_beam_angle_deg` more about world Z (the vertical), so with 90 deg the
-    second looks along -X, as the thesis's XZ and YZ projections.  The
-    defaults (SID 1000 mm, isocentre at 700 mm, 1024 px of 0.5 mm) see 358 mm
-    at the isocentre.
+    second looks along -X, as the thesis's XZ and YZ projections.  Every
+    image shows world +Z up.  The defaults (SID 1000 mm, isocentre at 700 mm,
+    1024 px of 0.5 mm) see 358 mm at the isocentre.
+
+    Raises
+    ------
+    InputError
+        If the isocentre is not between source and detector, or two views
+        would look along one line (their angle a multiple of 180 deg).
+
+    Examples
+    --------
+    >>> views = biplane(inter_beam_angle_deg=60.0)
+    >>> a, b = (f.world_from_source[:3, 2] for f in views.values())
+    >>> round(float(np.degrees(np.arccos(a @ b))), 6)
+    60.0
     """
-    if source_to_isocentre_mm <= 0 or source_to_isocentre_mm >= source_to_image_mm:
-        raise ValueError("source_to_isocentre_mm must lie between 0 and source_to_image_mm")
+    if not 0 < source_to_isocentre_mm < source_to_image_mm:
+        raise InputError(f"source_to_isocentre_mm ({source_to_isocentre_mm:g}) must lie between 0 and "
+                         f"source_to_image_mm ({source_to_image_mm:g}): the isocentre is between source and detector")
+    for i in range(1, len(names)):
+        if math.isclose(math.remainder(i * inter_beam_angle_deg, 180.0), 0.0, abs_tol=1e-9):
+            raise InputError(f"inter_beam_angle_deg {inter_beam_angle_deg:g}: views {names[0]!r} and {names[i]!r} "
+                             f"would look along one line ({i} x {inter_beam_angle_deg:g} deg is a multiple of 180)")
     iso = np.asarray(isocentre_mm, dtype=float)
     views = {}
     for i, name in enumerate(names):
@@ -524,9 +546,20 @@ def orthographic_views(
     return views
 
 
+#: What to do about a missing key of a fluoroscope's dictionary, where more than its name helps.
+_MISSING_HINTS = {
+    "world_from_source": "the 4x4 pose of the X-ray source frame in the world (rigid, mm; +z along the central "
+                         "ray): write a rig with `drrreg rig`, calibrate one with `drrreg calibrate`, or compute it "
+                         "with drrreg.fluoroscope.world_from_source_looking_at",
+    "world_from_detector": "the 4x4 pose of the detector frame in the world (rigid, mm; +z along the projection "
+                           "direction), e.g. from drrreg.fluoroscope.world_from_source_looking_at",
+}
+
+
 def _get(d: dict, key: str, where: str):
     if key not in d:
-        raise ValueError(f"{where}: missing key {key!r}")
+        hint = f" ({_MISSING_HINTS[key]})" if key in _MISSING_HINTS else ""
+        raise ValueError(f"{where}: missing key {key!r}{hint}")
     return d[key]
 
 
@@ -558,7 +591,9 @@ def fluoroscope_from_dict(d: dict, where: str = "fluoroscope") -> Fluoroscope:
         {"projection": "orthographic", "pixel_spacing_mm": [...], "image_size_px": [...],
          "world_from_detector": 4x4}
 
-    Errors name `where` and the offending key.
+    The pose (``world_from_source``, ``world_from_detector``) is required: a
+    file that leaves it out would otherwise put the source at the world
+    origin unnoticed.  Errors name `where` and the offending key.
     """
     if not isinstance(d, dict):
         raise ValueError(f"{where}: must be an object, got {type(d).__name__}")
@@ -574,11 +609,11 @@ def fluoroscope_from_dict(d: dict, where: str = "fluoroscope") -> Fluoroscope:
             return PerspectiveFluoroscope(
                 _get(d, "source_to_image_mm", where), _get(d, "pixel_spacing_mm", where),
                 _get(d, "image_size_px", where), d.get("principal_point_px"),
-                d.get("world_from_source", np.eye(4)), d.get("skew_px", 0.0))
+                _get(d, "world_from_source", where), d.get("skew_px", 0.0))
         if kind == "orthographic":
             return OrthographicFluoroscope(
                 _get(d, "pixel_spacing_mm", where), _get(d, "image_size_px", where),
-                d.get("world_from_detector", np.eye(4)), d.get("principal_point_px"))
+                _get(d, "world_from_detector", where), d.get("principal_point_px"))
     except (TypeError, ValueError, OverflowError) as exc:
         msg = str(exc)
         raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from None

@@ -96,6 +96,8 @@ def _fails(args, capsys, *fragments):
     (lambda d: d["views"][0]["fluoroscope"].pop("image_size_px"), ["views[0]", "image_size_px"]),
     (lambda d: d["views"][1]["fluoroscope"].update(world_from_source=np.diag([1, 1, 2, 1]).tolist()),
      ["views[1]", "world_from_source", "not rigid"]),
+    (lambda d: d["views"][1]["fluoroscope"].pop("world_from_source"),
+     ["views[1].fluoroscope", "missing key 'world_from_source'", "drrreg rig"]),
     (lambda d: d["views"][0]["fluoroscope"].update(source_to_image_mm=-5), ["source_to_image_mm"]),
     (lambda d: d["views"][0]["fluoroscope"].update(projection="fisheye"), ["unknown projection"]),
     (lambda d: d["initial_pose"].update(world_from_mesh=[[1, 0], [0, 1]]), ["initial_pose", "4x4"]),

@@ -342,7 +342,8 @@ def test_from_dict_three_forms(persp, rng):
     assert isinstance(f, PerspectiveFluoroscope)
     np.testing.assert_allclose(f.projection_matrix, persp.projection_matrix, rtol=1e-15)
     # "projection" defaults to perspective, principal point to the centre.
-    g = fluoroscope_from_dict({"source_to_image_mm": 1000, "pixel_spacing_mm": 0.5, "image_size_px": [64, 32]})
+    g = fluoroscope_from_dict({"source_to_image_mm": 1000, "pixel_spacing_mm": 0.5, "image_size_px": [64, 32],
+                               "world_from_source": np.eye(4).tolist()})
     assert g.principal_point_px == (31.5, 15.5) and g.pixel_spacing_mm == (0.5, 0.5)
     # Projection-matrix form.
     h = fluoroscope_from_dict({"projection_matrix": persp.projection_matrix.tolist(), "image_size_px": [640, 480],
@@ -370,7 +371,8 @@ def test_to_dict_round_trip(persp, rng):
         np.testing.assert_array_equal(g.projection_matrix, f.projection_matrix)
 
 
-_GOOD = {"source_to_image_mm": 1000.0, "pixel_spacing_mm": [0.3, 0.3], "image_size_px": [64, 64]}
+_GOOD = {"source_to_image_mm": 1000.0, "pixel_spacing_mm": [0.3, 0.3], "image_size_px": [64, 64],
+         "world_from_source": np.eye(4).tolist()}
 _NOT_RIGID = np.diag([1.0, 1.0, -1.0, 1.0]).tolist()
 
 
@@ -398,7 +400,7 @@ def test_from_dict_bad_perspective(change, key):
     assert str(info.value).startswith("views.A")
 
 
-@pytest.mark.parametrize("key", ["source_to_image_mm", "pixel_spacing_mm", "image_size_px"])
+@pytest.mark.parametrize("key", ["source_to_image_mm", "pixel_spacing_mm", "image_size_px", "world_from_source"])
 def test_from_dict_missing_perspective_key(key):
     d = dict(_GOOD)
     del d[key]
@@ -406,16 +408,26 @@ def test_from_dict_missing_perspective_key(key):
         fluoroscope_from_dict(d, where="views.B")
 
 
-@pytest.mark.parametrize("key", ["pixel_spacing_mm", "image_size_px"])
+def test_a_missing_source_pose_says_what_to_give():
+    # without it the source would sit at the world origin unnoticed (issue 14)
+    d = {k: v for k, v in _GOOD.items() if k != "world_from_source"}
+    with pytest.raises(ValueError, match="world_from_source") as info:
+        fluoroscope_from_dict(d, where="views.A")
+    assert "drrreg rig" in str(info.value) and "world_from_source_looking_at" in str(info.value)
+
+
+@pytest.mark.parametrize("key", ["pixel_spacing_mm", "image_size_px", "world_from_detector"])
 def test_from_dict_missing_orthographic_key(key):
-    d = {"projection": "orthographic", "pixel_spacing_mm": 0.5, "image_size_px": [10, 10]}
+    d = {"projection": "orthographic", "pixel_spacing_mm": 0.5, "image_size_px": [10, 10],
+         "world_from_detector": np.eye(4).tolist()}
     del d[key]
     with pytest.raises(ValueError, match=f"missing key '{key}'"):
         fluoroscope_from_dict(d)
 
 
 def test_from_dict_bad_orthographic():
-    d = {"projection": "orthographic", "pixel_spacing_mm": 0.5, "image_size_px": [10, 10]}
+    d = {"projection": "orthographic", "pixel_spacing_mm": 0.5, "image_size_px": [10, 10],
+         "world_from_detector": np.eye(4).tolist()}
     with pytest.raises(ValueError, match="world_from_detector"):
         fluoroscope_from_dict({**d, "world_from_detector": _NOT_RIGID})
     with pytest.raises(ValueError, match="pixel_spacing_mm"):

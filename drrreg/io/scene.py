@@ -17,6 +17,8 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
          "fluoroscope": {"projection": "perspective", "source_to_image_mm": 1000.0,
                          "pixel_spacing_mm": [0.3, 0.3], "image_size_px": [512, 512],
                          "principal_point_px": [255.5, 255.5], "world_from_source": 4x4}}
+                                             # world_from_source is required: `drrreg rig` writes
+                                             #   the views of a single-plane, biplane or N-view rig
       ],
       "initial_pose": {"world_from_mesh": 4x4}
          # or {"rotation_deg": [a, b, g], "translation_mm": [x, y, z],
