@@ -18,11 +18,12 @@ import numpy as np
 from . import calibration, checks
 from .batch import run_batch
 from .errors import DrrregError, InputError
+from .evaluate import error_figure, evaluate, read_pose_table, summarise, write_errors
 from .features import outline_contours
 from .fluoroscope import biplane
 from .io import cameras
 from .io.autoscoper import autoscoper_scene, read_tra, write_tra
-from .io.files import check_writable, write_atomic, write_json
+from .io.files import check_writable, write_atomic, write_folder, write_json
 from .io.images import read_image, read_mask, write_outline_csv
 from .io.scene import load_scene
 from .io.volumes import read_volume
@@ -35,7 +36,7 @@ from .registration import register_bones, targets_from_scene
 from .render import PLATFORMS, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
 from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
-from .synthetic import write_case
+from .synthetic import write_case, write_synthetic_sequence
 from .track import FLAGS, POSE_COLUMNS, load_sequence, read_poses, smooth_poses, track, write_overlays, write_poses
 from .volume import hu_to_attenuation, mesh_from_volume
 
@@ -136,8 +137,57 @@ def _scale(text):
         raise UsageError(f"--mesh-scale must be a number or one of m, cm, mm, got {text!r}") from None
 
 
+#: `drrreg render --poses --kind` -> the sequence's frame type.
+POSES_FRAME_TYPES = {"silhouette": "mask", "coverage": "soft_mask"}
+
+
+def _render_poses(args, scene) -> int:
+    """`drrreg render --poses`: every pose of the table as one frame of a sequence folder, with its sequence file."""
+    if len(args.kind) != 1 or args.kind[0] not in POSES_FRAME_TYPES:
+        raise UsageError(f"--poses renders mask frames: give --kind silhouette (binary masks) or coverage (soft "
+                         f"masks), not {' '.join(args.kind)}")
+    without_mesh = [b.name for b in scene.bones if b.model.mesh is None or b.mesh_path is None]
+    if without_mesh:
+        raise UsageError(f"--poses renders the bones' meshes: bone(s) {', '.join(without_mesh)} of {scene.path} "
+                         "have none; give each a 'mesh'")
+    names = [b.name for b in scene.bones]
+    table = read_pose_table(args.poses, {b.name: b.model.centroid_mm for b in scene.bones})
+    if any(bone is None for bone, _ in table):
+        if len(names) > 1:
+            raise UsageError(f"{args.poses}: {scene.path} has several bones ({', '.join(names)}): add a bone column")
+        table = {(names[0], frame): pose for (_, frame), pose in table.items()}
+    unknown = sorted({bone for bone, _ in table} - set(names))
+    if unknown:
+        raise UsageError(f"{args.poses}: bone(s) {', '.join(unknown)} are not in {scene.path} ({', '.join(names)})")
+    frames = sorted({frame for _, frame in table})
+    for bone in names:
+        lacking = [f for f in frames if (bone, f) not in table]
+        if lacking:
+            raise UsageError(f"{args.poses}: bone {bone!r} has no pose for frame(s) {' '.join(map(str, lacking[:10]))}"
+                             ": give every bone a pose in every frame")
+    if frames[0] < 0:
+        raise UsageError(f"{args.poses}: frame numbers must be 0 or more (they name the frame files), got {frames[0]}")
+    out = Path(args.out)
+    with _renderer(args.platform) as renderer, write_folder(out) as folder:
+        meshes = {}
+        for bone in scene.bones:  # the meshes as loaded (scaled to mm, repaired): the sequence does not depend on
+            path = folder / "meshes" / f"{bone.name}.stl"  # the scene's files or mesh_scale
+            with write_atomic(path, "wb") as f:
+                f.write(bone.model.mesh.export(file_type="stl"))
+            meshes[bone.name] = (path, bone.model.mesh)
+        poses = {bone: np.array([table[bone, f] for f in frames]) for bone in names}
+        write_synthetic_sequence(folder, scene.fluoroscopes, meshes, poses, renderer,
+                                 {b.name: b.initial_world_from_mesh for b in scene.bones},
+                                 POSES_FRAME_TYPES[args.kind[0]], frames)
+    print(f"rendered {len(frames)} frame(s) of {len(names)} bone(s) through {len(scene.views)} view(s) -> "
+          f"{out / 'sequence.json'} (the poses as its truth; track it with drrreg track)")
+    return 0
+
+
 def cmd_render(args) -> int:
     scene = load_scene(args.scene, _scale(args.mesh_scale))
+    if args.poses is not None:
+        return _render_poses(args, scene)
     with _renderer(args.platform) as renderer:
         written = _render_views(renderer, scene.fluoroscopes, [b.model for b in scene.bones],
                                 [b.initial_world_from_mesh for b in scene.bones], args.kind, Path(args.out))
@@ -471,6 +521,27 @@ def cmd_batch(args) -> int:
     return 1 if failed else 0
 
 
+def cmd_evaluate(args) -> int:
+    out = check_writable(args.out)
+    figure = check_writable(args.figure or out.with_suffix(".png"))
+    result = evaluate(args.results, args.truth, args.landmark_mm, args.scene)
+    if not result.rows:
+        raise UsageError(f"{args.results}: no pose to score ({len(result.missing)} without a pose)")
+    write_errors(out, result.rows)
+    error_figure(figure, result.rows, f"{Path(args.results).name} against "
+                                      f"{Path(args.truth).name if args.truth else 'the truth of its inputs'}")
+    print(f"scored {len(result.rows)} pose(s) of {args.results} against {args.truth or 'the truth of its inputs'}; "
+          f"{result.landmark}")
+    print(f"{'error (magnitude)':<20} {'median':>9} {'95th pct':>9} {'max':>9}")
+    for column, stats in summarise(result.rows).items():
+        print(f"{column:<20} {stats['median']:9.4f} {stats['p95']:9.4f} {stats['max']:9.4f}")
+    if result.missing:
+        print(f"{len(result.missing)} with a truth but no pose: "
+              + ", ".join(f"{s} {b or ''} {'' if f is None else f}".strip() for s, b, f in result.missing[:10]))
+    print(f"-> {out}, {figure}")
+    return 0
+
+
 def cmd_mesh(args) -> int:
     if args.threshold <= -1000:
         raise UsageError(f"--threshold {args.threshold:g} HU is at or below air (-1000 HU): give a bone threshold "
@@ -501,15 +572,23 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--mesh-scale", metavar="S",
                        help="units of the mesh file: m, cm, mm or a factor to mm (overrides the scene's mesh_scale)")
 
-    p = sub.add_parser("render", help="render every view of a scene file at its initial pose",
+    p = sub.add_parser("render", help="render every view of a scene file at its initial pose, or at a list of poses",
                        description="Render every view of SCENE at its initial pose and write, per view and kind, "
                                    "a PNG (8-bit silhouette, 16-bit depth/drr; scales in renders.json) and a "
-                                   "float32 .npy (mm for depth and drr).")
+                                   "float32 .npy (mm for depth and drr). With --poses: render the bones at every "
+                                   "pose of a CSV into a sequence folder OUT (masks VIEW/BONE_NNNNN.png, the meshes "
+                                   "in mm, sequence.json with the scene's views, its initial poses and the CSV's "
+                                   "poses as truth) that drrreg track reads; OUT is written whole or not at all.")
     p.add_argument("scene", help="scene file (JSON or YAML)")
     p.add_argument("--kind", nargs="+", choices=list(RENDER_KINDS), default=["silhouette"],
                    help="silhouette (binary), coverage (anti-aliased), depth (mm along the ray), "
-                        "drr (X-ray path length, mm); several allowed")
-    p.add_argument("--out", required=True, help="output folder (created)")
+                        "drr (X-ray path length, mm); several allowed (with --poses: silhouette or coverage)")
+    p.add_argument("--poses", metavar="CSV",
+                   help="poses to render, one row per frame (and bone): columns frame, bone (optional with one "
+                        "bone), alpha_deg, beta_deg, gamma_deg (thesis convention), x_mm, y_mm, z_mm (the "
+                        "centroid's displacement), as drrreg track writes (a track CSV itself is read from its "
+                        "4x4 columns T00..T33)")
+    p.add_argument("--out", required=True, help="output folder (created; with --poses it must be new or empty)")
     platform_option(p)
     scale_option(p)
     p.set_defaults(func=cmd_render)
@@ -683,6 +762,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no line per finished entry")
     platform_option(p)
     p.set_defaults(func=cmd_batch)
+
+    p = sub.add_parser("evaluate", help="score register / track / batch outputs against known poses",
+                       description="Compare the poses of RESULTS (a register result JSON, a track CSV, or a batch "
+                                   "output: batch.json or its folder) with the true poses of TRUTH (a CSV with frame, "
+                                   "optional bone and the pose columns of a track CSV; or a scene or sequence file's "
+                                   "'truth'; default: the truth of the scene or sequence each result came from). "
+                                   "Per pose: rotation errors about the bone's own x, y, z axes (rotation vector of "
+                                   "true^-1 found, deg), the geodesic rotation error (deg), the translation error "
+                                   "of the pivot (world x, y, z and its length, mm; the pivot is the bone's "
+                                   "centroid where the scene or sequence is at hand, else the mesh origin: the "
+                                   "summary says which), and the error at a landmark (mm). Writes a CSV (one row "
+                                   "per run or frame), a PNG figure (degrees and millimetres on separate axes) "
+                                   "and prints the median, 95th percentile and maximum of each error's magnitude.")
+    p.add_argument("results", help="register result (JSON), track CSV, or batch.json (or the batch output folder)")
+    p.add_argument("truth", nargs="?",
+                   help="pose CSV, scene or sequence file with a 'truth' (default: the results' own inputs)")
+    p.add_argument("--out", required=True, help="errors CSV (written atomically)")
+    p.add_argument("--figure", metavar="PNG", help="figure (default: OUT with .png)")
+    p.add_argument("--landmark-mm", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="landmark in the bone's mesh frame, mm (default: the bone's centroid where known, else the "
+                        "origin)")
+    p.add_argument("--scene", metavar="FILE",
+                   help="scene or sequence file whose bones give the centroids (default: TRUTH's, else the "
+                        "results' own)")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("mesh", help="a bone mesh (STL) from a CT volume: the surface at a CT-number threshold",
                        description="Read VOLUME (a DICOM series folder, NIfTI, NRRD or TIFF stack; see "

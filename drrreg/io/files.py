@@ -9,6 +9,8 @@ One implementation serves every writer in drrreg:
   never share a temporary file; the temporary file is removed on every error.
 - `append_text` appends whole lines durably (one write, flush, fsync), so an
   interrupted run loses at most the line being written.
+- `write_folder` gives a temporary folder that replaces an output folder
+  when it is complete (all or nothing for outputs of many files).
 - `check_writable` refuses, before any work starts, an output whose folder
   cannot be written or whose path is not a regular file.
 - `lock_folder` and `lock_file` keep a second run from writing the same
@@ -28,6 +30,7 @@ import contextlib
 import fcntl
 import json
 import os
+import shutil
 import stat
 import tempfile
 from pathlib import Path
@@ -37,7 +40,7 @@ import numpy as np
 from ..errors import OutputError
 
 __all__ = ["append_text", "check_writable", "json_default", "lock_file", "lock_folder", "write_atomic",
-           "write_json", "write_text"]
+           "write_folder", "write_json", "write_text"]
 
 
 def _regular_target(path) -> Path:
@@ -101,6 +104,45 @@ def write_atomic(path, mode: str = "w", newline: str | None = None):
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def write_folder(path):
+    """Yield a temporary folder beside ``path`` that becomes ``path`` when the block ends without error.
+
+    All or nothing for outputs of many files: a reader finds the whole folder
+    or none, and an error removes the temporary folder.  ``path`` must not
+    exist, or be an empty folder.
+
+    Raises
+    ------
+    OutputError
+        If ``path`` exists and is not an empty folder, or its parent is not writable.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "frames"
+    >>> with write_folder(out) as tmp:
+    ...     _ = (tmp / "a.txt").write_text("1")
+    >>> sorted(p.name for p in out.iterdir())
+    ['a.txt']
+    """
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise OutputError(f"{path}: exists and is not an empty folder; choose a new output folder")
+    check_writable(path / "_")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        os.chmod(tmp, 0o777 & ~_umask())
+        yield tmp
+        if path.exists():
+            path.rmdir()
+        os.rename(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

@@ -19,7 +19,8 @@ __all__ = ["write_synthetic_sequence"]
 
 
 def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_poses: dict, renderer,
-                             initial_poses: dict | None = None, frame_type: str = "mask", **sections) -> Path:
+                             initial_poses: dict | None = None, frame_type: str = "mask", frames=None,
+                             **sections) -> Path:
     """Write per-frame masks and ``sequence.json`` of bones moving along known poses.
 
     Parameters
@@ -38,12 +39,15 @@ def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_pos
     frame_type : {"mask", "soft_mask"}
         Binary silhouettes, or the multisampled coverage as 8-bit soft masks
         (the edges' partial pixels graded, as a probability map's).
+    frames : sequence of int, optional
+        The frame numbers of the poses (in the file names): 0, 1, ... by default.
     **sections
         Further sections of the file (tracking, search, objective, optimizer).
 
     Returns
     -------
-    Path of the sequence file; its "truth" section holds the true poses.
+    Path of the sequence file; its "truth" section holds the true poses,
+    ``{BONE: {"frames": [...], "world_from_mesh": [...]}}``.
     """
     kinds = {"mask": "silhouette", "soft_mask": "coverage"}
     if frame_type not in kinds:
@@ -51,15 +55,18 @@ def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_pos
     kind = kinds[frame_type]
     out = Path(out_dir)
     initial_poses = initial_poses or {}
-    bones, frames = [], {view: {} for view in fluoroscopes}
+    bones, patterns, numbers = [], {view: {} for view in fluoroscopes}, {}
     for name, (mesh_path, mesh) in meshes.items():
         poses = np.asarray(true_poses[name], dtype=float)
+        numbers[name] = list(range(len(poses))) if frames is None else [int(k) for k in frames]
+        if len(numbers[name]) != len(poses):
+            raise ValueError(f"{len(numbers[name])} frame numbers for {len(poses)} poses of {name!r}")
         for view, fluoro in fluoroscopes.items():
             (out / view).mkdir(parents=True, exist_ok=True)
-            for k, mask in enumerate(renderer.render(fluoro, mesh, poses, kind)):
+            for k, mask in zip(numbers[name], renderer.render(fluoro, mesh, poses, kind)):
                 if not cv2.imwrite(str(out / view / f"{name}_{k:05d}.png"), np.rint(mask * 255.0).astype(np.uint8)):
                     raise OSError(f"cannot write {out / view / f'{name}_{k:05d}.png'}")
-            frames[view][name] = f"{view}/{name}_*.png"
+            patterns[view][name] = f"{view}/{name}_*.png"
         mesh_path = Path(mesh_path).resolve()
         try:
             mesh_ref = mesh_path.relative_to(out.resolve())
@@ -68,8 +75,9 @@ def write_synthetic_sequence(out_dir, fluoroscopes: dict, meshes: dict, true_pos
         initial = initial_poses.get(name, poses[0])
         bones.append({"name": name, "mesh": str(mesh_ref), "initial_pose": {"world_from_mesh": initial}})
     views = [{"name": view, "fluoroscope": f.to_dict(),
-              "frames": frames[view] if len(meshes) > 1 else next(iter(frames[view].values()))}
+              "frames": patterns[view] if len(meshes) > 1 else next(iter(patterns[view].values()))}
              for view, f in fluoroscopes.items()]
-    truth = {name: np.asarray(poses, dtype=float) for name, poses in true_poses.items()}
+    truth = {name: {"frames": numbers[name], "world_from_mesh": np.asarray(true_poses[name], dtype=float)}
+             for name in meshes}
     return write_json(out / "sequence.json", {"bones": bones, "views": views, "frame_type": frame_type, **sections,
                                                "truth": truth})
