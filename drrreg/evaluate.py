@@ -56,13 +56,13 @@ from scipy.spatial.transform import Rotation
 
 from .errors import InputError
 from .io.files import write_atomic, write_text
-from .io.scene import SceneError, load_scene
+from .io.scene import load_scene
 from .io.sequence import read_sequence
 from .pose import check_rigid, geodesic_angle_deg, transform_points, world_from_mesh
 from .track import DOF_COLUMNS, POSE_COLUMNS, read_poses
 
-__all__ = ["ERROR_COLUMNS", "Evaluation", "pose_errors", "read_pose_table", "read_truth", "read_results",
-           "evaluate", "summarise", "write_errors", "error_figure"]
+__all__ = ["ERROR_COLUMNS", "KEY_COLUMNS", "Evaluation", "FoundPoses", "pose_errors", "read_pose_table", "read_truth",
+           "read_results", "evaluate", "summarise", "write_errors", "error_figure"]
 
 logger = logging.getLogger(__name__)
 
@@ -212,8 +212,14 @@ def _centroids(parsed) -> dict:
 def read_truth(path, pivots=None) -> dict:
     """The true poses of a pose table, a scene file or a sequence file: ``{(bone, frame): world_from_mesh}``.
 
-    A scene's poses have frame None; a single-bone scene's ``{"world_from_mesh": ...}`` is keyed by
-    its bone's name, or None where the file is not parsed.
+    A scene's poses have frame None; a ``{"world_from_mesh": ...}`` truth is its first bone's (named
+    ``"bone"`` in a scene of one mesh).  A sequence's list of poses is of frames 0, 1, ...
+
+    Parameters
+    ----------
+    path : path
+    pivots : dict or (3,) array_like, optional
+        The centroids of a pose table's 6-DOF columns (see `read_pose_table`).
 
     Raises
     ------
@@ -251,8 +257,22 @@ def read_truth(path, pivots=None) -> dict:
 
 
 @dataclass
-class _Found:
-    """The poses of one output file, where its truth and model may be found, and its frames' flags."""
+class FoundPoses:
+    """The poses of one output file (`read_results`).
+
+    Attributes
+    ----------
+    source : str
+        Its name (the file's stem).
+    poses : dict
+        ``(bone, frame) -> (4, 4) ndarray``, or None for a frame without a
+        pose; bone None for a single-bone register result, frame None for a
+        register result.
+    flags : dict
+        ``(bone, frame) -> flag`` of a track CSV's rows.
+    inputs : Path or None
+        The scene or sequence file it came from, where the output says.
+    """
 
     source: str
     poses: dict
@@ -265,10 +285,8 @@ def read_results(path) -> list:
 
     Returns
     -------
-    list
-        One entry per output file, each with ``source`` (its name), ``poses``
-        ``{(bone, frame): pose or None}``, ``flags`` of track rows and
-        ``inputs``: the scene or sequence file it came from, where known.
+    list[FoundPoses]
+        One per output file (a batch has one per entry it finished).
 
     Raises
     ------
@@ -285,7 +303,7 @@ def read_results(path) -> list:
             raise InputError(f"{path}: {exc}") from None
         poses = {(r["bone"], r["frame"]): None if r["flag"] == "missing_frame" else
                  np.array([r[c] for c in POSE_COLUMNS]).reshape(4, 4) for r in rows}
-        return [_Found(path.stem, poses, {(r["bone"], r["frame"]): r["flag"] for r in rows})]
+        return [FoundPoses(path.stem, poses, {(r["bone"], r["frame"]): r["flag"] for r in rows})]
     doc = _read_json(path)
     if "entries" in doc and "manifest" in doc:
         found = []
@@ -294,7 +312,7 @@ def read_results(path) -> list:
                 logger.warning("%s: entry %s has status %r: not scored", path, entry.get("path"), entry.get("status"))
                 continue
             (one,) = read_results(entry["out"])
-            found.append(_Found(Path(entry["out"]).stem, one.poses, one.flags, Path(entry["path"])))
+            found.append(FoundPoses(Path(entry["out"]).stem, one.poses, one.flags, Path(entry["path"])))
         return found
     results = doc["bones"] if isinstance(doc.get("bones"), dict) else {None: doc} if "world_from_mesh" in doc else {}
     if not results:
@@ -303,7 +321,7 @@ def read_results(path) -> list:
         poses = {(bone, None): check_rigid(r["world_from_mesh"], "world_from_mesh") for bone, r in results.items()}
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{path}: {exc}") from None
-    return [_Found(path.stem, poses, {}, Path(doc["scene"]) if isinstance(doc.get("scene"), str) else None)]
+    return [FoundPoses(path.stem, poses, {}, Path(doc["scene"]) if isinstance(doc.get("scene"), str) else None)]
 
 
 # --------------------------------------------------------------------------
@@ -378,18 +396,23 @@ def evaluate(results, truth=None, landmark_mm=None, model=None) -> Evaluation:
     Evaluation
     """
     landmark = None if landmark_mm is None else np.asarray(landmark_mm, dtype=float)
-    rows, missing, said = [], [], set()
+    rows, missing, said, loaded = [], [], [], {}
+    if model is not None:
+        loaded[Path(model)] = (_centroids(_load_model_file(Path(model))), f"each bone's centroid from {model}")
     for found in read_results(results):
         source_file = next((Path(p) for p in (model, truth, found.inputs)
                             if p is not None and Path(p).suffix.lower() != ".csv"), None)
-        centroids, described = {}, "the mesh frame's origin (no scene or sequence file at hand)"
-        if source_file is not None and source_file.is_file():
-            try:
-                centroids = _centroids(_load_model_file(source_file))
-                described = f"each bone's centroid from {source_file}"
-            except SceneError as exc:
-                described = f"the mesh frame's origin ({source_file} does not load: {exc})"
-        said.add(described)
+        if source_file not in loaded:
+            loaded[source_file] = ({}, "the mesh frame's origin (no scene or sequence file at hand)")
+            if source_file is not None:
+                try:
+                    loaded[source_file] = (_centroids(_load_model_file(source_file)),
+                                           f"each bone's centroid from {source_file}")
+                except InputError as exc:
+                    loaded[source_file] = ({}, f"the mesh frame's origin ({source_file} does not load: {exc})")
+        centroids, described = loaded[source_file]
+        if described not in said:
+            said.append(described)
         truth_file = truth if truth is not None else found.inputs
         if truth_file is None:
             raise InputError(f"{results}: give the truth (a pose table, scene or sequence file): a track CSV does "
@@ -404,12 +427,10 @@ def evaluate(results, truth=None, landmark_mm=None, model=None) -> Evaluation:
             rows.append({"source": found.source, "bone": "" if bone is None else bone,
                          "frame": "" if frame is None else frame, "flag": flag,
                          **pose_errors(pose, true, pivot, landmark)})
-    if landmark is not None:
-        said = {f"pivot: {', '.join(sorted(said))}; landmark: [{', '.join(f'{v:g}' for v in landmark)}] mm "
-                "(mesh frame, as given)"}
-    else:
-        said = {f"pivot and landmark: {', '.join(sorted(said))}"}
-    return Evaluation(rows, missing, next(iter(said)))
+    pivots = "; ".join(said)
+    described = (f"pivot and landmark: {pivots}" if landmark is None else
+                 f"pivot: {pivots}; landmark: [{', '.join(f'{v:g}' for v in landmark)}] mm (mesh frame, as given)")
+    return Evaluation(rows, missing, described)
 
 
 def summarise(rows) -> dict:
@@ -442,10 +463,21 @@ _MM = [("translation_x_mm", "world x"), ("translation_y_mm", "world y"), ("trans
 
 
 def error_figure(path, rows, title: str = "") -> Path:
-    """A PNG of the errors' magnitudes: degrees and millimetres on separate axes.
+    """Draw the errors' magnitudes as a PNG: degrees and millimetres on separate axes.
 
-    Per frame (lines) where the rows have frames, else a box per error with
-    every run as a point.
+    Parameters
+    ----------
+    path : path
+        PNG file, written atomically.
+    rows : list[dict]
+        `Evaluation.rows`.  Where every row has a frame, each error is a line
+        over the frames (one per output and bone); otherwise a box per error
+        with every run as a point.
+    title : str, optional
+
+    Returns
+    -------
+    Path
     """
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator

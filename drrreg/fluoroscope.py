@@ -311,8 +311,10 @@ class OrthographicFluoroscope:
         Pixel spacing along u and v, mm (object size per pixel).
     image_size_px : (int, int)
         Image width and height, pixels.
-    world_from_detector : (4, 4) array_like
-        Pose of the detector frame (+z = projection direction).
+    world_from_detector : (4, 4) array_like, optional
+        Pose of the detector frame (+z = projection direction); the identity
+        by default in Python, required in files (as `PerspectiveFluoroscope`'s
+        ``world_from_source``).
     principal_point_px : (float, float), optional
         Pixel where the detector frame's origin projects; image centre by default.
     """

@@ -169,15 +169,36 @@ def test_register_result_against_its_own_scene_measures_at_the_centroid(scene_ca
     assert row["landmark_mm"] > 2.0
 
 
+def _sequence(folder, truths, centroid_shift_mm):
+    """A sequence file of the phantom with frames 3, 4, ... and its truth; the track CSV 0.5 deg / 0.5 mm off it."""
+    for k in range(len(truths)):
+        (folder / "A").mkdir(parents=True, exist_ok=True)
+        (folder / "A" / f"m_{k + 3}.png").write_bytes(b"")  # never read: loading lists the names
+    view = {"name": "A", "fluoroscope": biplane(1000, 700, 2.0, (64, 64))["A"].to_dict(), "frames": "A/m_*.png"}
+    path = write_json(folder / "sequence.json", {
+        "bones": [{"name": "humerus", "mesh": str(MESH), "initial_pose": {"world_from_mesh": truths[0].tolist()}}],
+        "views": [view], "truth": {"humerus": {"frames": [k + 3 for k in range(len(truths))],
+                                               "world_from_mesh": [t.tolist() for t in truths]}}})
+    centroid = trimesh.load(MESH).center_mass
+    found = {("humerus", k + 3): _perturbed(t, [0.5, 0, 0], centroid_shift_mm, centroid) for k, t in enumerate(truths)}
+    return path, _track_csv(folder / "walk.csv", found)
+
+
 def test_batch_entries_are_scored_against_their_own_files(scene_case, tmp_path, caplog):
     scene, result, truth, found, centroid = scene_case
+    sequence, poses = _sequence(tmp_path / "walk", _random_truths(np.random.default_rng(2), 3), [0.0, 0.0, 0.5])
     batch = write_json(tmp_path / "out" / "batch.json", {
         "manifest": str(tmp_path / "manifest.json"), "scheduler": "local", "seconds": 1.0,
         "entries": [{"path": str(scene), "kind": "scene", "out": str(result), "status": "done"},
-                    {"path": str(scene), "kind": "scene", "out": str(tmp_path / "x.json"), "status": "error"}]})
+                    {"path": str(scene), "kind": "scene", "out": str(tmp_path / "x.json"), "status": "error"},
+                    {"path": str(sequence), "kind": "sequence", "out": str(poses), "status": "done"}]})
     ev = evaluate(tmp_path / "out")  # the folder, or its batch.json
-    assert [r["source"] for r in ev.rows] == ["result"]
+    assert [(r["source"], r["frame"]) for r in ev.rows] == [("result", ""), ("walk", 3), ("walk", 4), ("walk", 5)]
     assert ev.rows[0]["geodesic_deg"] == pytest.approx(1.0, abs=1e-9)
+    for row in ev.rows[1:]:  # at the centroid, which the sequence file gives
+        assert row["geodesic_deg"] == pytest.approx(0.5, abs=1e-9)
+        assert row["translation_mm"] == pytest.approx(0.5, abs=1e-5)
+    assert str(scene) in ev.landmark and str(sequence) in ev.landmark
     assert evaluate(batch).rows == ev.rows
     assert "has status 'error': not scored" in caplog.text
 

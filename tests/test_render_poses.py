@@ -49,6 +49,7 @@ def _thesis(values, pivot):
     return T
 
 
+@pytest.mark.slow
 def test_rendered_poses_track_back(scene, tmp_path, renderer, gl_platform, centroid, capsys):
     out = tmp_path / "seq"
     assert main(["render", str(scene), "--poses", str(_csv(tmp_path / "poses.csv")), "--kind", "coverage",

@@ -113,3 +113,11 @@ def test_single_view_ignores_the_angle(tmp_path):
                       "32", "--views", "1", "--angle", "0")
     assert list(views) == ["A"]
     np.testing.assert_allclose(_source_and_beam(doc["views"][0])[1], [0.0, 1.0, 0.0], atol=1e-12)
+
+
+def test_help_says_the_frame(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["rig", "--help"])
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "origin at the isocentre" in text and "+Z vertical" in text and "looks along +Y" in text
