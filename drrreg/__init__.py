@@ -3,7 +3,8 @@
 The stages, each a module that knows only those below it: `pose` ->
 `fluoroscope` -> `mesh`, `volume` -> `model` -> `render` (GL context, renderers, CPU reference), `contour` ->
 `features`, `preparation`, `similarity` -> `targets` -> `objectives` -> `optimize` -> `registration`
--> `track`, `study`, `batch`, `cli`; every file format in `drrreg.io`.
+-> `track`, `study`, `batch` -> `evaluate` (scoring their outputs against known poses) -> `cli`; every
+file format in `drrreg.io`.
 
 >>> import drrreg
 >>> from drrreg.io.scene import load_scene

@@ -499,7 +499,8 @@ def error_figure(path, rows, title: str = "") -> Path:
                             linewidth=1.2, label=name, linestyle="--" if column == "landmark_mm" else "-")
             ax.set_xlabel("frame", fontsize=11)
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-            ax.legend(fontsize=9, ncol=2 if len(ax.lines) > 5 else 1)
+            ax.legend(fontsize=10, ncol=3 if len(ax.lines) <= 5 else 2, loc="upper center",
+                      bbox_to_anchor=(0.5, -0.16), frameon=False)  # below: the lines stay visible
         else:
             data = [[abs(r[c]) for r in rows] for c, _ in columns]
             ax.boxplot(data, widths=0.5)
