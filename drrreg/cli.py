@@ -169,9 +169,11 @@ def _render_poses(args, scene) -> int:
         raise UsageError(f"{args.poses}: frame numbers must be 0 or more (they name the frame files), got {frames[0]}")
     out = Path(args.out)
     with _renderer(args.platform) as renderer, write_folder(out) as folder:
+        # the meshes as loaded (in mm, repaired) go with the frames: the sequence needs neither the scene's mesh
+        # files nor its mesh_scale
         meshes = {}
-        for bone in scene.bones:  # the meshes as loaded (scaled to mm, repaired): the sequence does not depend on
-            path = folder / "meshes" / f"{bone.name}.stl"  # the scene's files or mesh_scale
+        for bone in scene.bones:
+            path = folder / "meshes" / f"{bone.name}.stl"
             with write_atomic(path, "wb") as f:
                 f.write(bone.model.mesh.export(file_type="stl"))
             meshes[bone.name] = (path, bone.model.mesh)

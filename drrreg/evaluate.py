@@ -103,7 +103,7 @@ def pose_errors(found, truth, pivot_mm=(0.0, 0.0, 0.0), landmark_mm=None) -> dic
 # --------------------------------------------------------------------------
 # reading poses
 # --------------------------------------------------------------------------
-def read_pose_table(path, pivots=None, allow_missing: bool = False) -> dict:
+def read_pose_table(path, pivots=None) -> dict:
     """The poses of a CSV table: ``{(bone, frame): world_from_mesh}``.
 
     Parameters
@@ -114,14 +114,11 @@ def read_pose_table(path, pivots=None, allow_missing: bool = False) -> dict:
     pivots : dict[str, (3,) array_like] or (3,) array_like, optional
         Per bone (or for every bone), the centroid the 6-DOF columns rotate
         about; needed only for a table without the 4x4 columns.
-    allow_missing : bool
-        Keep rows with empty pose values (a track CSV's ``missing_frame``) as
-        None, instead of refusing them.
 
     Returns
     -------
     dict
-        ``(bone, frame) -> (4, 4) ndarray or None``; ``bone`` is None in a table without a bone column.
+        ``(bone, frame) -> (4, 4) ndarray``; ``bone`` is None in a table without a bone column.
 
     Raises
     ------
@@ -156,10 +153,7 @@ def read_pose_table(path, pivots=None, allow_missing: bool = False) -> dict:
         if (bone, frame) in poses:
             raise InputError(f"{where}: frame {frame}{f' of bone {bone!r}' if bone else ''} is given twice")
         if not np.all(np.isfinite(values)):
-            if allow_missing and np.all(np.isnan(values)):
-                poses[bone, frame] = None
-                continue
-            raise InputError(f"{where}: pose values must be finite numbers")
+            raise InputError(f"{where}: pose values must be finite numbers (a frame without a pose has no row)")
         try:
             if use_matrix:
                 pose = check_rigid(values.reshape(4, 4), "T00..T33")
