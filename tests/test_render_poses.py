@@ -122,3 +122,27 @@ def test_nothing_is_written_on_a_refusal(scene, tmp_path, capsys, gl_platform):
                  gl_platform]) == 2
     assert "behind the X-ray source" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.csv", "scene.json", "seq"]
+
+
+def test_several_bones_need_a_bone_column(tmp_path, gl_platform, capsys):
+    views = biplane(1000, 700, 4.0, (96, 96))
+    bones = [{"name": name, "mesh": str(phantom_path(name)), "initial_pose": {"world_from_mesh": np.eye(4).tolist()}}
+             for name in ("humerus", "scapula")]
+    scene = write_json(tmp_path / "scene.json", {"bones": bones, "views": [
+        {"name": n, "fluoroscope": f.to_dict()} for n, f in views.items()]})
+    out = tmp_path / "seq"
+    assert main(["render", str(scene), "--poses", str(_csv(tmp_path / "p.csv")), "--out", str(out)]) == 2
+    assert "add a bone column" in capsys.readouterr().err and not out.exists()
+    rows = [f"{f},{bone},{','.join(map(str, v))}" for f, v in POSES.items() for bone in ("humerus", "scapula")]
+    write_text(tmp_path / "p.csv", "\n".join([HEADER.replace("frame,", "frame,bone,")] + rows[:-1]) + "\n")
+    assert main(["render", str(scene), "--poses", str(tmp_path / "p.csv"), "--out", str(out)]) == 2
+    assert "bone 'scapula' has no pose for frame(s) 2" in capsys.readouterr().err and not out.exists()
+    write_text(tmp_path / "p.csv", "\n".join([HEADER.replace("frame,", "frame,bone,")] + rows) + "\n")
+    assert main(["render", str(scene), "--poses", str(tmp_path / "p.csv"), "--out", str(out), "--platform",
+                 gl_platform]) == 0
+    sequence = load_sequence(out / "sequence.json")
+    assert [b.name for b in sequence.bones] == ["humerus", "scapula"] and sequence.frames == [0, 1, 2]
+    assert sorted(p.name for p in (out / "A").iterdir())[:2] == ["humerus_00000.png", "humerus_00001.png"]
+    scapula = next(b for b in sequence.bones if b.name == "scapula")
+    truth = json.loads((out / "sequence.json").read_text())["truth"]["scapula"]["world_from_mesh"][1]
+    np.testing.assert_allclose(truth, _thesis(POSES[1], scapula.pivot_mm), atol=1e-9)
