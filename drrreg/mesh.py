@@ -37,6 +37,8 @@ import scipy.sparse
 import scipy.sparse.csgraph
 import trimesh
 
+from .errors import InputError
+
 __all__ = [
     "MeshError",
     "SUPPORTED_EXTENSIONS",
@@ -135,6 +137,8 @@ def load_mesh(path, scale=1.0, repair: bool = False) -> trimesh.Trimesh:
             raise ValueError(f"cannot read VTK PolyData file {str(path)!r}: {exc}") from None
         mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
     else:
+        if ext == ".stl":
+            _check_stl(path)
         try:
             loaded = trimesh.load(str(path), force="mesh", process=False)
         except Exception as exc:  # trimesh raises many types on corrupt input
@@ -152,6 +156,37 @@ def load_mesh(path, scale=1.0, repair: bool = False) -> trimesh.Trimesh:
     if factor != 1.0:
         mesh.vertices = np.asarray(mesh.vertices, dtype=float) * factor
     return validate_mesh(mesh, name=str(path), repair=repair)
+
+
+def _check_stl(path: Path) -> None:
+    """Refuse a file that is neither a whole binary STL nor ASCII STL text, before trimesh guesses at it.
+
+    (On anything that is not a binary STL trimesh falls back to decoding text,
+    whose errors, e.g. a missing ``charset_normalizer``, say nothing about the file.)
+    """
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+        if size >= 84 and 84 + 50 * int.from_bytes(head[80:84], "little") == size:
+            return  # a binary STL: an 80-byte header, a triangle count, 50 bytes a triangle
+        text = head + fh.read() if head.lstrip().lower().startswith(b"solid") else b""
+    what = f"{str(path)!r} is not a valid STL file"
+    if size == 0:
+        raise InputError(f"{what}: it is empty (0 bytes); export the mesh again")
+    if text:
+        try:
+            text.decode("ascii")
+        except UnicodeDecodeError:
+            raise InputError(f"{what}: it starts as ASCII STL ('solid') but holds non-text bytes; "
+                             "export the mesh again") from None
+        if b"endsolid" not in text.lower():
+            raise InputError(f"{what}: the ASCII STL has no 'endsolid' line (a truncated file?); export the mesh again")
+        return
+    count = int.from_bytes(head[80:84], "little") if size >= 84 else None
+    said = (f"its header says {count} triangles ({84 + 50 * count} bytes) but it has {size} bytes (truncated?)"
+            if count is not None else f"it has only {size} bytes, less than a binary STL's 84-byte header")
+    raise InputError(f"{what}: neither ASCII STL text ('solid ... endsolid') nor a whole binary STL: {said}; "
+                     "export the mesh again")
 
 
 # --------------------------------------------------------------------------

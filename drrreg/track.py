@@ -45,7 +45,7 @@ import numpy as np
 
 from . import objectives as obj
 from .features import outline_contours
-from .io.files import append_text, lock_file, write_text
+from .io.files import append_text, lock_file, read_text, write_text
 from .io.images import read_mask, read_target_file
 from .io.scene import SceneError
 from .io.sequence import Bone, read_sequence
@@ -482,7 +482,7 @@ def _parse(fields: list[str], where: str) -> dict:
 
 def _read_lines(path: Path) -> tuple[list[str], bool]:
     """Complete data lines of a track CSV, and whether an incomplete last line was left off."""
-    text = path.read_text()
+    text = read_text(path, "track CSV")
     lines = text.split("\n")
     partial = lines.pop() != ""  # text after the last newline: a line cut by an interruption
     header = next(csv.reader([lines[0]])) if lines else []

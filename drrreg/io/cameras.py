@@ -97,6 +97,7 @@ Autoscoper VTKCam files
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 import re
@@ -108,7 +109,7 @@ from scipy.spatial.transform import Rotation
 from ..errors import InputError
 from ..fluoroscope import PerspectiveFluoroscope
 from ..pose import invert_rigid, rigid
-from .files import write_json, write_text
+from .files import read_text, write_json, write_text
 
 logger = logging.getLogger(__name__)
 
@@ -168,7 +169,7 @@ def read_calibration_points(path) -> tuple[np.ndarray, np.ndarray]:
         raise FileNotFoundError(f"no such file: {str(p)!r}")
     rows = []
     header = None
-    with open(p, newline="", encoding="utf-8-sig") as fh:
+    with io.StringIO(read_text(p, "calibration points CSV"), newline="") as fh:
         for lineno, row in enumerate(csv.reader(fh), start=1):
             cells = [c.strip() for c in row]
             if not any(cells):

@@ -11,6 +11,7 @@ One implementation serves every writer in drrreg:
   interrupted run loses at most the line being written.
 - `check_writable` refuses, before any work starts, an output whose folder
   cannot be written or whose path is not a regular file.
+- `read_text` reads a text input as UTF-8 and names the file when it is not.
 - `lock_folder` and `lock_file` keep a second run from writing the same
   output while one does (``fcntl`` locks: they end with the process, however
   it ends, so a killed run leaves none).
@@ -34,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import OutputError
+from ..errors import InputError, OutputError
 
-__all__ = ["append_text", "check_writable", "json_default", "lock_file", "lock_folder", "write_atomic",
+__all__ = ["append_text", "check_writable", "json_default", "lock_file", "lock_folder", "read_text", "write_atomic",
            "write_json", "write_text"]
 
 
@@ -48,6 +49,9 @@ def _regular_target(path) -> Path:
         mode = target.stat().st_mode
     except FileNotFoundError:
         return target
+    except NotADirectoryError:
+        raise OutputError(f"{path}: a part of the path on the way to it is a file, not a folder; "
+                          "choose another output path") from None
     if not stat.S_ISREG(mode):
         raise OutputError(f"{path}: not a regular file (a folder, FIFO or device); "
                           "choose the path of a file to write")
@@ -102,6 +106,36 @@ def write_atomic(path, mode: str = "w", newline: str | None = None):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def read_text(path, what: str = "file") -> str:
+    """The content of a text input (a scene, sequence, manifest or CSV file), decoded as UTF-8.
+
+    A UTF-8 byte-order mark is dropped.
+
+    Raises
+    ------
+    drrreg.errors.InputError
+        If the file is not UTF-8 text; the message names the file and the first bad byte.
+    FileNotFoundError
+        If it does not exist.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "scene.json"
+    >>> _ = path.write_bytes(b'{"name": "caf\\xe9"}')
+    >>> read_text(path, "scene file")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: ...scene.json: the scene file is not UTF-8 text (byte 0xe9 at offset 13); ...
+    """
+    data = Path(path).read_bytes()
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: the {what} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}); "
+                         "save it as UTF-8 (plain ASCII is UTF-8 too)") from None
 
 
 def _umask() -> int:

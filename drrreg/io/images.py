@@ -9,26 +9,77 @@ A view's target is one file of a *kind* (`TARGET_KINDS`): a ``mask``
 ``contour`` (outline CSV) or a grey ``image``; `read_target_file` reads one
 as the keyword argument of `drrreg.objectives.make_target` it gives, and
 `read_view_targets` reads a scene view's target and region of interest.
+
+Sizes are checked from the file's header before its pixels are decoded
+(`MAX_IMAGE_PIXELS`, `drrreg.checks.MAX_IMAGE_SIZE_PX` a side), so a small
+file of a huge image is refused without filling the memory.
+
+A transparent PNG (grey + alpha, RGBA) whose colour channels are constant
+but whose alpha channel varies holds its picture, typically a mask, in the
+alpha channel: that channel is read, with a logged warning saying so.  A
+varying alpha channel beside varying colours is ignored, with a warning; an
+opaque one is dropped silently.
 """
 
 from __future__ import annotations
 
 import csv
+import io
+import logging
 import math
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
 
+from ..checks import MAX_IMAGE_SIZE_PX
 from ..errors import InputError
 from .dicom import read_dicom_fluoroscopy
-from .files import write_atomic
+from .files import check_writable, read_text, write_atomic
 
-__all__ = ["IMAGE_SUFFIXES", "TARGET_KINDS", "read_image", "read_mask", "read_outline_csv", "read_soft_mask",
-           "read_target_file", "read_view_targets", "write_outline_csv"]
+__all__ = ["IMAGE_SUFFIXES", "MASK_SUFFIXES", "MAX_IMAGE_PIXELS", "TARGET_KINDS", "check_image_size",
+           "check_mask_path", "read_image", "read_mask", "read_outline_csv", "read_soft_mask", "read_target_file",
+           "read_view_targets", "write_mask", "write_outline_csv"]
+
+logger = logging.getLogger(__name__)
 
 #: Image file types `read_image` reads.
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".dcm")
+#: Mask file types `write_mask` writes (lossless, read back by `read_mask`).
+MASK_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
+#: Most pixels of an image `read_image` decodes (8192 x 8192; a detector has at most about 4096 x 4096).
+MAX_IMAGE_PIXELS = 8192 * 8192
+
+
+def check_image_size(width: int, height: int, where) -> None:
+    """Refuse an image of more than `MAX_IMAGE_PIXELS` pixels or `drrreg.checks.MAX_IMAGE_SIZE_PX` a side.
+
+    `where` (the file) starts the message.  Called with the size in a file's
+    header, before its pixels are decoded.
+
+    Examples
+    --------
+    >>> check_image_size(1024, 1024, "a.png")
+    >>> check_image_size(13000, 13000, "big.png")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: big.png: the image is 13000x13000 px (169000000 pixels), more than drrreg reads (at most 67108864 pixels, e.g. 8192x8192, and 16384 px a side); downsample or crop it first
+    """
+    width, height = int(width), int(height)
+    if width * height > MAX_IMAGE_PIXELS or max(width, height) > MAX_IMAGE_SIZE_PX:
+        raise InputError(f"{where}: the image is {width}x{height} px ({width * height} pixels), more than drrreg "
+                         f"reads (at most {MAX_IMAGE_PIXELS} pixels, e.g. 8192x8192, and {MAX_IMAGE_SIZE_PX} px a "
+                         "side); downsample or crop it first")
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk, None if the file does not start as a PNG."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return struct.unpack(">II", head[16:24])
 
 
 def _existing(path) -> Path:
@@ -63,7 +114,7 @@ def read_outline_csv(path) -> np.ndarray:
     p = _existing(path)
     rows = []
     first = True
-    with open(p, newline="") as fh:
+    with io.StringIO(read_text(p, "outline CSV"), newline="") as fh:
         for lineno, row in enumerate(csv.reader(fh), start=1):
             cells = [c.strip() for c in row]
             if not cells or all(c == "" for c in cells):
@@ -117,8 +168,10 @@ def read_image(path) -> np.ndarray:
     array or a (h, w, 3|4) colour array) and DICOM (first frame, rescaled and
     oriented as `drrreg.io.dicom.read_dicom_fluoroscopy` does).  Values keep their range: an 8-bit
     image gives 0..255, a 16-bit one 0..65535.  Colour images become grey by
-    the Rec. 709 luminance ``0.2125 R + 0.7154 G + 0.0721 B``; an alpha
-    channel is dropped.
+    the Rec. 709 luminance ``0.2125 R + 0.7154 G + 0.0721 B``.  An alpha
+    channel is read instead where the colour channels are constant and it
+    varies (a mask drawn as transparency), else dropped (see the module
+    docstring); both cases with a varying alpha log a warning.
 
     Returns
     -------
@@ -129,8 +182,9 @@ def read_image(path) -> np.ndarray:
     FileNotFoundError
         If the file does not exist.
     InputError
-        For an unsupported suffix, an unreadable file, or an array that is not
-        a 2-D grey or colour image (e.g. a multi-page TIFF).
+        For an unsupported suffix, an unreadable file, an image larger than
+        `check_image_size` allows (checked from the header), or an array that
+        is not a 2-D grey or colour image (e.g. a multi-page TIFF).
     """
     return _read_grey(path)[0]
 
@@ -142,37 +196,70 @@ def _read_grey(path) -> tuple[np.ndarray, float | None]:
     if suffix not in IMAGE_SUFFIXES:
         raise InputError(f"{p}: unsupported image type {suffix!r}; use one of {', '.join(IMAGE_SUFFIXES)}")
     try:
-        if suffix == ".npy":
-            arr = np.load(p, allow_pickle=False)
-        elif suffix == ".dcm":
-            arr = read_dicom_fluoroscopy(p).image
-        elif suffix in (".tif", ".tiff"):
-            import tifffile
-
-            arr = tifffile.imread(p)
-        else:
-            import imageio.v3 as iio
-
-            arr = iio.imread(p, plugin="pillow")
+        arr = _decode(p, suffix)
+    except InputError:
+        raise
     except Exception as exc:  # noqa: BLE001 - report any reader failure the same way
         raise InputError(f"{p}: cannot read image: {exc}") from exc
-    arr = np.asarray(arr)
     if arr.dtype == bool:
         arr = arr.astype(np.uint8)
     if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
         raise InputError(f"{p}: image must hold real numbers, got dtype {arr.dtype}")
     full_scale = float(np.iinfo(arr.dtype).max) if np.issubdtype(arr.dtype, np.integer) else None
-    if arr.ndim == 3 and arr.shape[2] in (1, 2, 3, 4):
-        if arr.shape[2] <= 2:
+    if arr.ndim == 3 and arr.shape[2] in (2, 4):
+        arr = _without_alpha(arr, p)
+    if arr.ndim == 3 and arr.shape[2] in (1, 3):
+        if arr.shape[2] == 1:
             arr = arr[..., 0]
         else:
-            arr = arr[..., :3].astype(np.float64) @ np.array([0.2125, 0.7154, 0.0721])
+            arr = arr.astype(np.float64) @ np.array([0.2125, 0.7154, 0.0721])
     if arr.ndim != 2:
         raise InputError(f"{p}: expected a 2-D grey or (h, w, 3|4) colour image, got shape {arr.shape}")
     out = arr.astype(np.float32)
     if not np.all(np.isfinite(out)):
         raise InputError(f"{p}: image contains NaN or infinite values")
     return out, full_scale
+
+
+def _decode(p: Path, suffix: str) -> np.ndarray:
+    """The pixels of an image file, its size checked from the header before they are decoded."""
+    if suffix == ".npy":
+        arr = np.load(p, mmap_mode="r", allow_pickle=False)  # the header only, until read
+        if arr.ndim >= 2:
+            check_image_size(arr.shape[1], arr.shape[0], p)
+        return np.array(arr)
+    if suffix == ".dcm":
+        return read_dicom_fluoroscopy(p).image
+    if suffix in (".tif", ".tiff"):
+        import tifffile
+
+        with tifffile.TiffFile(p) as tif:
+            page = tif.pages[0]
+            check_image_size(page.imagewidth, page.imagelength, p)
+            if len(tif.pages) > 1:
+                raise InputError(f"{p}: a TIFF of {len(tif.pages)} pages; an image is one page (a volume's TIFF "
+                                 "stack goes in a bone's 'volume')")
+            return page.asarray()
+    import imageio.v3 as iio
+
+    size = _png_size(p)
+    if size is not None:
+        check_image_size(*size, p)
+    return np.asarray(iio.imread(p, plugin="pillow"))
+
+
+def _without_alpha(arr: np.ndarray, p: Path) -> np.ndarray:
+    """A grey + alpha or RGBA image without its alpha channel, or the alpha channel where it holds the picture."""
+    colour, alpha = arr[..., :-1], arr[..., -1]
+    if alpha.min() == alpha.max():
+        return colour
+    if colour.min() == colour.max():
+        logger.warning("%s: the colour channels are constant and the alpha (transparency) channel varies: reading "
+                       "the alpha channel as the image", p)
+        return alpha
+    logger.warning("%s: the alpha (transparency) channel varies but is ignored: the image is read from its colour "
+                   "channels", p)
+    return colour
 
 
 def read_mask(path) -> np.ndarray:
@@ -183,6 +270,54 @@ def read_mask(path) -> np.ndarray:
     ndarray of bool, shape (height, width)
     """
     return read_image(path) != 0
+
+
+def check_mask_path(path) -> Path:
+    """Refuse, before any work, a mask output of a type `write_mask` does not write or that cannot be written.
+
+    Returns the path that will be written (`drrreg.io.files.check_writable`).
+
+    Examples
+    --------
+    >>> check_mask_path("bone_mask.jpg")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: bone_mask.jpg: cannot write a mask as '.jpg'; use one of .png, .tif, .tiff, .npy
+    """
+    suffix = Path(path).suffix.lower()
+    if suffix not in MASK_SUFFIXES:
+        raise InputError(f"{path}: cannot write a mask as {suffix or 'a file without a suffix'!r}; use one of "
+                         f"{', '.join(MASK_SUFFIXES)}")
+    return check_writable(path)
+
+
+def write_mask(path, mask) -> Path:
+    """Write a boolean mask atomically: 8-bit 0 / 255 PNG or TIFF, or a bool NPY (`MASK_SUFFIXES`).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "mask.png"
+    >>> mask = np.zeros((3, 4), bool); mask[1, 2] = True
+    >>> bool(np.array_equal(read_mask(write_mask(path, mask)), mask))
+    True
+    """
+    target = check_mask_path(path)
+    mask = np.asarray(mask, dtype=bool)
+    if mask.ndim != 2:
+        raise InputError(f"{path}: a mask is a 2-D (height, width) array, got shape {mask.shape}")
+    if target.suffix.lower() == ".npy":
+        with write_atomic(target, "wb") as f:
+            np.save(f, mask)
+        return Path(path)
+    import cv2
+
+    ok, data = cv2.imencode(target.suffix.lower(), mask.astype(np.uint8) * 255)
+    if not ok:
+        raise InputError(f"{path}: cannot encode the mask as {target.suffix}")
+    with write_atomic(target, "wb") as f:
+        f.write(data.tobytes())
+    return Path(path)
 
 
 def read_soft_mask(path) -> np.ndarray:
@@ -252,19 +387,34 @@ def read_view_targets(view) -> dict:
     Raises
     ------
     InputError
-        A view without a target file, or an unreadable one.
+        A view without a target file, an unreadable one, or an image whose
+        size is not the view's ``fluoroscope.image_size_px``.
     FileNotFoundError
         A missing file.
     """
+    size = view.fluoroscope.image_size_px
     # a ROI made from the bone's projection (a `drrreg.io.scene.RoiSpec`) is the registration's to make
-    roi = read_mask(view.roi) if isinstance(view.roi, (str, os.PathLike)) else None
+    roi = _sized(read_mask(view.roi), size, "roi", view.roi) if isinstance(view.roi, (str, os.PathLike)) else None
     extra = {}
     if getattr(view, "exclude", None) is not None:
-        extra["exclude"] = read_mask(view.exclude)
+        extra["exclude"] = _sized(read_mask(view.exclude), size, "exclude", view.exclude)
     if getattr(view, "preparation", None) is not None:
         extra["preparation"] = view.preparation
     for kind in ("mask", "contour", "image"):
         path = getattr(view, kind)
         if path is not None:
-            return {"roi": roi, **read_target_file(kind, path), **extra}
+            data = read_target_file(kind, path)
+            if kind != "contour":
+                _sized(next(iter(data.values())), size, kind, path)
+            return {"roi": roi, **data, **extra}
     raise InputError("no target: give 'image', 'mask' or 'contour'")
+
+
+def _sized(image: np.ndarray, size, key: str, path) -> np.ndarray:
+    """`image`, refused unless it has the fluoroscope's ``image_size_px = (width, height)``."""
+    w, h = size
+    if image.shape != (h, w):
+        raise InputError(f"{key}: {path} is {image.shape[1]}x{image.shape[0]} px (width x height) but the view's "
+                         f"fluoroscope.image_size_px is [{w}, {h}]; give a {key} of the fluoroscope's size or fix "
+                         "image_size_px")
+    return image

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
+from .files import read_text
 
 __all__ = ["Job", "read_manifest"]
 
@@ -38,8 +39,8 @@ class Job:
 
 def _kind(path: Path, where: str) -> str:
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        doc = json.loads(read_text(path, "scene or sequence file"))
+    except (OSError, json.JSONDecodeError) as exc:
         raise InputError(f"{where}: cannot read {path}: {exc}") from None
     if not isinstance(doc, dict):
         raise InputError(f"{where}: {path} is neither a scene nor a sequence file (not a JSON object)")
@@ -66,10 +67,10 @@ def read_manifest(manifest, out_dir) -> list[Job]:
     """
     manifest = Path(manifest).expanduser().resolve()
     try:
-        entries = json.loads(manifest.read_text())
+        entries = json.loads(read_text(manifest, "manifest"))
     except FileNotFoundError:
         raise InputError(f"{manifest}: manifest not found") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except json.JSONDecodeError as exc:
         raise InputError(f"{manifest}: not valid JSON: {exc}") from None
     if not isinstance(entries, list) or not entries or not all(isinstance(e, str) and e for e in entries):
         raise InputError(f"{manifest}: a manifest is a non-empty JSON list of scene or sequence file paths, "

@@ -74,10 +74,11 @@ from ..pose import check_rigid, world_from_mesh
 from ..preparation import Preparation
 from ..targets import RoiSpec
 from .dicom import read_dicom_geometry
+from .files import read_text
 from .volumes import volume_from_dict
 
 __all__ = ["SceneError", "View", "Scene", "SceneBone", "load_scene", "parse_bone", "scene_dict", "resolve_path", "parse_views",
-           "parse_initial_pose", "registration_options", "SETTINGS_KEYS"]
+           "parse_initial_pose", "registration_options", "search_half_width", "SETTINGS_KEYS"]
 
 TARGET_KEYS = ("image", "mask", "contour")
 
@@ -171,7 +172,7 @@ class Scene:
 def _read_document(path: Path) -> dict:
     if not path.is_file():
         raise SceneError(f"{path}: scene file not found")
-    text = path.read_text()
+    text = read_text(path, "scene file")
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
             try:
@@ -457,6 +458,34 @@ SETTINGS_KEYS = {
 }
 
 
+def search_half_width(value, where: str, unit: str, around: str, per_axis: bool = True):
+    """Check a search range as a scene or sequence file gives it: a half-width > 0, or three (one per axis).
+
+    `where` names the file and key as written (e.g. ``"scene.json: search.rotation_deg"``);
+    `around` says what the search is centred on.  Returns `value`.
+
+    Examples
+    --------
+    >>> search_half_width(20, "search.rotation_deg", "deg", "the initial pose")
+    20
+    >>> search_half_width([20, -20], "search.rotation_deg", "deg", "the initial pose")
+    Traceback (most recent call last):
+    ...
+    drrreg.io.scene.SceneError: search.rotation_deg: a search range is a half-width in deg (the search runs from -it to +it around the initial pose): give one positive number such as 20, or three (one per axis), got [20, -20]
+    """
+    def positive(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and all_finite(x) and x > 0
+
+    ok = positive(value) or (per_axis and isinstance(value, list) and len(value) == 3 and all(map(positive, value)))
+    if not ok:
+        form = "one positive number such as 20" + (", or three (one per axis)" if per_axis else "")
+        hint = "; not a min / max object" if isinstance(value, dict) else (
+            "; a number, not a string" if isinstance(value, str) else "")
+        raise SceneError(f"{where}: a search range is a half-width in {unit} (the search runs from -it to +it around "
+                         f"{around}): give {form}, got {value!r}{hint}")
+    return value
+
+
 def registration_options(settings: dict, where: str = "scene") -> dict:
     """`drrreg.registration.RegistrationSettings` keyword arguments of the "search", "objective", "optimizer" sections.
 
@@ -491,6 +520,10 @@ def registration_options(settings: dict, where: str = "scene") -> dict:
         if unknown:
             raise SceneError(f"{where}: {section}: unknown key(s) {unknown}; known: {', '.join(keys)}")
         kwargs.update({keys[k]: v for k, v in spec.items() if keys[k] is not None})
+    search = settings.get("search") or {}
+    for key, unit in (("rotation_deg", "deg"), ("translation_mm", "mm")):
+        if key in search:
+            search_half_width(search[key], f"{where}: search.{key}", unit, "the initial pose")
     for section in SETTINGS_KEYS:
         for key, value in (settings.get(section) or {}).items():
             if not all_finite(value):

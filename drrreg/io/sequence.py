@@ -43,8 +43,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import read_text
 from .images import TARGET_KINDS
-from .scene import SceneError, parse_bone, parse_views, registration_options, resolve_path
+from .scene import SceneError, parse_bone, parse_views, registration_options, resolve_path, search_half_width
 
 __all__ = ["FRAME_TYPES", "TRACKING_KEYS", "Bone", "SequenceFile", "read_sequence"]
 
@@ -124,9 +125,12 @@ class SequenceFile:
 def _read_json(path: Path) -> dict:
     if not path.is_file():
         raise SceneError(f"{path}: sequence file not found")
+    text = read_text(path, "sequence file")
     try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        doc = json.loads(text)
+    except RecursionError:
+        raise SceneError(f"{path}: nested too deeply to read; is it a sequence file?") from None
+    except json.JSONDecodeError as exc:
         raise SceneError(f"{path}: not valid JSON: {exc}") from None
     if not isinstance(doc, dict):
         raise SceneError(f"{path}: a sequence file must be an object with keys 'bones' and 'views'")
@@ -230,6 +234,10 @@ def read_sequence(path) -> SequenceFile:
         raise SceneError(f"{where}: polarity must be 'dark' or 'bright', got {polarity!r}")
     tracking = {} if doc.get("tracking") is None else doc["tracking"]
     _check_keys(tracking, set(TRACKING_KEYS), f"{where}: tracking")
+    for key, unit in (("rotation_deg", "deg"), ("translation_mm", "mm")):
+        if key in tracking:
+            search_half_width(tracking[key], f"{where}: tracking.{key}", unit, "each frame's predicted pose",
+                              per_axis=False)
     bone_objects = [Bone(b.name, b.model, b.pivot_mm, b.initial_world_from_mesh, frames[b.name], b.mesh_path)
                     for b in bones]
     numbers = sorted({n for b in bone_objects for files in b.frames.values() for n in files})

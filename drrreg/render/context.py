@@ -180,6 +180,7 @@ def create_context(platform: str | None = None) -> Context:
     """
     name = select_platform(platform)
     import OpenGL
+    from OpenGL.error import Error as PyOpenGLError  # EGLError, GLError, NullFunctionError: driver failures
 
     try:
         if name == "egl":
@@ -196,9 +197,14 @@ def create_context(platform: str | None = None) -> Context:
         from OpenGL import GL
 
         version = GL.glGetString(GL.GL_VERSION)
-    except (ImportError, AssertionError, RuntimeError, OSError, AttributeError, IndexError, TypeError) as exc:
-        detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-        raise GLUnavailableError(f"cannot create an {name.upper()} OpenGL context ({detail}). {_INSTALL_HINT}") from exc
+    except (ImportError, AssertionError, RuntimeError, OSError, AttributeError, IndexError, TypeError,
+            PyOpenGLError) as exc:
+        text = " ".join(str(exc).split())  # PyOpenGL's errors span several lines
+        detail = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+        other = next(p for p in PLATFORMS if p != name)
+        raise GLUnavailableError(
+            f"the {name.upper()} platform failed: cannot create an OpenGL context ({detail}). Try the other platform "
+            f"(PYOPENGL_PLATFORM={other} or --platform {other}). {_INSTALL_HINT}") from exc
     if not version:
         raise GLUnavailableError(f"the {name.upper()} context gives no OpenGL version. {_INSTALL_HINT}")
     major, minor = (int(x) for x in version.split()[0].split(b".")[:2])
