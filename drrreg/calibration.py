@@ -23,6 +23,7 @@ and calibration-point CSV files are read and written by `drrreg.io.cameras`.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -41,7 +42,11 @@ __all__ = [
     "dlt_projection_matrix",
 ]
 
+logger = logging.getLogger(__name__)
+
 MIN_POINTS = 6
+#: Reprojection RMS, px, above which a calibration is suspect (marker positions of one pixel give well under 1 px).
+SUSPECT_RMS_PX = 2.0
 #: Out-of-plane (or off-line) spread, relative to the largest, below which points count as planar (collinear).
 FLATNESS_TOLERANCE = 1e-3
 
@@ -232,6 +237,11 @@ def calibrate_dlt(points_mm, uv_px, image_size_px, pixel_spacing_mm: float | Non
         ``source_to_image``, ``rotation_deg`` about the source axes,
         ``source_position_mm``, and ``skew_px`` when estimated) and ``notes``.
 
+    A fit whose reprojection RMS exceeds `SUSPECT_RMS_PX` or whose principal
+    point lies outside the image is returned, with a logged warning giving
+    the figures (also in ``notes``): mismatched markers, a wrong image size
+    or a distorted image are likely.
+
     Raises
     ------
     ValueError
@@ -280,10 +290,20 @@ def _report(fluoro, linear, fit, pts, uv, estimate_skew: bool, spacing_missing: 
         notes.append("pixel_spacing_mm was not given: source_to_image is SID in pixels (the fluoroscope's "
                      "source_to_image_mm and pixel_spacing_mm are in pixel units); give the detector's pixel "
                      "spacing along u for SID in mm")
+    rms = _rms(residuals)
+    (w, h), (cx, cy) = fluoro.image_size_px, fluoro.principal_point_px
+    if rms > SUSPECT_RMS_PX:
+        notes.append(f"suspect fit: reprojection RMS {rms:.3g} px (above {SUSPECT_RMS_PX:g} px); check that each "
+                     "marker's 3D position and pixel position belong together, and the image's distortion")
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        notes.append(f"suspect fit: the principal point ({cx:.1f}, {cy:.1f}) px lies outside the {w}x{h} px image; "
+                     "check the image size and the markers")
+    for note in notes[1 if spacing_missing else 0:]:
+        logger.warning("%s", note)
     fx, fy = fluoro.focal_length_px
     return {
         "n_points": len(pts),
-        "rms_reprojection_px": _rms(residuals),
+        "rms_reprojection_px": rms,
         "max_reprojection_px": float(np.linalg.norm(residuals, axis=1).max()),
         "dlt_rms_reprojection_px": _rms(linear.project(pts) - uv),
         "reprojection_error_px": np.linalg.norm(residuals, axis=1).tolist(),

@@ -23,7 +23,7 @@ from .fluoroscope import biplane
 from .io import cameras
 from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_writable, write_atomic, write_json
-from .io.images import read_image, read_mask, write_outline_csv
+from .io.images import check_mask_path, read_image, read_mask, write_mask, write_outline_csv
 from .io.scene import load_scene
 from .io.volumes import read_volume
 from .mesh import load_mesh, mesh_centroid
@@ -346,12 +346,17 @@ def cmd_export_tra(args) -> int:
 
 
 def cmd_segment(args) -> int:
-    import cv2
-
-    image = read_image(args.image)
-    h, w = image.shape
     if (args.roi is None) == (args.roi_box is None):
         raise UsageError("give the region of interest as --roi MASK.png or --roi-box U0 V0 U1 V1")
+    check_writable(args.out)  # every output, before any work
+    if args.mask:
+        check_mask_path(args.mask)
+    if args.overlay:
+        if Path(args.overlay).suffix.lower() != ".png":
+            raise UsageError(f"--overlay {args.overlay}: the overlay is a PNG picture; give a .png path")
+        check_writable(args.overlay)
+    image = read_image(args.image)
+    h, w = image.shape
     roi = read_mask(args.roi) if args.roi is not None else roi_from_box((w, h), args.roi_box)
     if roi.shape != image.shape:
         raise UsageError(f"--roi is {roi.shape[1]}x{roi.shape[0]} px but the image is {w}x{h}")
@@ -359,7 +364,7 @@ def cmd_segment(args) -> int:
     pieces = outline_contours(mask)
     write_outline_csv(args.out, max(pieces, key=len))
     if args.mask:
-        cv2.imwrite(str(args.mask), mask.astype(np.uint8) * 255)
+        write_mask(args.mask, mask)
     if args.overlay:
         write_overlay(args.overlay, mask, None, image, pieces)
     print(f"segmented {mask.sum()} px with {args.method}: outline of {len(max(pieces, key=len))} points -> {args.out}")
@@ -544,7 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--polarity", choices=["dark", "bright"], default="dark", help="bone darker or brighter")
     p.add_argument("--seed", type=float, nargs=2, metavar=("U", "V"), help="a pixel inside the bone")
     p.add_argument("--out", required=True, help="outline CSV")
-    p.add_argument("--mask", help="also write the mask PNG")
+    p.add_argument("--mask", help="also write the mask (.png, .tif, .tiff: 0 / 255; .npy: bool)")
     p.add_argument("--overlay", help="also write an overlay PNG")
     p.set_defaults(func=cmd_segment)
 

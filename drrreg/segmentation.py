@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import InputError
 from .features import mask_from_outline
 
 __all__ = ["METHODS", "roi_from_box", "roi_from_polygon", "segment_bone"]
@@ -49,6 +50,9 @@ def _normalised(image, roi) -> np.ndarray:
         raise ValueError(f"image must be 2-D (height, width), got shape {img.shape}")
     if not np.all(np.isfinite(img[roi])):
         raise ValueError("the image has NaN or infinite values inside the ROI")
+    if img[roi].min() == img[roi].max():
+        raise InputError(f"the image is uniform (every pixel {img[roi].min():g}) inside the ROI: there is no bone "
+                         "to segment; check the image and the ROI")
     lo, hi = np.percentile(img[roi], [1, 99])
     return np.clip((img - lo) / (hi - lo if hi > lo else 1.0), 0, 1)
 

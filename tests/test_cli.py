@@ -110,7 +110,7 @@ def test_bad_scenes_name_file_and_key(scene_file, tmp_path, capsys, change, frag
 
 
 @pytest.mark.parametrize("change, fragments", [
-    (lambda d: d.update(search={"rotation_deg": 0, "translation_mm": 5}), ["rotation_range_deg", "positive"]),
+    (lambda d: d.update(search={"rotation_deg": 0, "translation_mm": 5}), ["search.rotation_deg", "positive"]),
     (lambda d: d.update(objective={"areas": 1.0}), ["unknown objective", "areas"]),
     (lambda d: d.update(optimizer={"global": "GA"}), ["unknown global algorithm"]),
     (lambda d: d.update(optimizer={"generations": 5}), ["unknown key", "generations"]),

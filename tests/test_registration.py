@@ -156,7 +156,7 @@ def test_settings_from_scene_sections():
     assert settings_from_scene({"objective": {"iou": 1.0}}).local_algorithm == "LN_BOBYQA"
     with pytest.raises(SceneError, match=r"s\.json: optimizer: unknown key\(s\) \['generations'\]"):
         settings_from_scene({"optimizer": {"generations": 200}}, "s.json")
-    with pytest.raises(ValueError, match="s.json: rotation_range_deg must be positive"):
+    with pytest.raises(ValueError, match="s.json: search.rotation_deg: a search range is a half-width"):
         settings_from_scene({"search": {"rotation_deg": 0}}, "s.json")
 
 

@@ -514,6 +514,10 @@ def registration_options(settings: dict, where: str = "scene") -> dict:
         if not isinstance(spec, dict):
             raise SceneError(f"{where}: {section} must be an object")
         if keys is None:
+            weights = [w for w in spec.values() if isinstance(w, (int, float)) and not isinstance(w, bool)]
+            if spec and len(weights) == len(spec) and all(w == 0 for w in weights):
+                raise SceneError(f"{where}: objective: every weight is 0, so there is nothing to minimise; "
+                                 "give at least one positive weight, e.g. {\"distance\": 1}")
             kwargs["objective"] = spec
             continue
         unknown = sorted(set(spec) - set(keys))

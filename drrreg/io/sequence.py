@@ -238,6 +238,11 @@ def read_sequence(path) -> SequenceFile:
         if key in tracking:
             search_half_width(tracking[key], f"{where}: tracking.{key}", unit, "each frame's predicted pose",
                               per_axis=False)
+    for key, least in (("downsample", 1), ("max_evals", 1), ("mask_margin_px", 0)):
+        value = tracking.get(key, least)
+        if isinstance(value, bool) or not isinstance(value, int) or not least <= value < 2 ** 31:
+            raise SceneError(f"{where}: tracking.{key}: {key} must be a whole number >= {least} (below 2^31), "
+                             f"got {value!r}")
     bone_objects = [Bone(b.name, b.model, b.pivot_mm, b.initial_world_from_mesh, frames[b.name], b.mesh_path)
                     for b in bones]
     numbers = sorted({n for b in bone_objects for files in b.frames.values() for n in files})

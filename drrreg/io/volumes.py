@@ -82,8 +82,10 @@ import numpy as np
 from ..errors import InputError
 from ..mesh import SUPPORTED_EXTENSIONS, load_mesh
 from ..volume import Volume, mesh_from_voxel_affine
+from .images import check_image_size
 
 __all__ = [
+    "MAX_VOLUME_VOXELS",
     "TIFF_RESCALE",
     "VOLUME_KEYS",
     "VOLUME_SUFFIXES",
@@ -93,6 +95,18 @@ __all__ = [
     "read_volume_values",
     "volume_from_dict",
 ]
+
+#: Most voxels of a volume that is read (1024^3: a 512^3 CT is an eighth of it); checked from the file's header.
+MAX_VOLUME_VOXELS = 1024 ** 3
+
+
+def _check_voxels(shape, where: str) -> None:
+    """Refuse, from its header's shape, a volume of more than `MAX_VOLUME_VOXELS` voxels."""
+    count = int(np.prod([int(n) for n in shape], dtype=object))
+    if count > MAX_VOLUME_VOXELS:
+        raise InputError(f"{where}: the volume is {' x '.join(str(int(n)) for n in shape)} voxels ({count}), more "
+                         f"than drrreg reads (at most {MAX_VOLUME_VOXELS}, e.g. 1024^3); crop or resample it first")
+
 
 #: File name endings `read_volume` reads (a folder is a DICOM series).
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".tif", ".tiff")
@@ -450,7 +464,17 @@ def _read_tiff(path: Path, voxel_size_mm, origin_mm, flip, frame: str, where: st
         raise InputError(f"{where}: flip must be three 0 / 1 values (Autoscoper's VolumeFlip), got {flip!r}")
     try:
         with tifffile.TiffFile(path) as tif:
+            if len(tif.pages):  # sizes from the headers, before any slice is decoded
+                first = tif.pages[0]
+                check_image_size(first.imagewidth, first.imagelength, f"{where}: slice 0")
+                _check_voxels((len(tif.pages), first.imagelength, first.imagewidth), where)
+                for n, page in enumerate(tif.pages):
+                    if (page.imagewidth, page.imagelength) != (first.imagewidth, first.imagelength):
+                        raise InputError(f"{where}: page {n} is {page.imagewidth}x{page.imagelength} px, page 0 "
+                                         f"{first.imagewidth}x{first.imagelength}: all slices of a stack must match")
             pages = [page.asarray() for page in tif.pages]
+    except InputError:
+        raise
     except (tifffile.TiffFileError, ValueError, OSError, RuntimeError) as exc:
         raise InputError(f"{where}: cannot read the TIFF stack: {exc}") from None
     if not pages:
@@ -486,9 +510,12 @@ def _read_nifti(path: Path, where: str):
 
     try:
         image = nibabel.load(str(path))
+        _check_voxels(image.shape, where)
         values = np.asarray(image.dataobj)
         slope, inter = image.dataobj.slope, image.dataobj.inter
         affine = np.asarray(image.affine, dtype=np.float64)
+    except InputError:
+        raise
     except (nibabel.filebasedimages.ImageFileError, OSError, ValueError, EOFError) as exc:
         raise InputError(f"{where}: cannot read the NIfTI file: {exc}") from None
     values = _three_d(values, where, "NIfTI image")
@@ -504,7 +531,10 @@ def _read_nrrd(path: Path, voxel_size_mm, origin_mm, where: str):
     import nrrd
 
     try:
+        _check_voxels(nrrd.read_header(str(path)).get("sizes", ()), where)
         values, header = nrrd.read(str(path), index_order="C")
+    except InputError:
+        raise
     except (nrrd.NRRDError, OSError, ValueError) as exc:
         raise InputError(f"{where}: cannot read the NRRD file: {exc}") from None
     values = np.asarray(values)
