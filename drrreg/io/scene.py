@@ -359,6 +359,7 @@ def load_scene(path, mesh_scale=None) -> Scene:
         said = ", ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
         raise SceneError(f"{where}: unknown top-level key(s) {said}; known: "
                          f"{', '.join(sorted(SCENE_KEYS | SETTINGS_SECTIONS))}")
+    registration_options(settings, where)  # the sections' keys and forms, before any work
     return Scene(path, bones, views, settings, passes)
 
 

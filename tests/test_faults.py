@@ -1,0 +1,420 @@
+"""Fault injection: hostile but realistic inputs, run as a user runs them, and what is left on disk.
+
+Each case runs the command line (``drrreg.cli.main`` in this process, or
+``python -m drrreg`` in a fresh one where a process boundary matters: memory
+use, a broken GL driver) and asserts exit status 2, one ``drrreg: error:`` line
+that names the file and key and says what to fix, and the file system
+afterwards: no output written, earlier outputs untouched, no temporary file.
+
+Covered here:
+
+- ``segment``: outputs checked before any work (a ``--mask`` whose folder is a
+  file, an unknown ``--mask`` or ``--overlay`` type naming the supported
+  ones), a uniform (all-black) ROI for every method, an earlier outline left
+  byte for byte, the mask written atomically and read back;
+- images refused from their header before decoding: a 500 KB PNG of
+  13000 x 13000 RGB, a sparse TIFF of 20000 x 20000, a TIFF stack past the
+  voxel limit (a 512^3 CT passes), with the peak memory of the process;
+- a mask drawn in an alpha channel: read from the alpha, with a warning;
+- corrupt STL files (random bytes, truncated binary, empty, cut ASCII);
+- search ranges written as ``[20, -20]``, ``{"min", "max"}`` or a string, in
+  scene and sequence files, named as written; an all-zero objective;
+- non-UTF-8 scene, sequence, manifest, outline, calibration and track CSV files;
+- a target of the wrong size (no Python call suggested), an EGL driver failure;
+- ``calibrate dlt`` of a poor fit (RMS, principal point outside the image) warns with the figures.
+
+Elsewhere: symbolic links, FIFOs, folders, read-only folders, unique temporary
+files and two writers (tests/test_io_files.py); string / negative seeds and
+restarts, a negative objective weight (``{"iou": -1}``), misspelt sections,
+deep-nested JSON (tests/test_cli.py); two ``track`` writers and duplicated
+rows (tests/test_track.py); killed batch / study runs and their workers
+(tests/test_batch.py, tests/test_study.py); property tests of scene and
+sequence values (tests/test_fuzz_scenes.py).
+"""
+
+import json
+import logging
+import os
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+import trimesh
+
+from drrreg.calibration import calibration_cage
+from drrreg.cli import main
+from drrreg.errors import InputError
+from drrreg.fluoroscope import PerspectiveFluoroscope, biplane, world_from_source_looking_at
+from drrreg.io.files import write_json
+from drrreg.io.images import MAX_IMAGE_PIXELS, read_image, read_mask, read_outline_csv
+from drrreg.io.scene import load_scene, scene_dict
+from drrreg.io.volumes import MAX_VOLUME_VOXELS, read_volume
+from drrreg.mesh import load_mesh
+from drrreg.pose import world_from_mesh
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def fails(args, capsys, *fragments, absent=()):
+    """Run the CLI: exit 2, one error line holding every fragment and none of `absent`; the message."""
+    capsys.readouterr()
+    assert main([str(a) for a in args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("drrreg: error: ") and "Traceback" not in err, err
+    for fragment in fragments:
+        assert str(fragment) in err, err
+    for fragment in absent:
+        assert fragment not in err, err
+    return err
+
+
+def leftovers(folder: Path) -> list:
+    """Temporary files a writer left in `folder`."""
+    return sorted(p.name for p in folder.rglob(".*.tmp"))
+
+
+def run_cli(*args, env=None):
+    """``python -m drrreg ARGS`` in a fresh process: (exit status, stderr, peak resident memory in MB)."""
+    probe = ("import resource, subprocess, sys; p = subprocess.run(sys.argv[1:], capture_output=True, text=True); "
+             "sys.stderr.write(p.stderr); "
+             "print(p.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)")
+    proc = subprocess.run([sys.executable, "-c", probe, sys.executable, "-m", "drrreg", *map(str, args)],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    status, peak_mb = proc.stdout.split()
+    return int(status), proc.stderr, float(peak_mb)
+
+
+# --- segment --------------------------------------------------------------------------------------------------------
+@pytest.fixture
+def ellipse(tmp_path):
+    v, u = np.mgrid[0:120, 0:160]
+    image = np.where((u - 80) ** 2 / 30 ** 2 + (v - 60) ** 2 / 20 ** 2 < 1, 60, 200).astype(np.uint8)
+    path = tmp_path / "img.png"
+    cv2.imwrite(str(path), image)
+    return path
+
+
+SEGMENT = ["--roi-box", "30", "20", "130", "100", "--method", "otsu"]
+
+
+def test_segment_mask_into_a_folder_that_is_a_file_fails_before_any_work(ellipse, tmp_path, capsys):
+    (tmp_path / "taken").write_text("a file, not a folder")
+    out = tmp_path / "outline.csv"
+    fails(["segment", ellipse, *SEGMENT, "--out", out, "--mask", tmp_path / "taken" / "mask.png"], capsys,
+          tmp_path / "taken" / "mask.png", "not a folder")
+    assert not out.exists() and (tmp_path / "taken").read_text() == "a file, not a folder"
+
+
+@pytest.mark.parametrize("option, name, fragments", [
+    ("--mask", "mask.xyz", ["mask.xyz", ".png, .tif, .tiff, .npy"]),
+    ("--mask", "mask.jpg", ["mask.jpg", ".png, .tif, .tiff, .npy"]),
+    ("--overlay", "overlay.xyz", ["--overlay", "overlay.xyz", ".png"]),
+])
+def test_segment_refuses_an_unknown_output_type_before_any_work(ellipse, tmp_path, capsys, option, name, fragments):
+    out = tmp_path / "outline.csv"
+    fails(["segment", ellipse, *SEGMENT, "--out", out, option, tmp_path / name], capsys, *fragments)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["img.png"]
+
+
+@pytest.mark.parametrize("method", ["chan_vese", "geodesic", "otsu"])
+def test_segment_of_a_uniform_roi_is_an_error_and_keeps_the_earlier_outline(ellipse, tmp_path, capsys, method):
+    out = tmp_path / "outline.csv"
+    assert main(["segment", str(ellipse), *SEGMENT, "--out", str(out)]) == 0
+    before = out.read_bytes()
+    black = tmp_path / "black.png"
+    cv2.imwrite(str(black), np.zeros((120, 160), np.uint8))
+    fails(["segment", black, "--roi-box", "30", "20", "130", "100", "--method", method, "--out", out,
+           "--mask", tmp_path / "mask.png"], capsys, "uniform", "ROI")
+    assert out.read_bytes() == before and not (tmp_path / "mask.png").exists() and not leftovers(tmp_path)
+
+
+@pytest.mark.parametrize("name", ["new/folder/mask.png", "mask.tif", "mask.npy"])
+def test_segment_writes_its_mask_atomically_in_each_type(ellipse, tmp_path, name):
+    out, mask_path = tmp_path / "outline.csv", tmp_path / name
+    assert main(["segment", str(ellipse), *SEGMENT, "--out", str(out), "--mask", str(mask_path)]) == 0
+    v, u = np.mgrid[0:120, 0:160]
+    inside = (u - 80) ** 2 / 30 ** 2 + (v - 60) ** 2 / 20 ** 2 < 1
+    mask = read_mask(mask_path)
+    assert mask.shape == inside.shape and np.mean(mask != inside) < 0.01
+    assert len(read_outline_csv(out)) > 50 and not leftovers(tmp_path)
+
+
+# --- image and volume sizes, from the header --------------------------------------------------------------------------
+def zeros_png(path: Path, width: int, height: int) -> Path:
+    """A valid black RGB PNG of any size, written in a fraction of a second (about 500 KB for 13000 x 13000).
+
+    The deflate stream repeats one fully flushed block of a MiB of zeros (each
+    such block stands alone); the checksum is that of the whole raw data.
+    """
+    raw = height * (1 + 3 * width)  # a filter byte per row, then RGB
+    block = bytes(1 << 20)
+    deflate = zlib.compressobj(9, zlib.DEFLATED, -15)
+    first = deflate.compress(block) + deflate.flush(zlib.Z_FULL_FLUSH)
+    repeated = deflate.compress(block) + deflate.flush(zlib.Z_FULL_FLUSH)
+    assert first == repeated
+    count, rest = divmod(raw, len(block))
+    tail = zlib.compressobj(9, zlib.DEFLATED, -15)
+    adler = 1
+    for _ in range(count):
+        adler = zlib.adler32(block, adler)
+    stream = b"\x78\xda" + first * count + tail.compress(bytes(rest)) + tail.flush() + struct.pack(
+        ">I", zlib.adler32(bytes(rest), adler))
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", stream) + chunk(b"IEND", b""))
+    return path
+
+
+def test_zeros_png_is_a_valid_image(tmp_path):
+    image = read_image(zeros_png(tmp_path / "small.png", 3000, 7))
+    assert image.shape == (7, 3000) and not image.any()
+
+
+def test_a_small_png_of_a_huge_image_is_refused_from_its_header(tmp_path):
+    big = zeros_png(tmp_path / "big.png", 13000, 13000)
+    assert big.stat().st_size < 600_000
+    status, err, peak_mb = run_cli("segment", big, "--roi-box", "0", "0", "100", "100", "--out", tmp_path / "o.csv")
+    assert status == 2 and err.startswith("drrreg: error: "), err
+    for fragment in (big, "13000x13000 px", str(MAX_IMAGE_PIXELS), "downsample"):
+        assert str(fragment) in err, err
+    assert "unknown error" not in err and "DecompressionBomb" not in err
+    assert peak_mb < 450, f"{peak_mb:.0f} MB: the pixels were decoded (13000^2 RGB is 507 MB)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.png"]
+
+
+def test_a_huge_tiff_is_refused_from_its_header(tmp_path):
+    big = tmp_path / "big.tif"
+    tifffile.imwrite(big, shape=(20000, 20000), dtype=np.uint8)  # sparse: a few KB on disk
+    status, err, peak_mb = run_cli("segment", big, "--roi-box", "0", "0", "100", "100", "--out", tmp_path / "o.csv")
+    assert status == 2 and str(big) in err and "20000x20000 px" in err, err
+    assert peak_mb < 350, f"{peak_mb:.0f} MB: the pixels were decoded (20000^2 is 400 MB)"
+
+
+def test_volume_stacks_have_a_slice_and_a_voxel_limit(tmp_path):
+    wide = tmp_path / "wide.tif"
+    tifffile.imwrite(wide, shape=(2, 20000, 20000), dtype=np.uint8, photometric="minisblack")
+    with pytest.raises(InputError, match=r"wide.tif.*slice 0.*20000x20000 px"):
+        read_volume(wide, voxel_size_mm=(1, 1, 1))
+    deep = tmp_path / "deep.tif"
+    tifffile.imwrite(deep, shape=(1025, 1024, 1024), dtype=np.uint8, photometric="minisblack")
+    with pytest.raises(InputError, match=rf"deep.tif.*1025 x 1024 x 1024 voxels.*at most {MAX_VOLUME_VOXELS}"):
+        read_volume(deep, voxel_size_mm=(1, 1, 1))
+    assert 512 ** 3 <= MAX_VOLUME_VOXELS  # a 512^3 CT passes
+
+
+# --- masks in an alpha channel ---------------------------------------------------------------------------------------
+def test_a_mask_in_the_alpha_channel_is_read_from_it_with_a_warning(tmp_path, caplog):
+    inside = np.zeros((40, 50), bool)
+    inside[10:30, 15:35] = True
+    rgba = np.zeros((40, 50, 4), np.uint8)
+    rgba[..., :3] = 255  # white everywhere: the picture is the transparency
+    rgba[..., 3] = inside * 255
+    path = tmp_path / "mask.png"
+    cv2.imwrite(str(path), rgba)
+    with caplog.at_level(logging.WARNING, logger="drrreg"):
+        mask = read_mask(path)
+    np.testing.assert_array_equal(mask, inside)
+    assert "alpha" in caplog.text and str(path) in caplog.text
+
+    rgba[..., :3] = np.where(inside, 60, 200)[..., None].astype(np.uint8)  # colours and alpha both vary
+    rgba[..., 3] = 128 + 127 * inside[::-1]
+    cv2.imwrite(str(path), rgba)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="drrreg"):
+        image = read_image(path)
+    np.testing.assert_allclose(image, np.where(inside, 60, 200), atol=0.5)  # luminance of grey: the grey
+    assert "ignored" in caplog.text
+
+
+# --- corrupt STL files -----------------------------------------------------------------------------------------------
+def stl_variants(folder: Path) -> dict:
+    good = trimesh.creation.icosphere(1, radius=30.0).export(file_type="stl")
+    text = trimesh.creation.icosphere(1, radius=30.0).export(file_type="stl_ascii").encode()
+    files = {"random": np.random.default_rng(0).bytes(5000), "truncated": good[:len(good) // 2], "empty": b"",
+             "cut_ascii": text[:len(text) // 2], "short": good[:40]}
+    for name, data in files.items():
+        (folder / f"{name}.stl").write_bytes(data)
+    return {name: folder / f"{name}.stl" for name in files}
+
+
+def test_corrupt_stl_files_are_named_as_not_valid_stl(tmp_path, capsys):
+    for name, path in stl_variants(tmp_path).items():
+        with pytest.raises(InputError, match="not a valid STL file") as info:
+            load_mesh(path)
+        assert str(path) in str(info.value) and "charset" not in str(info.value), name
+    scene = write_json(tmp_path / "scene.json", scene_dict("random.stl", biplane(1000, 700, 2.0, (64, 64)), np.eye(4)))
+    fails(["render", scene, "--out", tmp_path / "r"], capsys, scene, "random.stl", "not a valid STL file",
+          absent=["charset_normalizer"])
+    assert not (tmp_path / "r").exists()
+
+
+def test_intact_stl_files_still_load(tmp_path):
+    sphere = trimesh.creation.icosphere(1, radius=30.0)
+    for kind in ("stl", "stl_ascii"):
+        path = tmp_path / f"{kind}.stl"
+        sphere.export(path, file_type=kind)
+        assert len(load_mesh(path).faces) == len(sphere.faces)
+
+
+# --- search ranges, objective weights ---------------------------------------------------------------------------------
+@pytest.fixture
+def ball_scene(tmp_path):
+    trimesh.creation.icosphere(2, radius=30.0).export(tmp_path / "ball.stl")
+    (tmp_path / "a_mask.png").write_bytes(b"")
+    return scene_dict("ball.stl", biplane(1000, 700, 2.0, (64, 64)), world_from_mesh([5, -10, 20], [1, 2, 3]),
+                      {"A": {"mask": "a_mask.png"}}, search={"rotation_deg": 10, "translation_mm": 10})
+
+
+@pytest.mark.parametrize("key, value, fragments", [
+    ("rotation_deg", [20, -20], ["search.rotation_deg", "half-width in deg", "[20, -20]"]),
+    ("rotation_deg", {"min": -20, "max": 20}, ["search.rotation_deg", "not a min / max object"]),
+    ("translation_mm", "20", ["search.translation_mm", "half-width in mm", "not a string"]),
+    ("translation_mm", [5, 5], ["search.translation_mm", "or three (one per axis)"]),
+    ("rotation_deg", 0, ["search.rotation_deg", "one positive number"]),
+])
+def test_search_ranges_are_named_as_written(ball_scene, tmp_path, capsys, key, value, fragments):
+    ball_scene["search"][key] = value
+    scene = write_json(tmp_path / "scene.json", ball_scene)
+    out = tmp_path / "result.json"
+    fails(["register", scene, "--out", out, "--quiet"], capsys, scene, *fragments,
+          absent=["rotation_range_deg", "translation_range_mm", "broadcast", "float()"])
+    assert not out.exists()
+
+
+def test_an_objective_of_zero_weights_is_refused(ball_scene, tmp_path, capsys):
+    ball_scene["objective"] = {"distance": 0, "iou": 0.0}
+    scene = write_json(tmp_path / "scene.json", ball_scene)
+    fails(["register", scene, "--out", tmp_path / "r.json", "--quiet"], capsys, scene, "objective",
+          "every weight is 0")
+
+
+@pytest.fixture
+def ball_sequence(tmp_path):
+    trimesh.creation.icosphere(2, radius=30.0).export(tmp_path / "ball.stl")
+    views = biplane(1000, 700, 2.0, (64, 64))
+    for name in views:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "m_0.png").write_bytes(b"")
+    return {"bones": [{"name": "ball", "mesh": "ball.stl",
+                       "initial_pose": {"world_from_mesh": np.eye(4).tolist()}}],
+            "views": [{"name": n, "fluoroscope": f.to_dict(), "frames": f"{n}/m_*.png"} for n, f in views.items()]}
+
+
+@pytest.mark.parametrize("section, key, value, fragments", [
+    ("tracking", "rotation_deg", [5, -5], ["tracking.rotation_deg", "half-width in deg", "one positive number"]),
+    ("tracking", "translation_mm", {"min": -5, "max": 5}, ["tracking.translation_mm", "min / max"]),
+    ("tracking", "max_evals", 10 ** 400, ["tracking.max_evals", "whole number"]),
+    ("search", "rotation_deg", [20, -20], ["search.rotation_deg", "half-width"]),
+])
+def test_sequence_ranges_are_named_as_written(ball_sequence, tmp_path, capsys, section, key, value, fragments):
+    ball_sequence[section] = {key: value}
+    sequence = write_json(tmp_path / "sequence.json", ball_sequence)
+    out = tmp_path / "poses.csv"
+    fails(["track", sequence, "--out", out, "--quiet"], capsys, sequence, *fragments,
+          absent=["rotation_range_deg", "translation_range_mm"])
+    assert not out.exists()
+
+
+# --- files that are not UTF-8 ----------------------------------------------------------------------------------------
+LATIN1 = "Gelenkfl\xe4che".encode("latin-1")  # a name saved by an editor in Latin-1
+
+
+def test_non_utf8_text_files_are_named(ball_scene, ball_sequence, tmp_path, capsys):
+    scene = tmp_path / "scene.json"
+    scene.write_bytes(json.dumps({**ball_scene, "notes": ["@"]}).encode().replace(b"@", LATIN1))
+    fails(["register", scene, "--out", tmp_path / "r.json"], capsys, scene, "scene file is not UTF-8 text",
+          "byte 0xe4", "save it as UTF-8")
+    sequence = tmp_path / "sequence.json"
+    sequence.write_bytes(json.dumps({**ball_sequence, "polarity": "@"}).encode().replace(b"@", LATIN1))
+    fails(["track", sequence, "--out", tmp_path / "p.csv"], capsys, sequence, "sequence file is not UTF-8 text")
+    manifest = tmp_path / "manifest.json"
+    manifest.write_bytes(b'["' + LATIN1 + b'.json"]')
+    fails(["batch", manifest, "--out", tmp_path / "batch"], capsys, manifest, "manifest is not UTF-8 text")
+    points = tmp_path / "points.csv"
+    points.write_bytes(b"X,Y,Z,u,v\n1,2,3,4,5 # " + LATIN1 + b"\n")
+    fails(["calibrate", "dlt", points, "--image-size", "64", "64", "--out", tmp_path / "f.json"], capsys, points,
+          "calibration points CSV is not UTF-8 text")
+    poses = tmp_path / "poses.csv"
+    poses.write_bytes(b"frame,bone," + LATIN1 + b"\n")
+    fails(["export-tra", poses, "--out", tmp_path / "p.tra"], capsys, poses, "track CSV is not UTF-8 text")
+    outline = tmp_path / "outline.csv"
+    outline.write_bytes(b"x,y\n1,2\n3,4\n5,6 " + LATIN1 + b"\n")
+    with pytest.raises(InputError, match="outline.csv: the outline CSV is not UTF-8 text"):
+        read_outline_csv(outline)
+    assert not any((tmp_path / name).exists() for name in ("r.json", "p.csv", "batch", "f.json", "p.tra"))
+
+
+# --- sizes and GL -----------------------------------------------------------------------------------------------------
+def test_a_target_of_the_wrong_size_says_what_to_fix_in_the_file(ball_scene, tmp_path):
+    cv2.imwrite(str(tmp_path / "a_mask.png"), np.zeros((48, 64), np.uint8))
+    scene = load_scene(write_json(tmp_path / "scene.json", ball_scene))
+    from drrreg.io.images import read_view_targets
+
+    with pytest.raises(InputError) as info:
+        read_view_targets(scene.views["A"])
+    message = str(info.value)
+    assert "a_mask.png is 64x48 px" in message and "image_size_px is [64, 64]" in message
+    assert "downsampled(" not in message and "target." not in message  # no Python call to make
+
+
+def test_an_egl_driver_failure_says_which_platform_failed_and_what_to_try(tmp_path):
+    pytest.importorskip("OpenGL.EGL")
+    code = (
+        "import sys\n"
+        "from OpenGL.EGL import EGLError\n"
+        "import pyrender.platforms.egl as egl\n"
+        "def fail(self):\n"
+        "    raise EGLError(0x3001, None, 'eglInitialize')\n"
+        "egl.EGLPlatform.init_context = fail\n"
+        "from drrreg.cli import main\n"
+        f"sys.exit(main(['demo', '--size', '64', '--out', {str(tmp_path / 'demo')!r}, '--platform', 'egl', "
+        "'--quiet']))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300,
+                          env={**os.environ, "PYOPENGL_PLATFORM": "egl"})
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith("drrreg: error: the EGL platform failed") and "Traceback" not in proc.stderr
+    assert "EGL_NOT_INITIALIZED" in proc.stderr and "PYOPENGL_PLATFORM=osmesa" in proc.stderr
+    assert "scripts/setup.sh" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "demo").exists()
+
+
+# --- calibration -----------------------------------------------------------------------------------------------------
+def test_a_poor_dlt_fit_is_written_with_a_warning_giving_the_figures(tmp_path, capsys):
+    pose = world_from_source_looking_at([30.0, -750.0, 40.0], [0.0, 0.0, 0.0], up=(0.1, 0.0, 1.0))
+    truth = PerspectiveFluoroscope(1100.0, 0.35, (1024, 1024), (521.3, 497.8), pose)
+    cage = calibration_cage(40, 150.0, "two-plane")
+    uv = truth.project(cage) + np.random.default_rng(1).normal(0, 8.0, (len(cage), 2))  # markers mislocated
+    points = tmp_path / "points.csv"
+    points.write_text("X,Y,Z,u,v\n" + "".join(f"{x},{y},{z},{u},{v}\n" for (x, y, z), (u, v) in zip(cage, uv)))
+    out = tmp_path / "fluoroscope.json"
+    capsys.readouterr()
+    assert main(["calibrate", "dlt", str(points), "--image-size", "1024", "1024", "--pixel-spacing", "0.35",
+                 "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    rms = json.loads(out.read_text())["calibration"]["rms_reprojection_px"]
+    assert rms > 5 and f"drrreg: warning: suspect fit: reprojection RMS {rms:.3g} px" in err, err
+    assert "principal point" not in err  # it lies inside the image
+
+    # A camera aimed beside the cage, its image cropped to the markers: the principal point lies outside.
+    beside = PerspectiveFluoroscope(1100.0, 0.35, (1024, 1024), (521.3, 497.8),
+                                    world_from_source_looking_at([30.0, -750.0, 40.0], [150.0, 0.0, 0.0]))
+    exact = beside.project(cage)
+    cropped = exact - exact.min(axis=0) + 1.0
+    size = (int(cropped[:, 0].max()) + 2, int(cropped[:, 1].max()) + 2)
+    points.write_text("X,Y,Z,u,v\n" + "".join(f"{x},{y},{z},{u},{v}\n" for (x, y, z), (u, v) in zip(cage, cropped)))
+    assert main(["calibrate", "dlt", str(points), "--image-size", str(size[0]), str(size[1]), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    principal = json.loads(out.read_text())["calibration"]["principal_point_px"]
+    assert not (0 <= principal[0] < size[0] and 0 <= principal[1] < size[1])
+    assert (f"suspect fit: the principal point ({principal[0]:.1f}, {principal[1]:.1f}) px lies outside the "
+            f"{size[0]}x{size[1]} px image") in err, err
+    assert "reprojection RMS" not in err
