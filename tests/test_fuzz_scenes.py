@@ -4,8 +4,11 @@ Hypothesis writes broken JSON text, and valid files with one value replaced
 (wrong types and shapes, NaN, infinities, huge and zero numbers, missing
 paths) or deleted.  Loading must either succeed or raise a `DrrregError`
 (`InputError`) naming the file: never another exception, never a hang (each
-example has a deadline).  A scene value holding a NaN, an infinity or a number
-beyond float range is never accepted, and its refusal names the key at fault.
+example has a deadline).  A scene or sequence value holding a NaN, an infinity
+or a number beyond float range is never accepted, and its refusal names the key
+at fault.  Each "tracking" key of a sequence file, given huge integers, NaN,
+strings, lists or min / max objects, is accepted only in its documented range
+(and then read unchanged), and refused naming ``tracking.KEY`` otherwise.
 """
 
 import json
@@ -173,5 +176,53 @@ def test_scene_refuses_non_finite_values_by_key(files, path, value):
 def test_sequence_with_one_bad_value(files, path, value):
     folder, _, sequence = files
     file = mutated_file(sequence, path, value, folder / "mutated_sequence.json")
-    if file is not None:
-        expect_clean_failure(load_sequence, file)
+    if file is None:
+        return
+    loaded, error = expect_clean_failure(load_sequence, file)
+    if value is not DELETE and non_finite(value):
+        assert loaded is None, f"{path} = {value!r} accepted"
+        key = [k for k in path if isinstance(k, str)][-1]
+        assert key in str(error), f"{path} = {value!r}: the error does not name {key!r}: {error}"
+
+
+#: Each tracking key and whether an accepted value is in range (an independent statement of the documented forms).
+TRACKING_RANGES = {
+    "rotation_deg": lambda v: is_number(v) and 0 < v < math.inf,
+    "translation_mm": lambda v: is_number(v) and 0 < v < math.inf,
+    "downsample": lambda v: is_whole(v) and 1 <= v <= 4,  # the 64 px views keep at least 16 px
+    "max_evals": lambda v: is_whole(v) and 1 <= v < 2 ** 31,
+    "xtol_deg": lambda v: is_number(v) and 0 < v < math.inf,
+    "xtol_mm": lambda v: is_number(v) and 0 < v < math.inf,
+    "fallback_threshold": lambda v: v is None or is_number(v) and 0 < v < math.inf,
+    "mask_others": lambda v: isinstance(v, bool),
+    "mask_margin_px": lambda v: is_whole(v) and 0 <= v < 2 ** 31,
+}
+TRACKING_FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+TRACKING_VALUES = (st.none() | st.booleans() | st.integers(-10, 10) | st.integers(2 ** 31 - 2, 2 ** 31 + 2)
+                   | st.sampled_from([10 ** 400, -10 ** 400, 1e308, float("nan"), float("inf"), "5", "", [5], [5, -5],
+                                      {"min": -5, "max": 5}, 0.5, 1e-9])
+                   | st.floats(allow_nan=True) | st.text(max_size=4))
+
+
+def is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) <= 1.7e308
+
+
+def is_whole(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+@TRACKING_FUZZ
+@given(key=st.sampled_from(sorted(TRACKING_RANGES)), value=TRACKING_VALUES)
+def test_tracking_keys_refuse_by_name_and_accept_only_what_is_in_range(files, key, value):
+    folder, _, sequence = files
+    file = mutated_file(sequence, ("tracking", key), value, folder / "tracking_sequence.json")
+    loaded, error = expect_clean_failure(load_sequence, file)
+    in_range = TRACKING_RANGES[key](value)
+    if loaded is not None:
+        assert in_range, f"tracking.{key} = {value!r} accepted"
+        field = {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm"}.get(key, key)
+        assert getattr(loaded.tracking, field) == value
+    else:
+        assert f"tracking.{key}" in str(error) or f"tracking: {key}" in str(error), error
+        assert not in_range, f"tracking.{key} = {value!r} refused: {error}"
