@@ -125,8 +125,9 @@ def test_bad_registration_settings_write_nothing(case, tmp_path, capsys, change,
 
 def test_target_of_the_wrong_size(case, tmp_path, capsys, gl_platform):
     cv2.imwrite(str(case.parent / "A_mask.png"), np.zeros((100, 90), np.uint8))
-    _fails(["register", str(case), "--out", str(tmp_path / "r.json"), "--quiet", "--platform", gl_platform],
-           capsys, "view 'A'", "320")
+    err = _fails(["register", str(case), "--out", str(tmp_path / "r.json"), "--quiet", "--platform", gl_platform],
+                 capsys, "view 'A'", "mask", "A_mask.png is 90x100 px", "image_size_px is [320, 320]")
+    assert "downsampled(" not in err  # the CLI's user is told what to fix in the files, not a Python call
 
 
 def test_missing_and_broken_files(tmp_path, capsys, gl_platform):

@@ -179,6 +179,7 @@ def test_zeros_png_is_a_valid_image(tmp_path):
     assert image.shape == (7, 3000) and not image.any()
 
 
+@pytest.mark.slow  # a fresh process
 def test_a_small_png_of_a_huge_image_is_refused_from_its_header(tmp_path):
     big = zeros_png(tmp_path / "big.png", 13000, 13000)
     assert big.stat().st_size < 600_000
@@ -191,6 +192,7 @@ def test_a_small_png_of_a_huge_image_is_refused_from_its_header(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["big.png"]
 
 
+@pytest.mark.slow  # a fresh process
 def test_a_huge_tiff_is_refused_from_its_header(tmp_path):
     big = tmp_path / "big.tif"
     tifffile.imwrite(big, shape=(20000, 20000), dtype=np.uint8)  # sparse: a few KB on disk
@@ -366,6 +368,7 @@ def test_a_target_of_the_wrong_size_says_what_to_fix_in_the_file(ball_scene, tmp
     assert "downsampled(" not in message and "target." not in message  # no Python call to make
 
 
+@pytest.mark.slow  # a fresh process
 def test_an_egl_driver_failure_says_which_platform_failed_and_what_to_try(tmp_path):
     pytest.importorskip("OpenGL.EGL")
     code = (
