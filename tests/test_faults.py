@@ -192,6 +192,20 @@ def test_a_small_png_of_a_huge_image_is_refused_from_its_header(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["big.png"]
 
 
+def test_an_image_beyond_pillows_own_limit_is_refused_in_drrregs_words(tmp_path):
+    big = zeros_png(tmp_path / "big.png", 20000, 20000)  # 400 M pixels: Pillow's bomb guard fires on opening
+    for name in ("big.png", "big_as.tif.png"):  # and a file named .png whose header is not a PNG's
+        path = tmp_path / name
+        if name != "big.png":
+            tifffile.imwrite(path, shape=(20000, 20000), dtype=np.uint8)
+        with pytest.raises(InputError) as info:
+            read_image(path)
+        message = str(info.value)
+        assert message.startswith(f"{path}: ") and ("20000x20000 px" in message or "400000000 pixels" in message)
+        assert str(MAX_IMAGE_PIXELS) in message and "unknown error" not in message, message
+    assert big.stat().st_size < 2_000_000
+
+
 @pytest.mark.slow  # a fresh process
 def test_a_huge_tiff_is_refused_from_its_header(tmp_path):
     big = tmp_path / "big.tif"

@@ -28,7 +28,7 @@ import io
 import logging
 import math
 import os
-import struct
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -73,13 +73,18 @@ def check_image_size(width: int, height: int, where) -> None:
                          "side); downsample or crop it first")
 
 
-def _png_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR chunk, None if the file does not start as a PNG."""
-    with open(path, "rb") as fh:
-        head = fh.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return struct.unpack(">II", head[16:24])
+def _pillow_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the header of a file Pillow reads (``Image.open`` decodes no pixel)."""
+    from PIL import Image
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own, lower limit follows
+        try:
+            with Image.open(path) as image:
+                return image.size
+        except Image.DecompressionBombError as exc:  # beyond twice Pillow's limit, which is beyond ours
+            raise InputError(f"{path}: the image is larger than drrreg reads ({exc}); at most {MAX_IMAGE_PIXELS} "
+                             f"pixels and {MAX_IMAGE_SIZE_PX} px a side: downsample or crop it first") from None
 
 
 def _existing(path) -> Path:
@@ -242,9 +247,7 @@ def _decode(p: Path, suffix: str) -> np.ndarray:
             return page.asarray()
     import imageio.v3 as iio
 
-    size = _png_size(p)
-    if size is not None:
-        check_image_size(*size, p)
+    check_image_size(*_pillow_size(p), p)
     return np.asarray(iio.imread(p, plugin="pillow"))
 
 
