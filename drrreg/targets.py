@@ -433,8 +433,7 @@ def _check_shape(arr, size, name) -> None:
         hint = " (it looks transposed: arrays are indexed [row, column] = [v, u])" if arr.shape == (w, h) else ""
         raise ValueError(
             f"{name} has shape {arr.shape} (height, width) but image_size_px is ({w}, {h}) (width, height), "
-            f"so shape ({h}, {w}) is expected{hint}; fix image_size_px or the image, or use "
-            f"target.downsampled(factor) for a coarser pyramid level")
+            f"so shape ({h}, {w}) is expected{hint}; fix image_size_px or the image")
 
 
 def _touched_sides(cov) -> set:
