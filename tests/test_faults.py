@@ -18,7 +18,7 @@ Covered here:
 - a mask drawn in an alpha channel: read from the alpha, with a warning;
 - corrupt STL files (random bytes, truncated binary, empty, cut ASCII);
 - search ranges written as ``[20, -20]``, ``{"min", "max"}`` or a string, in
-  scene and sequence files, named as written; an all-zero objective;
+  scene and sequence files, and optimizer keys, named as written; an all-zero objective;
 - non-UTF-8 scene, sequence, manifest, outline, calibration and track CSV files;
 - a target of the wrong size (no Python call suggested), an EGL driver failure;
 - ``calibrate dlt`` of a poor fit (RMS, principal point outside the image) warns with the figures.
@@ -304,6 +304,19 @@ def test_search_ranges_are_named_as_written(ball_scene, tmp_path, capsys, key, v
     fails(["register", scene, "--out", out, "--quiet"], capsys, scene, *fragments,
           absent=["rotation_range_deg", "translation_range_mm", "broadcast", "float()"])
     assert not out.exists()
+
+
+@pytest.mark.parametrize("key, value, fragment", [
+    ("max_evals", -1, "optimizer.max_evals: the global search's evaluation budget"),
+    ("max_evals", 10 ** 30, "optimizer.max_evals"),
+    ("time_limit_s", "60", "optimizer.time_limit_s: must be a positive number of seconds"),
+    ("global", 3, "optimizer.global: must be an nlopt algorithm name"),
+])
+def test_optimizer_keys_are_named_as_written(ball_scene, tmp_path, capsys, key, value, fragment):
+    ball_scene["optimizer"] = {key: value}
+    scene = write_json(tmp_path / "scene.json", ball_scene)
+    fails(["register", scene, "--out", tmp_path / "r.json", "--quiet"], capsys, scene, fragment,
+          absent=["global_max_evals", "max_seconds", "global_algorithm"])
 
 
 def test_an_objective_of_zero_weights_is_refused(ball_scene, tmp_path, capsys):

@@ -487,6 +487,22 @@ def search_half_width(value, where: str, unit: str, around: str, per_axis: bool 
     return value
 
 
+def _check_renamed_optimizer_keys(optimizer: dict, where: str) -> None:
+    """The optimizer keys whose settings fields have other names, checked here so that errors use the file's names."""
+    evals = optimizer.get("max_evals", 1)
+    if isinstance(evals, bool) or not isinstance(evals, int) or not 1 <= evals < 2 ** 32:
+        raise SceneError(f"{where}.max_evals: the global search's evaluation budget must be a whole number of at "
+                         f"least 1 (below 2^32), got {evals!r}")
+    limit = optimizer.get("time_limit_s")
+    if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool)
+                                  and all_finite(limit) and limit > 0):
+        raise SceneError(f"{where}.time_limit_s: must be a positive number of seconds or null, got {limit!r}")
+    for key in ("global", "local"):
+        if not isinstance(optimizer.get(key, ""), (str, type(None))):
+            raise SceneError(f"{where}.{key}: must be an nlopt algorithm name (e.g. "
+                             f"{'GN_CRS2_LM' if key == 'global' else 'LN_BOBYQA'}) or null, got {optimizer[key]!r}")
+
+
 def registration_options(settings: dict, where: str = "scene") -> dict:
     """`drrreg.registration.RegistrationSettings` keyword arguments of the "search", "objective", "optimizer" sections.
 
@@ -529,6 +545,7 @@ def registration_options(settings: dict, where: str = "scene") -> dict:
     for key, unit in (("rotation_deg", "deg"), ("translation_mm", "mm")):
         if key in search:
             search_half_width(search[key], f"{where}: search.{key}", unit, "the initial pose")
+    _check_renamed_optimizer_keys(settings.get("optimizer") or {}, f"{where}: optimizer")
     for section in SETTINGS_KEYS:
         for key, value in (settings.get(section) or {}).items():
             if not all_finite(value):
