@@ -11,11 +11,35 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MAX_IMAGE_SIZE_PX", "all_finite", "finite", "positive", "finite_pair", "finite_vector", "positive_pair", "image_size_px",
+__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIZE_PX", "all_finite", "check_image_size", "finite", "positive", "finite_pair", "finite_vector", "positive_pair", "image_size_px",
            "downsampling_factor", "unit_vector"]
 
 #: Largest image side, px, a fluoroscope or image may have (far beyond any detector).
 MAX_IMAGE_SIZE_PX = 16384
+#: Most pixels of an image drrreg reads (8192 x 8192; a detector has at most about 4096 x 4096).
+MAX_IMAGE_PIXELS = 8192 * 8192
+
+
+def check_image_size(width: int, height: int, where) -> None:
+    """Refuse an image of more than `MAX_IMAGE_PIXELS` pixels or `MAX_IMAGE_SIZE_PX` a side.
+
+    `where` (the file) starts the message.  Called with the size in a file's
+    header, before its pixels are decoded.
+
+    Examples
+    --------
+    >>> check_image_size(1024, 1024, "a.png")
+    >>> check_image_size(13000, 13000, "big.png")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: big.png: the image is 13000x13000 px (169000000 pixels), more than drrreg reads \
+(at most 67108864 pixels, e.g. 8192x8192, and 16384 px a side); downsample or crop it first
+    """
+    width, height = int(width), int(height)
+    if width * height > MAX_IMAGE_PIXELS or max(width, height) > MAX_IMAGE_SIZE_PX:
+        raise InputError(f"{where}: the image is {width}x{height} px ({width * height} pixels), more than drrreg "
+                         f"reads (at most {MAX_IMAGE_PIXELS} pixels, e.g. 8192x8192, and {MAX_IMAGE_SIZE_PX} px a "
+                         "side); downsample or crop it first")
 
 
 def all_finite(value) -> bool:

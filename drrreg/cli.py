@@ -126,6 +126,20 @@ def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path)
     return written
 
 
+def _whole(least: int):
+    """An argparse type: a whole number from `least` to 2^32 - 1."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not least <= value < 2 ** 32:
+            raise argparse.ArgumentTypeError(f"must be a whole number of at least {least} (below 2^32), got {text!r}")
+        return value
+
+    return parse
+
+
 def _scale(text):
     """A --mesh-scale value: a unit name or a number."""
     if text is None or text in ("m", "cm", "mm"):
@@ -484,8 +498,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene file (JSON or YAML) with views, targets and the initial pose")
     p.add_argument("--out", required=True, help="result JSON file (written atomically)")
     p.add_argument("--overlay", metavar="DIR", help="write overlay pictures into DIR")
-    p.add_argument("--seed", type=int, help="random seed (overrides the scene's optimizer.seed)")
-    p.add_argument("--max-evals", type=int, help="global-stage evaluation budget (overrides optimizer.max_evals)")
+    p.add_argument("--seed", type=_whole(0), help="random seed (overrides the scene's optimizer.seed)")
+    p.add_argument("--max-evals", type=_whole(1), help="global-stage evaluation budget (overrides optimizer.max_evals)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     scale_option(p)

@@ -48,11 +48,12 @@ import tifffile
 import trimesh
 
 from drrreg.calibration import calibration_cage
+from drrreg.checks import MAX_IMAGE_PIXELS
 from drrreg.cli import main
 from drrreg.errors import InputError
 from drrreg.fluoroscope import PerspectiveFluoroscope, biplane, world_from_source_looking_at
 from drrreg.io.files import write_json
-from drrreg.io.images import MAX_IMAGE_PIXELS, read_image, read_mask, read_outline_csv
+from drrreg.io.images import read_image, read_mask, read_outline_csv
 from drrreg.io.scene import load_scene, scene_dict
 from drrreg.io.volumes import MAX_VOLUME_VOXELS, read_volume
 from drrreg.mesh import load_mesh
@@ -448,3 +449,14 @@ def test_a_poor_dlt_fit_is_written_with_a_warning_giving_the_figures(tmp_path, c
     assert (f"suspect fit: the principal point ({principal[0]:.1f}, {principal[1]:.1f}) px lies outside the "
             f"{size[0]}x{size[1]} px image") in err, err
     assert "reprojection RMS" not in err
+
+
+@pytest.mark.parametrize("option, value", [("--max-evals", "0"), ("--seed", "-1"), ("--seed", "x"),
+                                           ("--max-evals", str(2 ** 40))])
+def test_register_overrides_are_checked_under_their_option_names(ball_scene, tmp_path, capsys, option, value):
+    scene = write_json(tmp_path / "scene.json", ball_scene)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["register", str(scene), "--out", str(tmp_path / "r.json"), option, value])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and f"argument {option}: must be a whole number" in err, err
+    assert "global_max_evals" not in err and not (tmp_path / "r.json").exists()

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import check_image_size
 from ..errors import InputError
 from ..fluoroscope import PerspectiveFluoroscope, world_from_source_looking_at
 
@@ -178,6 +179,7 @@ def read_dicom_fluoroscopy(path, frame: int = 0) -> DicomFluoroscopy:
                          f"{'s' if geometry.frames > 1 else ''}: 0 to {geometry.frames - 1})")
     if "PixelData" not in ds and "FloatPixelData" not in ds and "DoubleFloatPixelData" not in ds:
         raise InputError(f"{where}: the file has no pixel data (a header-only file: use read_dicom_geometry)")
+    check_image_size(ds.get("Columns") or 0, ds.get("Rows") or 0, where)  # from the header, before decoding
     try:
         pixels = ds.pixel_array
     except Exception as exc:  # a missing decoder, a corrupt stream: say which transfer syntax

@@ -11,7 +11,7 @@ as the keyword argument of `drrreg.objectives.make_target` it gives, and
 `read_view_targets` reads a scene view's target and region of interest.
 
 Sizes are checked from the file's header before its pixels are decoded
-(`MAX_IMAGE_PIXELS`, `drrreg.checks.MAX_IMAGE_SIZE_PX` a side), so a small
+(`drrreg.checks.check_image_size`), so a small
 file of a huge image is refused without filling the memory.
 
 A transparent PNG (grey + alpha, RGBA) whose colour channels are constant
@@ -33,13 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import MAX_IMAGE_SIZE_PX
+from ..checks import MAX_IMAGE_PIXELS, MAX_IMAGE_SIZE_PX, check_image_size
 from ..errors import InputError
 from .dicom import read_dicom_fluoroscopy
 from .files import check_writable, read_text, write_atomic
 
-__all__ = ["IMAGE_SUFFIXES", "MASK_SUFFIXES", "MAX_IMAGE_PIXELS", "TARGET_KINDS", "check_image_size",
-           "check_mask_path", "read_image", "read_mask", "read_outline_csv", "read_soft_mask", "read_target_file",
+__all__ = ["IMAGE_SUFFIXES", "MASK_SUFFIXES", "TARGET_KINDS", "check_mask_path", "read_image", "read_mask", "read_outline_csv", "read_soft_mask", "read_target_file",
            "read_view_targets", "write_mask", "write_outline_csv"]
 
 logger = logging.getLogger(__name__)
@@ -48,31 +47,6 @@ logger = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".dcm")
 #: Mask file types `write_mask` writes (lossless, read back by `read_mask`).
 MASK_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
-#: Most pixels of an image `read_image` decodes (8192 x 8192; a detector has at most about 4096 x 4096).
-MAX_IMAGE_PIXELS = 8192 * 8192
-
-
-def check_image_size(width: int, height: int, where) -> None:
-    """Refuse an image of more than `MAX_IMAGE_PIXELS` pixels or `drrreg.checks.MAX_IMAGE_SIZE_PX` a side.
-
-    `where` (the file) starts the message.  Called with the size in a file's
-    header, before its pixels are decoded.
-
-    Examples
-    --------
-    >>> check_image_size(1024, 1024, "a.png")
-    >>> check_image_size(13000, 13000, "big.png")
-    Traceback (most recent call last):
-    ...
-    drrreg.errors.InputError: big.png: the image is 13000x13000 px (169000000 pixels), more than drrreg reads (at most 67108864 pixels, e.g. 8192x8192, and 16384 px a side); downsample or crop it first
-    """
-    width, height = int(width), int(height)
-    if width * height > MAX_IMAGE_PIXELS or max(width, height) > MAX_IMAGE_SIZE_PX:
-        raise InputError(f"{where}: the image is {width}x{height} px ({width * height} pixels), more than drrreg "
-                         f"reads (at most {MAX_IMAGE_PIXELS} pixels, e.g. 8192x8192, and {MAX_IMAGE_SIZE_PX} px a "
-                         "side); downsample or crop it first")
-
-
 def _pillow_size(path: Path) -> tuple[int, int]:
     """(width, height) from the header of a file Pillow reads (``Image.open`` decodes no pixel)."""
     from PIL import Image
@@ -188,7 +162,7 @@ def read_image(path) -> np.ndarray:
         If the file does not exist.
     InputError
         For an unsupported suffix, an unreadable file, an image larger than
-        `check_image_size` allows (checked from the header), or an array that
+        `drrreg.checks.check_image_size` allows (checked from the header), or an array that
         is not a 2-D grey or colour image (e.g. a multi-page TIFF).
     """
     return _read_grey(path)[0]

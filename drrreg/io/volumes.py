@@ -79,10 +79,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..checks import check_image_size
 from ..errors import InputError
 from ..mesh import SUPPORTED_EXTENSIONS, load_mesh
 from ..volume import Volume, mesh_from_voxel_affine
-from .images import check_image_size
 
 __all__ = [
     "MAX_VOLUME_VOXELS",
