@@ -19,7 +19,7 @@ Covered here:
 - corrupt STL files (random bytes, truncated binary, empty, cut ASCII);
 - search ranges written as ``[20, -20]``, ``{"min", "max"}`` or a string, in
   scene and sequence files, and optimizer keys, named as written; an all-zero objective;
-- non-UTF-8 scene, sequence, manifest, outline, calibration and track CSV files;
+- non-UTF-8 scene, sequence, manifest, Autoscoper trial, outline, calibration and track CSV files;
 - a target of the wrong size (no Python call suggested), an EGL driver failure;
 - ``calibrate dlt`` of a poor fit (RMS, principal point outside the image) warns with the figures.
 
@@ -376,11 +376,15 @@ def test_non_utf8_text_files_are_named(ball_scene, ball_sequence, tmp_path, caps
     poses = tmp_path / "poses.csv"
     poses.write_bytes(b"frame,bone," + LATIN1 + b"\n")
     fails(["export-tra", poses, "--out", tmp_path / "p.tra"], capsys, poses, "track CSV is not UTF-8 text")
+    trial = tmp_path / "trial.cfg"
+    trial.write_bytes(b"# " + LATIN1 + b"\nmayaCam_csv cam01.txt\n")
+    fails(["import-autoscoper", trial, "--out", tmp_path / "s.json"], capsys, trial,
+          "Autoscoper trial file is not UTF-8 text")
     outline = tmp_path / "outline.csv"
     outline.write_bytes(b"x,y\n1,2\n3,4\n5,6 " + LATIN1 + b"\n")
     with pytest.raises(InputError, match="outline.csv: the outline CSV is not UTF-8 text"):
         read_outline_csv(outline)
-    assert not any((tmp_path / name).exists() for name in ("r.json", "p.csv", "batch", "f.json", "p.tra"))
+    assert not any((tmp_path / name).exists() for name in ("r.json", "p.csv", "batch", "f.json", "p.tra", "s.json"))
 
 
 # --- sizes and GL -----------------------------------------------------------------------------------------------------

@@ -71,7 +71,7 @@ import numpy as np
 from ..errors import InputError
 from ..pose import check_rigid
 from .cameras import read_autoscoper_camera
-from .files import write_text
+from .files import read_text, write_text
 
 __all__ = ["TRA_DELIMITERS", "AutoscoperTrial", "AutoscoperVolume", "autoscoper_frames", "autoscoper_scene",
            "autoscoper_sequence", "read_autoscoper_trial", "read_tra", "write_tra"]
@@ -168,7 +168,7 @@ def read_autoscoper_trial(path) -> AutoscoperTrial:
         raise FileNotFoundError(f"no such file: {str(p)!r}")
     lists: dict[str, list] = {k: [] for k in _KEYS}
     version = None
-    for lineno, line in enumerate(p.read_text(encoding="utf-8-sig").splitlines(), start=1):
+    for lineno, line in enumerate(read_text(p, "Autoscoper trial file").splitlines(), start=1):
         if not line.strip() or line.startswith("#"):
             continue
         key, _, value = line.partition(" ")
@@ -379,7 +379,7 @@ def read_tra(path, volume_from_mesh=None, rows: bool = True, length_unit_mm: flo
         raise InputError(f"volumes must be at least 1, got {volumes!r}")
     volume_to_mesh = None if volume_from_mesh is None else check_rigid(volume_from_mesh, "volume_from_mesh")
     frames = []
-    for lineno, line in enumerate(p.read_text(encoding="utf-8-sig").splitlines(), start=1):
+    for lineno, line in enumerate(read_text(p, ".tra file").splitlines(), start=1):
         if not line.strip():
             continue
         cells = [c for c in line.replace(",", " ").split()]

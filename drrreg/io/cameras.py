@@ -298,10 +298,7 @@ def _text_lines(path) -> tuple[Path, list[str]]:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"no such file: {str(p)!r}")
-    try:
-        return p, p.read_text(encoding="utf-8-sig").splitlines()
-    except UnicodeDecodeError as exc:
-        raise InputError(f"{p}: not a text file ({exc})") from None
+    return p, read_text(p, "camera file").splitlines()
 
 
 def _numbers(text: str) -> list[float]:
