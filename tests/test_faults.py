@@ -23,13 +23,19 @@ Covered here:
 - a target of the wrong size (no Python call suggested), an EGL driver failure;
 - ``calibrate dlt`` of a poor fit (RMS, principal point outside the image) warns with the figures.
 
+- ``register`` into a folder that is a file: refused before the registration;
+  ``--seed`` / ``--max-evals`` checked under their option names.
+
 Elsewhere: symbolic links, FIFOs, folders, read-only folders, unique temporary
 files and two writers (tests/test_io_files.py); string / negative seeds and
 restarts, a negative objective weight (``{"iou": -1}``), misspelt sections,
-deep-nested JSON (tests/test_cli.py); two ``track`` writers and duplicated
-rows (tests/test_track.py); killed batch / study runs and their workers
-(tests/test_batch.py, tests/test_study.py); property tests of scene and
-sequence values (tests/test_fuzz_scenes.py).
+deep-nested JSON, a target of the wrong size through ``register``
+(tests/test_cli.py); two ``track`` writers and duplicated rows
+(tests/test_track.py); workers of a killed batch, a second batch into a
+folder in use, colliding output names (tests/test_batch.py); a second study
+in a folder in use (tests/test_study.py); a GL context that dies twice
+(tests/test_render.py); property tests of scene, sequence and tracking values
+(tests/test_fuzz_scenes.py).
 """
 
 import json
@@ -453,6 +459,15 @@ def test_a_poor_dlt_fit_is_written_with_a_warning_giving_the_figures(tmp_path, c
     assert (f"suspect fit: the principal point ({principal[0]:.1f}, {principal[1]:.1f}) px lies outside the "
             f"{size[0]}x{size[1]} px image") in err, err
     assert "reprojection RMS" not in err
+
+
+def test_register_into_a_folder_that_is_a_file_is_refused_before_registering(ball_scene, tmp_path, capsys,
+                                                                             gl_platform):
+    scene = write_json(tmp_path / "scene.json", ball_scene)  # its empty mask file would fail the registration
+    (tmp_path / "results").write_text("a file")
+    fails(["register", scene, "--out", tmp_path / "results" / "r.json", "--quiet", "--platform", gl_platform], capsys,
+          tmp_path / "results" / "r.json", "not a folder", absent=["a_mask.png"])
+    assert (tmp_path / "results").read_text() == "a file" and not leftovers(tmp_path)
 
 
 @pytest.mark.parametrize("option, value", [("--max-evals", "0"), ("--seed", "-1"), ("--seed", "x"),
