@@ -48,6 +48,8 @@ def _normalised(image, roi) -> np.ndarray:
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2:
         raise ValueError(f"image must be 2-D (height, width), got shape {img.shape}")
+    if not roi.any():
+        raise InputError("the ROI holds no pixel: give a ROI mask with nonzero pixels inside the image")
     if not np.all(np.isfinite(img[roi])):
         raise ValueError("the image has NaN or infinite values inside the ROI")
     if img[roi].min() == img[roi].max():

@@ -10,7 +10,7 @@ Covered here:
 
 - ``segment``: outputs checked before any work (a ``--mask`` whose folder is a
   file, an unknown ``--mask`` or ``--overlay`` type naming the supported
-  ones), a uniform (all-black) ROI for every method, an earlier outline left
+  ones), a uniform (all-black) ROI for every method, an empty ROI mask, an earlier outline left
   byte for byte, the mask written atomically and read back;
 - images refused from their header before decoding: a 500 KB PNG of
   13000 x 13000 RGB, a sparse TIFF of 20000 x 20000, a TIFF stack past the
@@ -139,6 +139,13 @@ def test_segment_of_a_uniform_roi_is_an_error_and_keeps_the_earlier_outline(elli
     fails(["segment", black, "--roi-box", "30", "20", "130", "100", "--method", method, "--out", out,
            "--mask", tmp_path / "mask.png"], capsys, "uniform", "ROI")
     assert out.read_bytes() == before and not (tmp_path / "mask.png").exists() and not leftovers(tmp_path)
+
+
+def test_segment_with_an_empty_roi_mask_is_an_error(ellipse, tmp_path, capsys):
+    roi = tmp_path / "roi.png"
+    cv2.imwrite(str(roi), np.zeros((120, 160), np.uint8))
+    fails(["segment", ellipse, "--roi", roi, "--out", tmp_path / "outline.csv"], capsys, "ROI holds no pixel")
+    assert not (tmp_path / "outline.csv").exists()
 
 
 @pytest.mark.parametrize("name", ["new/folder/mask.png", "mask.tif", "mask.npy"])
