@@ -11,8 +11,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIZE_PX", "all_finite", "check_image_size", "finite", "positive", "finite_pair", "finite_vector", "positive_pair", "image_size_px",
-           "downsampling_factor", "unit_vector"]
+__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIZE_PX", "all_finite", "check_image_size", "finite", "positive",
+           "finite_pair", "finite_vector", "positive_pair", "image_size_px", "downsampling_factor", "unit_vector"]
 
 #: Largest image side, px, a fluoroscope or image may have (far beyond any detector).
 MAX_IMAGE_SIZE_PX = 16384

@@ -175,10 +175,11 @@ def _check_stl(path: Path) -> None:
         raise InputError(f"{what}: it is empty (0 bytes); export the mesh again")
     if text:
         try:
-            text.decode("ascii")
-        except UnicodeDecodeError:
-            raise InputError(f"{what}: it starts as ASCII STL ('solid') but holds non-text bytes; "
-                             "export the mesh again") from None
+            text.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise InputError(f"{what}: it starts as ASCII STL ('solid') but byte {exc.start} (0x{text[exc.start]:02x}) "
+                             "is not UTF-8 text (binary data, or a name in another encoding); export the mesh again"
+                             ) from None
         if b"endsolid" not in text.lower():
             raise InputError(f"{what}: the ASCII STL has no 'endsolid' line (a truncated file?); export the mesh again")
         return

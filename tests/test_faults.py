@@ -66,6 +66,7 @@ from drrreg.mesh import load_mesh
 from drrreg.pose import world_from_mesh
 
 ROOT = Path(__file__).resolve().parents[1]
+LATIN1 = "Gelenkfl\xe4che".encode("latin-1")  # a name saved by an editor in Latin-1
 
 
 def fails(args, capsys, *fragments, absent=()):
@@ -270,7 +271,8 @@ def stl_variants(folder: Path) -> dict:
     good = trimesh.creation.icosphere(1, radius=30.0).export(file_type="stl")
     text = trimesh.creation.icosphere(1, radius=30.0).export(file_type="stl_ascii").encode()
     files = {"random": np.random.default_rng(0).bytes(5000), "truncated": good[:len(good) // 2], "empty": b"",
-             "cut_ascii": text[:len(text) // 2], "short": good[:40]}
+             "cut_ascii": text[:len(text) // 2], "short": good[:40],
+             "latin1_name": text.replace(b"solid", b"solid " + LATIN1, 1)}
     for name, data in files.items():
         (folder / f"{name}.stl").write_bytes(data)
     return {name: folder / f"{name}.stl" for name in files}
@@ -293,6 +295,9 @@ def test_intact_stl_files_still_load(tmp_path):
         path = tmp_path / f"{kind}.stl"
         sphere.export(path, file_type=kind)
         assert len(load_mesh(path).faces) == len(sphere.faces)
+    named = tmp_path / "named.stl"  # a UTF-8 name in an ASCII STL
+    named.write_bytes(sphere.export(file_type="stl_ascii").replace("solid", "solid Gelenkfläche", 1).encode())
+    assert len(load_mesh(named).faces) == len(sphere.faces)
 
 
 # --- search ranges, objective weights ---------------------------------------------------------------------------------
@@ -368,7 +373,6 @@ def test_sequence_ranges_are_named_as_written(ball_sequence, tmp_path, capsys, s
 
 
 # --- files that are not UTF-8 ----------------------------------------------------------------------------------------
-LATIN1 = "Gelenkfl\xe4che".encode("latin-1")  # a name saved by an editor in Latin-1
 
 
 def test_non_utf8_text_files_are_named(ball_scene, ball_sequence, tmp_path, capsys):

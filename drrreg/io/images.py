@@ -11,8 +11,8 @@ as the keyword argument of `drrreg.objectives.make_target` it gives, and
 `read_view_targets` reads a scene view's target and region of interest.
 
 Sizes are checked from the file's header before its pixels are decoded
-(`drrreg.checks.check_image_size`), so a small
-file of a huge image is refused without filling the memory.
+(`drrreg.checks.check_image_size`), so a small file of a huge image is
+refused without filling the memory.
 
 A transparent PNG (grey + alpha, RGBA) whose colour channels are constant
 but whose alpha channel varies holds its picture, typically a mask, in the
@@ -38,8 +38,9 @@ from ..errors import InputError
 from .dicom import read_dicom_fluoroscopy
 from .files import check_writable, read_text, write_atomic
 
-__all__ = ["IMAGE_SUFFIXES", "MASK_SUFFIXES", "TARGET_KINDS", "check_mask_path", "read_image", "read_mask", "read_outline_csv", "read_soft_mask", "read_target_file",
-           "read_view_targets", "write_mask", "write_outline_csv"]
+__all__ = ["IMAGE_SUFFIXES", "MASK_SUFFIXES", "TARGET_KINDS", "check_mask_path", "read_image", "read_mask",
+           "read_outline_csv", "read_soft_mask", "read_target_file", "read_view_targets", "write_mask",
+           "write_outline_csv"]
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +48,8 @@ logger = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".dcm")
 #: Mask file types `write_mask` writes (lossless, read back by `read_mask`).
 MASK_SUFFIXES = (".png", ".tif", ".tiff", ".npy")
+
+
 def _pillow_size(path: Path) -> tuple[int, int]:
     """(width, height) from the header of a file Pillow reads (``Image.open`` decodes no pixel)."""
     from PIL import Image
@@ -162,8 +165,8 @@ def read_image(path) -> np.ndarray:
         If the file does not exist.
     InputError
         For an unsupported suffix, an unreadable file, an image larger than
-        `drrreg.checks.check_image_size` allows (checked from the header), or an array that
-        is not a 2-D grey or colour image (e.g. a multi-page TIFF).
+        `drrreg.checks.check_image_size` allows (checked from the header), or
+        an array that is not a 2-D grey or colour image (e.g. a multi-page TIFF).
     """
     return _read_grey(path)[0]
 

@@ -472,7 +472,8 @@ def search_half_width(value, where: str, unit: str, around: str, per_axis: bool 
     >>> search_half_width([20, -20], "search.rotation_deg", "deg", "the initial pose")
     Traceback (most recent call last):
     ...
-    drrreg.io.scene.SceneError: search.rotation_deg: a search range is a half-width in deg (the search runs from -it to +it around the initial pose): give one positive number such as 20, or three (one per axis), got [20, -20]
+    drrreg.io.scene.SceneError: search.rotation_deg: a search range is a half-width in deg (the search runs from \
+-it to +it around the initial pose): give one positive number such as 20, or three (one per axis), got [20, -20]
     """
     def positive(x):
         return isinstance(x, (int, float)) and not isinstance(x, bool) and all_finite(x) and x > 0
