@@ -315,6 +315,7 @@ def ball_scene(tmp_path):
     ("translation_mm", "20", ["search.translation_mm", "half-width in mm", "not a string"]),
     ("translation_mm", [5, 5], ["search.translation_mm", "or three (one per axis)"]),
     ("rotation_deg", 0, ["search.rotation_deg", "one positive number"]),
+    ("rotation_deg", 400, ["search.rotation_deg", "of at most 180"]),
 ])
 def test_search_ranges_are_named_as_written(ball_scene, tmp_path, capsys, key, value, fragments):
     ball_scene["search"][key] = value

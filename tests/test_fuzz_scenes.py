@@ -187,7 +187,7 @@ def test_sequence_with_one_bad_value(files, path, value):
 
 #: Each tracking key and whether an accepted value is in range (an independent statement of the documented forms).
 TRACKING_RANGES = {
-    "rotation_deg": lambda v: is_number(v) and 0 < v < math.inf,
+    "rotation_deg": lambda v: is_number(v) and 0 < v <= 180,
     "translation_mm": lambda v: is_number(v) and 0 < v < math.inf,
     "downsample": lambda v: is_whole(v) and 1 <= v <= 4,  # the 64 px views keep at least 16 px
     "max_evals": lambda v: is_whole(v) and 1 <= v < 2 ** 31,

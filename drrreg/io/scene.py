@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -463,7 +464,9 @@ def search_half_width(value, where: str, unit: str, around: str, per_axis: bool 
     """Check a search range as a scene or sequence file gives it: a half-width > 0, or three (one per axis).
 
     `where` names the file and key as written (e.g. ``"scene.json: search.rotation_deg"``);
-    `around` says what the search is centred on.  Returns `value`.
+    `around` says what the search is centred on.  A rotation (`unit` "deg")
+    is at most 180: a larger turn about an axis repeats a smaller one.
+    Returns `value`.
 
     Examples
     --------
@@ -473,14 +476,18 @@ def search_half_width(value, where: str, unit: str, around: str, per_axis: bool 
     Traceback (most recent call last):
     ...
     drrreg.io.scene.SceneError: search.rotation_deg: a search range is a half-width in deg (the search runs from \
--it to +it around the initial pose): give one positive number such as 20, or three (one per axis), got [20, -20]
+-it to +it around the initial pose): give one positive number such as 20, or three (one per axis) of at most 180, \
+got [20, -20]
     """
+    most = 180.0 if unit == "deg" else math.inf
+
     def positive(x):
-        return isinstance(x, (int, float)) and not isinstance(x, bool) and all_finite(x) and x > 0
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and all_finite(x) and 0 < x <= most
 
     ok = positive(value) or (per_axis and isinstance(value, list) and len(value) == 3 and all(map(positive, value)))
     if not ok:
-        form = "one positive number such as 20" + (", or three (one per axis)" if per_axis else "")
+        form = ("one positive number such as 20" + (", or three (one per axis)" if per_axis else "")
+                + (" of at most 180" if unit == "deg" else ""))
         hint = "; not a min / max object" if isinstance(value, dict) else (
             "; a number, not a string" if isinstance(value, str) else "")
         raise SceneError(f"{where}: a search range is a half-width in {unit} (the search runs from -it to +it around "
