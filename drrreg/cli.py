@@ -24,7 +24,7 @@ from .fluoroscope import biplane
 from .io import cameras
 from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_writable, write_atomic, write_folder, write_json
-from .io.images import read_image, read_mask, write_outline_csv
+from .io.images import check_mask_path, read_image, read_mask, write_mask, write_outline_csv
 from .io.scene import load_scene
 from .io.volumes import read_volume
 from .mesh import load_mesh, mesh_centroid
@@ -125,6 +125,20 @@ def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path)
                          "png_scale": _write_png(out / f"{stem}.png", image, label)}
     write_json(out / "renders.json", written)
     return written
+
+
+def _whole(least: int):
+    """An argparse type: a whole number from `least` to 2^32 - 1."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not least <= value < 2 ** 32:
+            raise argparse.ArgumentTypeError(f"must be a whole number of at least {least} (below 2^32), got {text!r}")
+        return value
+
+    return parse
 
 
 def _scale(text):
@@ -441,12 +455,17 @@ def cmd_export_tra(args) -> int:
 
 
 def cmd_segment(args) -> int:
-    import cv2
-
-    image = read_image(args.image)
-    h, w = image.shape
     if (args.roi is None) == (args.roi_box is None):
         raise UsageError("give the region of interest as --roi MASK.png or --roi-box U0 V0 U1 V1")
+    check_writable(args.out)  # every output, before any work
+    if args.mask:
+        check_mask_path(args.mask)
+    if args.overlay:
+        if Path(args.overlay).suffix.lower() != ".png":
+            raise UsageError(f"--overlay {args.overlay}: the overlay is a PNG picture; give a .png path")
+        check_writable(args.overlay)
+    image = read_image(args.image)
+    h, w = image.shape
     roi = read_mask(args.roi) if args.roi is not None else roi_from_box((w, h), args.roi_box)
     if roi.shape != image.shape:
         raise UsageError(f"--roi is {roi.shape[1]}x{roi.shape[0]} px but the image is {w}x{h}")
@@ -454,7 +473,7 @@ def cmd_segment(args) -> int:
     pieces = outline_contours(mask)
     write_outline_csv(args.out, max(pieces, key=len))
     if args.mask:
-        cv2.imwrite(str(args.mask), mask.astype(np.uint8) * 255)
+        write_mask(args.mask, mask)
     if args.overlay:
         write_overlay(args.overlay, mask, None, image, pieces)
     print(f"segmented {mask.sum()} px with {args.method}: outline of {len(max(pieces, key=len))} points -> {args.out}")
@@ -603,8 +622,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene file (JSON or YAML) with views, targets and the initial pose")
     p.add_argument("--out", required=True, help="result JSON file (written atomically)")
     p.add_argument("--overlay", metavar="DIR", help="write overlay pictures into DIR")
-    p.add_argument("--seed", type=int, help="random seed (overrides the scene's optimizer.seed)")
-    p.add_argument("--max-evals", type=int, help="global-stage evaluation budget (overrides optimizer.max_evals)")
+    p.add_argument("--seed", type=_whole(0), help="random seed (overrides the scene's optimizer.seed)")
+    p.add_argument("--max-evals", type=_whole(1), help="global-stage evaluation budget (overrides optimizer.max_evals)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     scale_option(p)
@@ -689,7 +708,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--polarity", choices=["dark", "bright"], default="dark", help="bone darker or brighter")
     p.add_argument("--seed", type=float, nargs=2, metavar=("U", "V"), help="a pixel inside the bone")
     p.add_argument("--out", required=True, help="outline CSV")
-    p.add_argument("--mask", help="also write the mask PNG")
+    p.add_argument("--mask", help="also write the mask (.png, .tif, .tiff: 0 / 255; .npy: bool)")
     p.add_argument("--overlay", help="also write an overlay PNG")
     p.set_defaults(func=cmd_segment)
 

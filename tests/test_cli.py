@@ -112,7 +112,7 @@ def test_bad_scenes_name_file_and_key(scene_file, tmp_path, capsys, change, frag
 
 
 @pytest.mark.parametrize("change, fragments", [
-    (lambda d: d.update(search={"rotation_deg": 0, "translation_mm": 5}), ["rotation_range_deg", "positive"]),
+    (lambda d: d.update(search={"rotation_deg": 0, "translation_mm": 5}), ["search.rotation_deg", "positive"]),
     (lambda d: d.update(objective={"areas": 1.0}), ["unknown objective", "areas"]),
     (lambda d: d.update(optimizer={"global": "GA"}), ["unknown global algorithm"]),
     (lambda d: d.update(optimizer={"generations": 5}), ["unknown key", "generations"]),
@@ -127,8 +127,9 @@ def test_bad_registration_settings_write_nothing(case, tmp_path, capsys, change,
 
 def test_target_of_the_wrong_size(case, tmp_path, capsys, gl_platform):
     cv2.imwrite(str(case.parent / "A_mask.png"), np.zeros((100, 90), np.uint8))
-    _fails(["register", str(case), "--out", str(tmp_path / "r.json"), "--quiet", "--platform", gl_platform],
-           capsys, "view 'A'", "320")
+    err = _fails(["register", str(case), "--out", str(tmp_path / "r.json"), "--quiet", "--platform", gl_platform],
+                 capsys, "view 'A'", "mask", "A_mask.png is 90x100 px", "image_size_px is [320, 320]")
+    assert "downsampled(" not in err  # the CLI's user is told what to fix in the files, not a Python call
 
 
 def test_missing_and_broken_files(tmp_path, capsys, gl_platform):

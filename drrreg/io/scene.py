@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,10 +77,11 @@ from ..pose import check_rigid, world_from_mesh
 from ..preparation import Preparation
 from ..targets import RoiSpec
 from .dicom import read_dicom_geometry
+from .files import read_text
 from .volumes import volume_from_dict
 
 __all__ = ["SceneError", "View", "Scene", "SceneBone", "load_scene", "parse_bone", "scene_dict", "resolve_path", "parse_views",
-           "parse_initial_pose", "registration_options", "SETTINGS_KEYS"]
+           "parse_initial_pose", "registration_options", "search_half_width", "SETTINGS_KEYS"]
 
 TARGET_KEYS = ("image", "mask", "contour")
 
@@ -173,7 +175,7 @@ class Scene:
 def _read_document(path: Path) -> dict:
     if not path.is_file():
         raise SceneError(f"{path}: scene file not found")
-    text = path.read_text()
+    text = read_text(path, "scene file")
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
             try:
@@ -360,6 +362,7 @@ def load_scene(path, mesh_scale=None) -> Scene:
         said = ", ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
         raise SceneError(f"{where}: unknown top-level key(s) {said}; known: "
                          f"{', '.join(sorted(SCENE_KEYS | SETTINGS_SECTIONS))}")
+    registration_options(settings, where)  # the sections' keys and forms, before any work
     return Scene(path, bones, views, settings, passes)
 
 
@@ -459,6 +462,57 @@ SETTINGS_KEYS = {
 }
 
 
+def search_half_width(value, where: str, unit: str, around: str, per_axis: bool = True):
+    """Check a search range as a scene or sequence file gives it: a half-width > 0, or three (one per axis).
+
+    `where` names the file and key as written (e.g. ``"scene.json: search.rotation_deg"``);
+    `around` says what the search is centred on.  A rotation (`unit` "deg")
+    is at most 180: a larger turn about an axis repeats a smaller one.
+    Returns `value`.
+
+    Examples
+    --------
+    >>> search_half_width(20, "search.rotation_deg", "deg", "the initial pose")
+    20
+    >>> search_half_width([20, -20], "search.rotation_deg", "deg", "the initial pose")
+    Traceback (most recent call last):
+    ...
+    drrreg.io.scene.SceneError: search.rotation_deg: a search range is a half-width in deg (the search runs from \
+-it to +it around the initial pose): give one positive number such as 20, or three (one per axis) of at most 180, \
+got [20, -20]
+    """
+    most = 180.0 if unit == "deg" else math.inf
+
+    def positive(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and all_finite(x) and 0 < x <= most
+
+    ok = positive(value) or (per_axis and isinstance(value, list) and len(value) == 3 and all(map(positive, value)))
+    if not ok:
+        form = ("one positive number such as 20" + (", or three (one per axis)" if per_axis else "")
+                + (" of at most 180" if unit == "deg" else ""))
+        hint = "; not a min / max object" if isinstance(value, dict) else (
+            "; a number, not a string" if isinstance(value, str) else "")
+        raise SceneError(f"{where}: a search range is a half-width in {unit} (the search runs from -it to +it around "
+                         f"{around}): give {form}, got {value!r}{hint}")
+    return value
+
+
+def _check_renamed_optimizer_keys(optimizer: dict, where: str) -> None:
+    """The optimizer keys whose settings fields have other names, checked here so that errors use the file's names."""
+    evals = optimizer.get("max_evals", 1)
+    if isinstance(evals, bool) or not isinstance(evals, int) or not 1 <= evals < 2 ** 32:
+        raise SceneError(f"{where}.max_evals: the global search's evaluation budget must be a whole number of at "
+                         f"least 1 (below 2^32), got {evals!r}")
+    limit = optimizer.get("time_limit_s")
+    if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool)
+                                  and all_finite(limit) and limit > 0):
+        raise SceneError(f"{where}.time_limit_s: must be a positive number of seconds or null, got {limit!r}")
+    for key in ("global", "local"):
+        if not isinstance(optimizer.get(key, ""), (str, type(None))):
+            raise SceneError(f"{where}.{key}: must be an nlopt algorithm name (e.g. "
+                             f"{'GN_CRS2_LM' if key == 'global' else 'LN_BOBYQA'}) or null, got {optimizer[key]!r}")
+
+
 def registration_options(settings: dict, where: str = "scene") -> dict:
     """`drrreg.registration.RegistrationSettings` keyword arguments of the "search", "objective", "optimizer" sections.
 
@@ -487,12 +541,21 @@ def registration_options(settings: dict, where: str = "scene") -> dict:
         if not isinstance(spec, dict):
             raise SceneError(f"{where}: {section} must be an object")
         if keys is None:
+            weights = [w for w in spec.values() if isinstance(w, (int, float)) and not isinstance(w, bool)]
+            if spec and len(weights) == len(spec) and all(w == 0 for w in weights):
+                raise SceneError(f"{where}: objective: every weight is 0, so there is nothing to minimise; "
+                                 "give at least one positive weight, e.g. {\"distance\": 1}")
             kwargs["objective"] = spec
             continue
         unknown = sorted(set(spec) - set(keys))
         if unknown:
             raise SceneError(f"{where}: {section}: unknown key(s) {unknown}; known: {', '.join(keys)}")
         kwargs.update({keys[k]: v for k, v in spec.items() if keys[k] is not None})
+    search = settings.get("search") or {}
+    for key, unit in (("rotation_deg", "deg"), ("translation_mm", "mm")):
+        if key in search:
+            search_half_width(search[key], f"{where}: search.{key}", unit, "the initial pose")
+    _check_renamed_optimizer_keys(settings.get("optimizer") or {}, f"{where}: optimizer")
     for section in SETTINGS_KEYS:
         for key, value in (settings.get(section) or {}).items():
             if not all_finite(value):
