@@ -195,7 +195,7 @@ def settings_for(objective: str, args, seed: int, overrides: dict):
                   translation_range_mm=search, global_algorithm="GN_CRS2_LM", global_max_evals=args.global_evals,
                   local_algorithm="LN_BOBYQA", local_max_evals=args.local_evals, coarse_size_px=args.coarse,
                   restarts=args.restarts, restart_threshold=args.restart_threshold.get(objective), seed=seed,
-                  xtol_deg=0.005, xtol_mm=0.005, ftol_rel=1e-8, uncertainty=False)
+                  xtol_deg=0.005, xtol_mm=0.005, ftol_rel=1e-8)
     kwargs.update(overrides)
     return RegistrationSettings(**kwargs)
 

@@ -18,7 +18,8 @@ scale) when the search objective is outline-based, refined by Gauss-Newton
 least squares on its residuals with their analytic Jacobian
 (`Problem.residuals`); other objectives by LN_BOBYQA.  When the final
 objective is above ``restart_threshold`` the global stage restarts with the
-next seed, up to ``restarts`` times, and the best result is kept.
+next seed, up to ``restarts`` times, and the best result is kept; with
+``restart_threshold="agree"`` it restarts until two searches agree on the pose.
 """
 
 from __future__ import annotations
@@ -94,11 +95,15 @@ class RegistrationSettings:
     seed : int
     restarts : int
         Extra global searches allowed when the result is poor.
-    restart_threshold : float, "auto" or None
+    restart_threshold : float, "auto", "agree" or None
         Final objective above which to restart (None: never; 0: always, i.e.
         a plain multi-start of ``restarts + 1`` global searches keeping the
         best).  "auto": 0.5 px^2 when the refinement is ``contour_distance``
         (a converged whole-pixel target gives about 0.1 per view), else None.
+        "agree": restart until a search ends within `AGREEMENT_DEG` and
+        `AGREEMENT_MM` of an earlier one (the basin is then confirmed), for
+        objectives without an absolute scale of a good fit (the intensity
+        ones); the lowest objective is kept.
     max_seconds : float or None
         Wall-time limit of each stage.
     xtol_deg, xtol_mm : float
@@ -123,7 +128,9 @@ class RegistrationSettings:
     uncertainty : bool
         Compute the pose's covariance and standard errors at the optimum
         (`RegistrationResult.covariance`): one Jacobian for contour distances,
-        a finite-difference Hessian (73 evaluations at full resolution) otherwise.
+        a finite-difference Hessian (73 evaluations at full resolution)
+        otherwise, followed by a line search (up to 10 more) along its
+        flattest direction that moves the pose where the objective is lower.
     """
 
     rotation_range_deg: float | tuple = 20.0
@@ -167,6 +174,10 @@ class RegistrationSettings:
         if self.restart_threshold == "auto":
             # 0.5 px^2: several times the floor of whole-pixel targets (~0.1 px^2 a view).
             self.restart_threshold = 0.5 if set(self.refine_objective) == {"contour_distance"} else None
+        threshold = self.restart_threshold
+        if not (threshold is None or threshold == "agree" or (
+                isinstance(threshold, (int, float)) and not isinstance(threshold, bool) and threshold >= 0)):
+            raise InputError(f"restart_threshold must be a number >= 0, 'auto', 'agree' or null, got {threshold!r}")
         if not isinstance(self.refine_objective, dict) or not self.refine_objective:
             raise ValueError("refine_objective must be 'auto' or map objective names to weights")
         contour_only = {n for n, w in self.refine_objective.items() if w} == {"contour_distance"}
@@ -206,6 +217,8 @@ class RegistrationSettings:
             if not whole:
                 raise InputError(f"{name} must be a whole number of at least {least} (below 2^32), got {value!r}")
             setattr(self, name, int(value))
+        if self.restart_threshold == "agree" and self.restarts < 1:
+            raise InputError("restart_threshold 'agree' compares searches: give restarts of at least 1")
 
     @property
     def bounds(self) -> np.ndarray:
@@ -720,6 +733,7 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
     best = None
     attempt = 0
     attempts = []
+    agreed = False
     for attempt in range(settings.restarts + 1):
         x = x0
         if settings.global_algorithm:
@@ -743,16 +757,31 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
         attempts.append({"objective": float(value), "x": np.asarray(x, dtype=float).tolist()})
         if best is None or value < best[0]:
             best = (value, terms, pose, x, final)
-        if settings.restart_threshold is None or best[0] <= settings.restart_threshold:
+        if settings.restart_threshold == "agree":
+            agreed = any(_agree(x, earlier["x"]) for earlier in attempts[:-1])
+            if agreed:
+                break
+        elif settings.restart_threshold is None or best[0] <= settings.restart_threshold:
             break
     value, terms, pose, x, final = best
+    covariance = None
+    if settings.uncertainty:
+        first, began = final.evaluations, time.perf_counter()
+        covariance, polished = _covariance(final, x, value, lower, upper)
+        if not np.array_equal(polished, x):
+            x, pose = polished, pose_from_x(polished, T0, pivot)
+            value, terms = final.terms(pose, final.views(x))
+        stages.append({"algorithm": "uncertainty", "level": 1, "evaluations": final.evaluations - first,
+                       "seconds": time.perf_counter() - began, "value": float(value),
+                       "status": "moved along the flattest direction" if x is polished else "covariance"})
     rotation, translation = pose_parameters(pose, settings.convention, pivot)
     fitted = final.views(x)
-    covariance = _covariance(final, x, value) if settings.uncertainty else None
     errors = ({} if covariance is None else
               pose_standard_errors(covariance, pose, beam_directions(fitted, transform_points(pose, pivot))))
     on_bound = bool(np.any(np.abs(np.asarray(x)[:6]) >= 0.999 * settings.bounds))
-    quality = fit_quality(terms, targets, fitted, transform_points(pose, pivot), on_bound, settings.objective_options)
+    unconfirmed = len(attempts) if settings.restart_threshold == "agree" and not agreed else 0
+    quality = fit_quality(terms, targets, fitted, transform_points(pose, pivot), on_bound, settings.objective_options,
+                          unconfirmed)
     _warn(quality, errors, attempt, fitted)
     return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
                               sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
@@ -763,6 +792,15 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
                               covariance=covariance, standard_errors=errors, quality=quality)
 
 
+#: Two searches agree on a pose when they end within these of each other (search coordinates, deg and mm).
+AGREEMENT_DEG, AGREEMENT_MM = 0.5, 0.5
+
+
+def _agree(x, y) -> bool:
+    d = np.abs(np.asarray(x, dtype=float)[:6] - np.asarray(y, dtype=float)[:6])
+    return bool(np.all(d[:3] <= AGREEMENT_DEG) and np.all(d[3:] <= AGREEMENT_MM))
+
+
 #: Fit-quality thresholds: RMS outline distance (px) and correlation (1 - loss) of a good and of a poor fit.
 GOOD_RMS_PX, POOR_RMS_PX = 1.0, 3.0
 GOOD_CORRELATION, POOR_CORRELATION = 0.5, 0.2
@@ -771,7 +809,7 @@ DEPTH_WARNING_MM = 1.0
 
 
 def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_bound: bool = False,
-                options: dict | None = None) -> dict:
+                options: dict | None = None, unconfirmed_searches: int = 0) -> dict:
     """How well a registration's renders fit each view, in plain units, and a flag with its reason.
 
     Per view: ``rms_px`` and ``rms_mm`` (at the bone) of the outline distance
@@ -781,7 +819,8 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
     search box's bound or a view shows a penalty (the bone left the view),
     "poor" when a view's RMS exceeds `GOOD_RMS_PX` or its correlation is
     below `GOOD_CORRELATION`, else "good" (beyond `POOR_RMS_PX` /
-    `POOR_CORRELATION`: "failed").
+    `POOR_CORRELATION`: "failed").  `unconfirmed_searches` global searches
+    that ended in as many poses (``restart_threshold="agree"``) make it at best "poor".
     """
     views = {name: {} for name in fluoroscopes}
     flag, reasons = "good", []
@@ -819,6 +858,9 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
     if on_bound:
         worse("failed", "the pose ended on the search box's bound: widen the search or check the initial pose "
                         "(mesh units, fluoroscope geometry)")
+    if unconfirmed_searches:
+        worse("poor", f"{unconfirmed_searches} global searches ended in {unconfirmed_searches} different poses "
+                      "(the lowest objective is kept): check the start, widen the search or add restarts")
     return {"flag": flag, "reason": "; ".join(reasons) or "every view fits", "views": views}
 
 
@@ -827,7 +869,7 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> Non
     if quality["flag"] != "good":
         _log.warning("fit %s: %s", quality["flag"], quality["reason"])
     if restarts:
-        _log.info("the global search was restarted %d time(s): the first fit was poor", restarts)
+        _log.info("the global search was restarted %d time(s) (restart_threshold)", restarts)
     if len(fluoroscopes) == 1 and errors:
         (view,) = errors["views"].values()
         if view["translation_along_beam_mm"] > DEPTH_WARNING_MM:
@@ -842,14 +884,48 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> Non
 _HESSIAN_STEP = (0.25, 0.25, 0.5)
 
 
-def _covariance(problem: Problem, x, value: float) -> np.ndarray:
-    """The covariance of the search coordinates at the optimum x (see `drrreg.uncertainty`)."""
-    x = np.asarray(x, dtype=float)
+#: The line search along the flattest direction: samples over +/- this (deg or mm along a unit direction).
+_VALLEY_SPAN, _VALLEY_SAMPLES = 1.5, 9
+
+
+def _covariance(problem: Problem, x, value: float, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+    """The covariance of the search coordinates at the optimum x (see `drrreg.uncertainty`), and x polished.
+
+    Without residuals the objective's Hessian gives the covariance, and its
+    flattest direction a last line search (`_along_flattest`); x is returned
+    unchanged where that finds nothing lower.
+    """
     if problem.least_squares:
         f, jacobian = problem.residuals(x)
-        return covariance_from_residuals(f, jacobian)
+        return covariance_from_residuals(f, jacobian), x
     step = np.r_[[_HESSIAN_STEP[0]] * 3, [_HESSIAN_STEP[1]] * 3, [_HESSIAN_STEP[2]] * (len(x) - 6)]
-    return covariance_from_hessian(value, hessian(problem, x, step), problem.sample_count())
+    H = hessian(problem, np.asarray(x, dtype=float), step)
+    polished, lowest = _along_flattest(problem, x, value, H, lower, upper)
+    return covariance_from_hessian(lowest, H, problem.sample_count()), polished
+
+
+def _along_flattest(problem: Problem, x, value: float, hess, lower, upper) -> tuple[np.ndarray, float]:
+    """x moved to the vertex of a parabola fitted along the Hessian's flattest direction, where that is lower.
+
+    A derivative-free search stops anywhere along a valley whose floor changes
+    less than the renders' sampling noise between its last steps: a long
+    bone's axial rotation under gradient correlation is 30-100x flatter than
+    the other directions, and BOBYQA stopped up to 0.8 deg along it on the
+    realistic-radiograph benchmark.  Samples spread over +/- `_VALLEY_SPAN`
+    average that noise out.  Returns ``(x, value)``, unchanged if nothing is lower.
+    """
+    x = np.asarray(x, dtype=float)
+    direction = np.linalg.eigh(0.5 * (hess + hess.T))[1][:, 0]
+    ts = np.array([t for t in np.linspace(-_VALLEY_SPAN, _VALLEY_SPAN, _VALLEY_SAMPLES)
+                   if np.all((lower <= x + t * direction) & (x + t * direction <= upper))])
+    if len(ts) < 3:
+        return x, value
+    f = np.array([value if t == 0 else problem(x + t * direction) for t in ts])
+    a, b, _ = np.polyfit(ts, f, 2)
+    vertex = float(np.clip(-b / (2 * a), ts.min(), ts.max())) if a > 0 else float(ts[np.argmin(f)])
+    candidates = [(problem(x + vertex * direction), vertex), (float(f.min()), float(ts[np.argmin(f)]))]
+    lowest, t = min(candidates)
+    return (x + t * direction, lowest) if lowest < value else (x, value)
 
 
 def beam_directions(fluoroscopes: dict, point_world) -> dict:

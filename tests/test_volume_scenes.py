@@ -129,3 +129,26 @@ def test_a_following_roi_moves_with_the_bone_and_registers(case, tmp_path):
             assert (cols.mean() - cols0.mean(), rows.mean() - rows0.mean()) == pytest.approx(tuple(shift), abs=0.6)
         (result,) = register_bones(scene, renderer).values()
     assert geodesic_angle_deg(result.world_from_mesh, truth) < 0.5
+
+
+@pytest.mark.slow
+def test_uncertainty_comes_with_a_line_search_that_never_raises_the_objective(case):
+    from drrreg.registration import RegistrationSettings, register, targets_from_scene
+    from drrreg.render import Renderer
+
+    folder, _, _, truth, other, start, pivot = case
+    scene = load_scene(folder / "scene.json")
+    bone, fixed = scene.bones
+    settings = RegistrationSettings(objective={"gradient_correlation": 1.0}, rotation_range_deg=6.0,
+                                    translation_range_mm=5.0, global_algorithm=None, local_max_evals=60,
+                                    coarse_size_px=48)
+    with Renderer() as renderer:
+        targets = targets_from_scene(scene, "dark", renderer, bone)
+        result = register(bone.model, scene.fluoroscopes, targets, start, pivot, settings, renderer,
+                          fixed=[(fixed.model, other)])
+    *search, last = result.stages
+    assert last["algorithm"] == "uncertainty" and last["evaluations"] >= 73  # the Hessian, then the line search
+    assert result.evaluations == sum(s["evaluations"] for s in result.stages)
+    assert result.objective <= search[-1]["value"] + 1e-12
+    assert all(0 < e < 1.0 for e in result.standard_errors["rotation_bone_deg"])
+    assert geodesic_angle_deg(result.world_from_mesh, truth) < geodesic_angle_deg(start, truth)
