@@ -25,6 +25,7 @@ from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_writable, write_atomic, write_json
 from .io.images import read_image, read_mask, write_outline_csv
 from .io.scene import load_scene
+from .io.sequence import read_sequence_truth
 from .io.volumes import read_volume
 from .mesh import load_mesh, mesh_centroid
 from .model import BoneModel
@@ -187,15 +188,21 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
 
 def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
     for bone in (b for b in scene.bones if b.name in results):
-        pose = results[bone.name].world_from_mesh
-        targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone, pose)
+        result = results[bone.name]
+        targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone,
+                                     result.world_from_mesh)
         for name, view in scene.views.items():
-            projection = renderer.render(view.fluoroscope, bone.model.mesh, pose, "silhouette")
+            # coverage: its outline is sub-pixel smooth where a silhouette's is a staircase
+            coverage = renderer.render(view.fluoroscope, bone.model.mesh, result.world_from_mesh, "coverage")
             target = targets[name]
             image = read_image(view.image) if view.image is not None else None
             stem = name if len(results) == 1 else f"{name}_{bone.name}"
-            write_overlay(out / f"{stem}_overlay.png", target.mask, projection, image,
-                          list(target.contours), outline_contours(projection))
+            quality = result.quality or {}
+            # over a radiograph alone (no target outline), the model's outline only: a filled projection hides the bone
+            write_overlay(out / f"{stem}_overlay.png", target.mask, coverage >= 0.5 if target.has_silhouette else None,
+                          image, list(target.contours), outline_contours(coverage),
+                          title=f"view {name} ({bone.name}): fit {quality.get('flag', 'not assessed')}",
+                          fit=quality.get("views", {}).get(name))
 
 
 def _standard_errors_text(result) -> str:
@@ -401,7 +408,8 @@ def cmd_track(args) -> int:
         finally:
             if bar is not None:
                 bar.close()
-        sheet = write_overlays(sequence, result.rows, Path(args.overlay), renderer) if args.overlay else None
+        sheet = (write_overlays(sequence, result.rows, Path(args.overlay), renderer,
+                                truth=read_sequence_truth(args.sequence)) if args.overlay else None)
     counts = ", ".join(f"{len(result.frames_with(flag))} {flag}" for flag in FLAGS)
     rate = result.computed / result.seconds if result.seconds > 0 else 0.0
     print(f"tracked {result.computed} frame(s) of {len(sequence.bones)} bone(s) in {result.seconds:.1f} s "

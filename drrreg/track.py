@@ -46,11 +46,11 @@ import numpy as np
 from . import objectives as obj
 from .features import outline_contours
 from .io.files import append_text, lock_file, write_text
-from .io.images import read_mask, read_target_file
+from .io.images import read_mask, read_target_file, write_png
 from .io.scene import SceneError
 from .io.sequence import Bone, read_sequence
-from .overlay import overlay_image
-from .pose import invert_rigid, pose_parameters, rigid, transform_points
+from .overlay import SheetCell, contact_sheet, overlay_picture, write_overlay
+from .pose import geodesic_angle_deg, invert_rigid, pose_parameters, rigid, transform_points
 from .registration import register, settings_from_options
 from .targets import make_target
 
@@ -608,12 +608,13 @@ def smooth_poses(rows, pivots: dict, window: int = 5, degree: int = 2) -> list[d
 # --------------------------------------------------------------------------
 # overlays
 # --------------------------------------------------------------------------
-FLAG_COLOURS = {"ok": (255, 255, 255), "global_fallback": (255, 200, 0), "poor": (255, 60, 60),
-                "missing_frame": (255, 60, 60)}  # RGB of the contact sheet's labels
+#: RGB of each flag's border on the contact sheet.
+FLAG_COLOURS = {"ok": (90, 90, 90), "global_fallback": (255, 190, 0), "poor": (255, 40, 200),
+                "missing_frame": (255, 40, 200)}
 
 
-def _frame_overlay(sequence, frame, rows, view, renderer) -> np.ndarray:
-    """RGB overlay of one frame and view: the frame's targets and the tracked bones' renders."""
+def _frame_overlay(sequence, frame, rows, view, renderer) -> tuple:
+    """`drrreg.overlay.overlay_picture`'s arguments for one frame and view: its targets and the bones' renders."""
     fluoro = sequence.fluoroscopes[view]
     w, h = fluoro.image_size_px
     target_mask, image, outlines = np.zeros((h, w), bool), None, []
@@ -629,53 +630,74 @@ def _frame_overlay(sequence, frame, rows, view, renderer) -> np.ndarray:
             outlines += list(target.contours)
     posed = [(b.mesh, _pose(rows[b.name])) for b in sequence.bones
              if b.name in rows and rows[b.name]["flag"] != "missing_frame"]
-    projection = _render_bones(renderer, fluoro, posed) if posed else None
-    return overlay_image(target_mask, projection, image, outlines,
-                         outline_contours(projection) if projection is not None else None)
+    if not posed:
+        return target_mask, None, image, outlines, None
+    meshes, poses = zip(*posed)
+    # coverage: its outline is sub-pixel smooth where a silhouette's is a staircase
+    coverage = renderer.render(fluoro, list(meshes), poses[0] if len(poses) == 1 else np.stack(poses), "coverage")
+    grey_only = image is not None and not target_mask.any()  # a radiograph: the model's outline over it, unfilled
+    return target_mask, None if grey_only else coverage >= 0.5, image, outlines, outline_contours(coverage)
 
 
-def write_overlays(sequence: Sequence, rows, out_dir, renderer, thumbnail_px: int = 192) -> Path:
+def _frame_caption(rows: dict, sequence, truth) -> tuple[str, list[str]]:
+    """A frame's worst flag and the lines that describe it: flag, objective and (with `truth`) error per bone."""
+    flag = max((r["flag"] for r in rows.values()), key=FLAGS.index)
+    lines = []
+    for bone in sequence.bones:
+        row = rows.get(bone.name)
+        if row is None:
+            continue
+        name = f"{bone.name}: " if len(sequence.bones) > 1 else ""
+        if row["flag"] == "missing_frame":
+            lines.append(f"{name}no pose")
+            continue
+        text = f"{name}objective {row['objective']:.3g}"
+        poses = (truth or {}).get(bone.name)
+        if poses is not None and 0 <= row["frame"] < len(poses):
+            pose, true = _pose(row), np.asarray(poses[row["frame"]], dtype=float)
+            pivot = np.asarray(bone.pivot_mm, dtype=float)
+            mm = np.linalg.norm(transform_points(pose, pivot[None])[0] - transform_points(true, pivot[None])[0])
+            text += f"; truth {geodesic_angle_deg(pose, true):.2f}° {mm:.2f} mm"
+        lines.append(text)
+    return flag, lines
+
+
+def write_overlays(sequence: Sequence, rows, out_dir, renderer, thumbnail_px: int = 192, truth=None) -> Path:
     """Overlay PNGs of every frame and view, and a contact sheet of them all.
 
-    Writes ``frame_NNNNN_VIEW.png`` (target blue, tracked render red,
-    overlap green, as `drrreg.overlay.overlay_image`) and
-    ``contact_sheet.png``: one cell per frame with its views side by side,
-    labelled with the frame number and the worst flag of its bones (white ok,
-    amber global_fallback, red poor / missing_frame).
+    Writes ``frame_NNNNN_VIEW.png`` (`drrreg.overlay.overlay_picture`: target
+    blue, tracked render red, overlap green, cropped to the bones, with the
+    frame, view, flag, objective and a legend) and ``contact_sheet.png``:
+    one cell per frame with its views' cropped panels side by side (each
+    labelled with its view), captioned with the frame number, its worst flag
+    and its objective (and its error against `truth`), framed in its flag's
+    colour (`FLAG_COLOURS`: grey ok, amber global_fallback, magenta poor /
+    missing_frame); the legend once at the top.
+
+    Parameters
+    ----------
+    truth : dict, optional
+        Per bone name, the true ``world_from_mesh`` of each frame number (a
+        synthetic sequence's "truth" section).
 
     Returns
     -------
     Path of the contact sheet.
     """
-    import cv2
-
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     by_frame = {}
     for row in rows:
         by_frame.setdefault(row["frame"], {})[row["bone"]] = row
     cells = []
     for frame in sorted(by_frame):
-        thumbs = []
+        flag, caption = _frame_caption(by_frame[frame], sequence, truth)
+        panels = []
         for view in sequence.fluoroscopes:
-            rgb = _frame_overlay(sequence, frame, by_frame[frame], view, renderer)
-            if not cv2.imwrite(str(out / f"frame_{frame:05d}_{view}.png"), rgb[..., ::-1]):
-                raise OSError(f"cannot write {out / f'frame_{frame:05d}_{view}.png'}")
-            scale = thumbnail_px / max(rgb.shape[:2])
-            thumbs.append(cv2.resize(rgb, (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale)),
-                                     interpolation=cv2.INTER_AREA))
-        cell = np.ascontiguousarray(np.hstack(thumbs))
-        flag = max((r["flag"] for r in by_frame[frame].values()), key=FLAGS.index)
-        cv2.putText(cell, f"{frame} {flag}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, FLAG_COLOURS[flag], 1,
-                    cv2.LINE_AA)
-        cells.append(cell)
-    columns = max(1, math.ceil(math.sqrt(len(cells))))
-    ch, cw = cells[0].shape[:2]
-    sheet = np.zeros((math.ceil(len(cells) / columns) * ch, columns * cw, 3), np.uint8)
-    for i, cell in enumerate(cells):
-        r, c = divmod(i, columns)
-        sheet[r * ch:r * ch + cell.shape[0], c * cw:c * cw + cell.shape[1]] = cell
-    path = out / "contact_sheet.png"
-    if not cv2.imwrite(str(path), sheet[..., ::-1]):
-        raise OSError(f"cannot write {path}")
-    return path
+            args = _frame_overlay(sequence, frame, by_frame[frame], view, renderer)
+            write_overlay(out / f"frame_{frame:05d}_{view}.png", *args, title=f"frame {frame}, view {view}: {flag}",
+                          notes=caption)
+            panels.append((view, overlay_picture(*args, labels=False, min_size_px=thumbnail_px,
+                                                 max_size_px=thumbnail_px, min_aspect=1.0).rgb))
+        cells.append(SheetCell(panels, [f"frame {frame}: {flag}", *caption], FLAG_COLOURS[flag]))
+    key = [(f"border: {flag}", FLAG_COLOURS[flag]) for flag in FLAGS[:3]]
+    return write_png(out / "contact_sheet.png", contact_sheet(cells, thumbnail_px, key=key))

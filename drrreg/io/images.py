@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, OutputError
 from .dicom import read_dicom_fluoroscopy
 from .files import write_atomic
 
 __all__ = ["IMAGE_SUFFIXES", "TARGET_KINDS", "read_image", "read_mask", "read_outline_csv", "read_soft_mask",
-           "read_target_file", "read_view_targets", "write_outline_csv"]
+           "read_target_file", "read_view_targets", "write_outline_csv", "write_png"]
 
 #: Image file types `read_image` reads.
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".npy", ".dcm")
@@ -107,6 +107,22 @@ def write_outline_csv(path, points) -> None:
         fh.write("x,y\n")
         for x, y in pts:
             fh.write(f"{float(x)!r},{float(y)!r}\n")
+
+
+def write_png(path, picture) -> Path:
+    """Write a uint8 picture, grey ``(h, w)`` or RGB ``(h, w, 3)``, as a PNG, atomically; returns the path."""
+    import cv2
+
+    picture = np.asarray(picture)
+    if picture.dtype != np.uint8 or picture.ndim not in (2, 3):
+        raise OutputError(f"{path}: a PNG picture must be uint8 (h, w) or (h, w, 3), got {picture.dtype} "
+                          f"{picture.shape}")
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(picture if picture.ndim == 2 else picture[..., ::-1]))
+    if not ok:
+        raise OutputError(f"{path}: cannot encode the picture as PNG")
+    with write_atomic(path, "wb") as fh:
+        fh.write(data.tobytes())
+    return Path(path)
 
 
 def read_image(path) -> np.ndarray:
