@@ -65,7 +65,7 @@ def test_register_writes_result_and_overlays(case, tmp_path, gl_platform, capsys
     assert np.abs(found - truth)[:3, 3].max() < 0.1
     for view in ("A", "B"):
         overlay = cv2.imread(str(tmp_path / "ov" / f"{view}_overlay.png"))
-        assert overlay.shape == (320, 320, 3)
+        assert min(overlay.shape[:2]) > 320  # the bone's crop, upscaled, under its header
         b, g, r = (overlay[..., i].astype(int) for i in range(3))
         green = (g > 60) & (g > 2 * b) & (g > 2 * r)  # target and projection overlap
         blue_or_red = ((b > 60) & (b > 2 * g)) | ((r > 60) & (r > 2 * g))  # either alone, or outlines

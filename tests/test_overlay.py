@@ -101,15 +101,27 @@ def test_title_and_fit_are_written_in_the_header(masks):
 def test_the_legend_shows_the_colours_drawn(masks):
     target, projection, t_out, p_out = masks
     picture = overlay_picture(target, projection, None, t_out, p_out, title="A", alpha=0.5)
-    header, panel = picture.rgb[:picture.panel_px[1]], picture.rgb[picture.panel_px[1]:]
+    header = picture.rgb[:picture.panel_px[1]]
+    # the swatches, left to right, in the legend's order (target, projection, overlap)
+    lefts = {}
     for _, colour in LEGEND:
-        assert _colour(header, colour).sum() > 50  # a filled swatch
-    assert _colour(panel, BLUE).sum() > 300 and _colour(panel, RED).sum() > 300  # the outlines
-    # fills: half the legend colour over black, in the right places
-    inside = np.round(picture.picture_from_frame([150, 120])).astype(int)
-    np.testing.assert_allclose(picture.rgb[inside[1], inside[0]], np.multiply(GREEN, 0.5), atol=1)
-    left = np.round(picture.picture_from_frame([150 - 38, 120])).astype(int)  # in the target, left of the projection
-    np.testing.assert_allclose(picture.rgb[left[1], left[0]], np.multiply(BLUE, 0.5), atol=1)
+        ys, xs = np.nonzero(_colour(header, colour))
+        assert len(xs) > 50  # a filled swatch
+        lefts[colour] = xs.min()
+    target_rgb, projection_rgb, overlap_rgb = sorted(lefts, key=lefts.get)
+    assert [label for label, _ in LEGEND] == ["target (image)", "model projection", "overlap"]
+
+    def near(u, v, r=3):
+        x, y = np.round(picture.picture_from_frame([u, v])).astype(int)
+        return picture.rgb[y - r:y + r + 1, x - r:x + r + 1]
+
+    # outlines: the target's left edge (u = 110) and the projection's right edge (u = 198) in their swatches' colours
+    assert _colour(near(110, 120), target_rgb).any() and not _colour(near(110, 120), projection_rgb).any()
+    assert _colour(near(198, 124), projection_rgb).any() and not _colour(near(198, 124), target_rgb).any()
+    # fills: half the swatch colour over black
+    np.testing.assert_allclose(near(150, 120, 0)[0, 0], np.multiply(overlap_rgb, 0.5), atol=1)
+    np.testing.assert_allclose(near(113, 120, 0)[0, 0], np.multiply(target_rgb, 0.5), atol=1)
+    np.testing.assert_allclose(near(195, 124, 0)[0, 0], np.multiply(projection_rgb, 0.5), atol=1)
     # over a radiograph with the model's outline alone: no target or overlap in the legend
     image = np.where(target, 0.2, 0.9) + 0.01 * np.random.default_rng(0).standard_normal((H, W))
     grey = overlay_picture(None, None, image, None, p_out, title="A")

@@ -16,7 +16,7 @@ from drrreg.phantoms import phantom_path
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.io.scene import SceneError
 from drrreg.synthetic import write_synthetic_sequence
-from drrreg.track import COLUMNS, DOF_COLUMNS, POSE_COLUMNS, load_sequence, predict_pose, read_poses, smooth_poses, track
+from drrreg.track import COLUMNS, DOF_COLUMNS, FLAG_COLOURS, POSE_COLUMNS, load_sequence, predict_pose, read_poses, smooth_poses, track
 
 FRAMES = 6
 TOLERANCE = (0.2, 0.1)  # deg, mm at the centroid: 384 px images of 1.33 mm pixels (0.95 mm at the bone)
@@ -169,8 +169,11 @@ def test_cli_resumes_a_finished_run_and_writes_overlays_and_smoothing(case, tmp_
                  "--quiet", "--platform", gl_platform]) == 0
     stdout = capsys.readouterr().out
     assert "tracked 0 frame(s)" in stdout and f"{FRAMES} already in" in stdout and f"{FRAMES} ok" in stdout
-    sheet = cv2.imread(str(tmp_path / "ov" / "contact_sheet.png"))
-    assert sheet.shape == (2 * 192, 3 * 2 * 192, 3)  # 6 frames in 3 columns, 2 views of 192 px each
+    sheet = cv2.imread(str(tmp_path / "ov" / "contact_sheet.png"))[..., ::-1]
+    border = (sheet == np.asarray(FLAG_COLOURS["ok"], np.uint8)).all(axis=-1).astype(np.uint8)
+    _, _, stats, _ = cv2.connectedComponentsWithStats(border)
+    assert sum(s[cv2.CC_STAT_AREA] > 1000 for s in stats[1:]) == FRAMES  # every frame's cell framed as ok
+    assert sheet.shape[1] >= 3 * 2 * 192  # 3 columns of 2 views of 192 px
     assert (tmp_path / "ov" / "frame_00005_B.png").is_file()
     smoothed = read_poses(tmp_path / "poses_smoothed.csv")
     assert [r["frame"] for r in smoothed] == list(range(FRAMES))
