@@ -29,11 +29,11 @@ from .io.sequence import read_sequence_truth
 from .io.volumes import read_volume
 from .mesh import load_mesh, mesh_centroid
 from .model import BoneModel
-from .overlay import write_overlay
+from .overlay import residual_image, write_overlay
 from .phantoms import phantom_path
 from .pose import geodesic_angle_deg, transform_points, world_from_mesh
 from .registration import register_bones, targets_from_scene
-from .render import PLATFORMS, GLUnavailableError
+from .render import PLATFORMS, DRRRenderer, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
 from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
 from .synthetic import write_case
@@ -187,6 +187,9 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
 
 
 def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
+    drr = DRRRenderer(renderer)
+    poses = {b.name: results[b.name].world_from_mesh if b.name in results else b.initial_world_from_mesh
+             for b in scene.bones}
     for bone in (b for b in scene.bones if b.name in results):
         result = results[bone.name]
         targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone,
@@ -196,13 +199,18 @@ def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
             coverage = renderer.render(view.fluoroscope, bone.model.mesh, result.world_from_mesh, "coverage")
             target = targets[name]
             image = read_image(view.image) if view.image is not None else None
+            residual = None
+            if target.image is not None:  # beside the radiograph: what the DRR of every bone leaves unexplained
+                rendered = drr.render([view.fluoroscope], [b.model for b in scene.bones],
+                                      [poses[b.name] for b in scene.bones])[0]
+                residual = residual_image(target.image, rendered, target.roi)
             stem = name if len(results) == 1 else f"{name}_{bone.name}"
             quality = result.quality or {}
             # over a radiograph alone (no target outline), the model's outline only: a filled projection hides the bone
             write_overlay(out / f"{stem}_overlay.png", target.mask, coverage >= 0.5 if target.has_silhouette else None,
                           image, list(target.contours), outline_contours(coverage),
                           title=f"view {name} ({bone.name}): fit {quality.get('flag', 'not assessed')}",
-                          fit=quality.get("views", {}).get(name))
+                          fit=quality.get("views", {}).get(name), residual=residual)
 
 
 def _standard_errors_text(result) -> str:

@@ -34,7 +34,7 @@ import numpy as np
 from .io.images import write_png
 
 __all__ = ["BLUE", "RED", "GREEN", "LEGEND", "OverlayPicture", "SheetCell", "contact_sheet", "crop_box", "fit_text",
-           "overlay_image", "overlay_picture", "write_overlay"]
+           "overlay_image", "overlay_picture", "residual_image", "write_overlay"]
 
 BLUE, RED, GREEN = (0, 90, 255), (255, 40, 40), (40, 200, 40)  # RGB
 CROP_RGB = (255, 210, 0)  # the crop's rectangle on the thumbnail
@@ -213,6 +213,8 @@ class OverlayPicture:
         Where the crop's top-left corner (the edge of pixel (u0, v0)) lies in `rgb`.
     thumbnail_px : (x0, y0, x1, y1) or None
         The full-frame thumbnail's place in `rgb` (None: not drawn).
+    residual_px : (x, y) or None
+        Where the residual panel's crop corner lies in `rgb` (None: not drawn).
     """
 
     rgb: np.ndarray
@@ -220,6 +222,7 @@ class OverlayPicture:
     scale: float
     panel_px: tuple
     thumbnail_px: tuple | None = None
+    residual_px: tuple | None = None
 
     def picture_from_frame(self, points_uv) -> np.ndarray:
         """Frame pixel coordinates (u, v), pixel centres at integers, to picture coordinates (x, y)."""
@@ -279,8 +282,55 @@ def _panel(image, t, p, outlines, box, scale, alpha) -> np.ndarray:
     return out
 
 
+def residual_image(image, drr, roi=None) -> np.ndarray:
+    """What an intensity registration leaves unexplained: ``image - (a * drr + b)``, a and b fitted by least squares.
+
+    Inside `roi` (default: every finite pixel); NaN outside it.
+
+    Examples
+    --------
+    >>> drr = np.arange(12.0).reshape(3, 4)
+    >>> bool(np.allclose(residual_image(5.0 - 2.0 * drr, drr), 0.0))
+    True
+    """
+    image, drr = np.asarray(image, dtype=float), np.asarray(drr, dtype=float)
+    inside = np.isfinite(image) & np.isfinite(drr) & (True if roi is None else np.asarray(roi, bool))
+    out = np.full(image.shape, np.nan)
+    if inside.sum() >= 2:
+        design = np.c_[drr[inside], np.ones(int(inside.sum()))]
+        (a, b), *_ = np.linalg.lstsq(design, image[inside], rcond=None)
+        out[inside] = image[inside] - (a * drr[inside] + b)
+    return out
+
+
+def _span(residual, box) -> float:
+    """The residual panel's grey range: the 99th percentile of |residual| in the crop (1 without one)."""
+    u0, v0, u1, v1 = box
+    r = np.abs(np.asarray(residual, dtype=float)[v0:v1, u0:u1])
+    r = r[np.isfinite(r)]
+    span = float(np.percentile(r, 99)) if r.size else 0.0
+    return span if span > 0 else 1.0
+
+
+def _residual_panel(residual, box, scale, span, outlines) -> np.ndarray:
+    import cv2
+
+    u0, v0, u1, v1 = box
+    r = np.asarray(residual, dtype=float)[v0:v1, u0:u1]
+    inside = np.isfinite(r)
+    grey = np.where(inside, 0.5 + 0.5 * np.clip(r / span, -1, 1), 0.5).astype(np.float32)
+    size = (max(1, round((u1 - u0) * scale)), max(1, round((v1 - v0) * scale)))
+    grey = cv2.resize(grey, size, interpolation=cv2.INTER_LINEAR if scale > 1 else cv2.INTER_AREA)
+    inside = cv2.resize(inside.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    out = np.where(inside[..., None], np.round(grey * 255)[..., None], np.asarray((40, 40, 70), float))
+    out = np.ascontiguousarray(out.astype(np.uint8))
+    shifted = [([(c - (u0, v0) + 0.5) * scale - 0.5 for c in pieces], colour) for pieces, colour in outlines]
+    _polylines(out, shifted, 1 if scale < 2.5 else 2)
+    return out
+
+
 def overlay_picture(target_mask, projection_mask, image=None, target_outline=None, projection_outline=None, *,
-                    title: str | None = None, fit: dict | None = None, notes=(), crop: bool = True,
+                    title: str | None = None, fit: dict | None = None, notes=(), residual=None, crop: bool = True,
                     labels: bool = True, thumbnail: bool = True, min_size_px: int = 560,
                     max_size_px: int | None = None, margin_fraction: float = 0.15, min_margin_px: float = 8.0,
                     min_aspect: float = 0.5, alpha: float | None = None) -> OverlayPicture:
@@ -296,6 +346,9 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
         The view's fit in plain units (`fit_text`), the header's second line.
     notes : sequence of str
         Further header lines.
+    residual : (h, w) array, optional
+        Drawn beside the overlay, same crop, in grey (mid-grey 0, NaN dark):
+        e.g. `residual_image` of an intensity registration.
     crop : bool
         Show `crop_box` of the target and projection (else the whole frame).
     labels : bool
@@ -336,6 +389,8 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
     font, bold = _font(size), _font(size, True)
     shown = [e for e, present in zip(LEGEND, (t.any() or outlines[0][0], p.any() or outlines[1][0],
                                               (t & p).any())) if present]
+    span = None if residual is None else _span(residual, box)
+    notes = [*notes, *([] if span is None else [f"right: residual (mid-grey 0, black / white ±{span:.3g})"])]
     lines = [(text, f) for text, f in ((title, bold), (fit_text(fit), font), *((n, font) for n in notes)) if text]
     line_px, pad = round(1.4 * size), size // 2
     header_h = 2 * pad + line_px * (len(lines) + bool(shown))
@@ -344,12 +399,18 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
     thumb_scale = thumb_h / shape[0]
     full = box == (0, 0, shape[1], shape[0])
     thumb_w = 0 if full or not thumbnail else max(1, round(shape[1] * thumb_scale))
-    width = max(round((box[2] - box[0]) * scale), pad + text_w + 2 * pad + thumb_w + pad)
+    n_panels, gap = 1 + (residual is not None), size // 2
+    width = max(n_panels * round((box[2] - box[0]) * scale) + (n_panels - 1) * gap,
+                pad + text_w + 2 * pad + thumb_w + pad)
     if crop:  # show more of the frame beside a narrow bone rather than an empty band
-        extra = max(0, min(shape[1], int(np.ceil(width / scale))) - (box[2] - box[0]))
+        wanted = (width - (n_panels - 1) * gap) / n_panels
+        extra = max(0, min(shape[1], int(np.ceil(wanted / scale))) - (box[2] - box[0]))
         u0 = int(np.clip(box[0] - extra // 2, 0, shape[1] - (box[2] - box[0]) - extra))
         box = (u0, box[1], u0 + box[2] - box[0] + extra, box[3])
     panel = _panel(image, t, p, outlines, box, scale, alpha)
+    if residual is not None:
+        right = _residual_panel(residual, box, scale, span, outlines[1:])
+        panel = np.hstack([panel, np.full((panel.shape[0], gap, 3), PANEL_RGB, np.uint8), right])
     ph, pw = panel.shape[:2]
     width = max(width, pw)
     canvas = Image.new("RGB", (width, header_h + ph), PANEL_RGB)
@@ -374,7 +435,8 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
         draw.rectangle([x0 + u0 * thumb_scale, pad + v0 * thumb_scale, x0 + u1 * thumb_scale - 1,
                         pad + v1 * thumb_scale - 1], outline=CROP_RGB, width=max(1, size // 8))
         draw.rectangle([x0 - 1, pad - 1, x0 + thumb_w, pad + thumb_h], outline=(110, 110, 110))
-    return OverlayPicture(np.asarray(canvas), box, scale, panel_xy, thumb_box)
+    residual_xy = None if residual is None else (panel_xy[0] + (pw - gap) // 2 + gap, header_h)
+    return OverlayPicture(np.asarray(canvas), box, scale, panel_xy, thumb_box, residual_xy)
 
 
 @dataclass

@@ -9,7 +9,7 @@ from drrreg.fluoroscope import biplane
 from drrreg.io.sequence import read_sequence_truth
 from drrreg.mesh import mesh_centroid
 from drrreg.overlay import (BLUE, GREEN, LEGEND, RED, SheetCell, contact_sheet, crop_box, fit_text, overlay_image,
-                            overlay_picture, write_overlay)
+                            overlay_picture, residual_image, write_overlay)
 from drrreg.phantoms import phantom_path
 from drrreg.pose import world_from_mesh
 from drrreg.synthetic import write_synthetic_sequence
@@ -194,3 +194,29 @@ def test_tracking_overlays_are_cropped_labelled_and_flagged(tmp_path, renderer, 
     assert _colour(frame, BLUE).sum() > 100 and _colour(frame, RED).sum() > 100
     for k in range(3):
         assert (tmp_path / "ov" / f"frame_{k:05d}_B.png").is_file()
+
+
+def test_residual_panel_shows_what_the_fitted_drr_leaves(masks):
+    target, projection, _, p_out = masks
+    drr = target * 30.0  # mm of bone
+    rng = np.random.default_rng(1)
+    image = 200.0 - 4.0 * drr + rng.normal(0, 0.5, drr.shape)  # bone dark
+    roi = np.zeros_like(target)
+    roi[60:200, 80:240] = True
+    residual = residual_image(image, drr, roi)
+    assert np.isnan(residual[~roi]).all() and np.nanstd(residual) == pytest.approx(0.5, rel=0.1)
+    shifted = residual_image(image, np.roll(drr, 6, axis=1), roi)  # a DRR 6 px off: its edges stand out
+    assert np.nanmax(np.abs(shifted)) > 50
+    picture = overlay_picture(None, None, image, None, p_out, title="A", residual=shifted)
+    x0, y0 = picture.residual_px
+    assert x0 > picture.panel_px[0] + 0.8 * (picture.crop_px[2] - picture.crop_px[0]) * picture.scale
+    right = picture.rgb[y0:, x0:].astype(int)
+
+    def at(u, v):
+        x, y = np.round((np.array([u, v]) - picture.crop_px[:2] + 0.5) * picture.scale - 0.5).astype(int)
+        return right[y, x]
+
+    # mid-grey inside the bone and the background; white / black where the shifted DRR's edges miss the image
+    assert abs(at(150, 120)[0] - 128) < 20 and abs(at(100, 80)[0] - 128) < 20
+    assert at(112, 120)[0] < 40 and at(192, 120)[0] > 220  # dark bone the DRR misses: -; DRR bone beyond it: +
+    assert _colour(right, RED).sum() > 100  # the model's outline drawn on it
