@@ -266,20 +266,30 @@ def _draw_legend(draw, xy, entries, font, size_px: int) -> None:
         x += _text_width(label, font) + size_px
 
 
-def _panel(image, t, p, outlines, box, scale, alpha) -> np.ndarray:
-    """The crop `box` of the overlay, drawn at `scale` (masks as pixels, outlines as thin lines)."""
+def _scaled(array, box, scale, smooth: bool) -> np.ndarray:
+    """The crop `box` of a frame-sized array resized by `scale` (smooth: linear / area; else nearest)."""
     import cv2
 
     u0, v0, u1, v1 = box
     size = (max(1, round((u1 - u0) * scale)), max(1, round((v1 - v0) * scale)))
-    grey = None if image is None else np.asarray(image, dtype=np.float32)[v0:v1, u0:u1]
-    rgb = _grey(grey, (v1 - v0, u1 - u0)) * 255
-    rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_LINEAR if scale > 1 else cv2.INTER_AREA)
-    masks = [cv2.resize(m[v0:v1, u0:u1].astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0 for m in (t, p)]
-    out = _blend(rgb, *masks, alpha)
-    shifted = [([(c - (u0, v0) + 0.5) * scale - 0.5 for c in pieces], colour) for pieces, colour in outlines]
+    interpolation = (cv2.INTER_LINEAR if scale > 1 else cv2.INTER_AREA) if smooth else cv2.INTER_NEAREST
+    return cv2.resize(np.ascontiguousarray(array[v0:v1, u0:u1]), size, interpolation=interpolation)
+
+
+def _draw_outlines(out, outlines, box, scale) -> np.ndarray:
+    """Outlines in frame pixels drawn over a picture of the crop `box` at `scale` (pixel centres kept)."""
+    shifted = [([(c - box[:2] + 0.5) * scale - 0.5 for c in pieces], colour) for pieces, colour in outlines]
     _polylines(out, shifted, 1 if scale < 2.5 else 2)
     return out
+
+
+def _panel(image, t, p, outlines, box, scale, alpha) -> np.ndarray:
+    """The crop `box` of the overlay, drawn at `scale` (masks as pixels, outlines as thin lines)."""
+    u0, v0, u1, v1 = box
+    grey = None if image is None else np.asarray(image, dtype=np.float32)[v0:v1, u0:u1]
+    rgb = _scaled(_grey(grey, (v1 - v0, u1 - u0)) * 255, (0, 0, u1 - u0, v1 - v0), scale, True)
+    masks = [_scaled(m.astype(np.uint8), box, scale, False) > 0 for m in (t, p)]
+    return _draw_outlines(_blend(rgb, *masks, alpha), outlines, box, scale)
 
 
 def residual_image(image, drr, roi=None) -> np.ndarray:
@@ -313,20 +323,12 @@ def _span(residual, box) -> float:
 
 
 def _residual_panel(residual, box, scale, span, outlines) -> np.ndarray:
-    import cv2
-
-    u0, v0, u1, v1 = box
-    r = np.asarray(residual, dtype=float)[v0:v1, u0:u1]
+    r = np.asarray(residual, dtype=float)
     inside = np.isfinite(r)
-    grey = np.where(inside, 0.5 + 0.5 * np.clip(r / span, -1, 1), 0.5).astype(np.float32)
-    size = (max(1, round((u1 - u0) * scale)), max(1, round((v1 - v0) * scale)))
-    grey = cv2.resize(grey, size, interpolation=cv2.INTER_LINEAR if scale > 1 else cv2.INTER_AREA)
-    inside = cv2.resize(inside.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    grey = _scaled(np.where(inside, 0.5 + 0.5 * np.clip(r / span, -1, 1), 0.5).astype(np.float32), box, scale, True)
+    inside = _scaled(inside.astype(np.uint8), box, scale, False) > 0
     out = np.where(inside[..., None], np.round(grey * 255)[..., None], np.asarray((40, 40, 70), float))
-    out = np.ascontiguousarray(out.astype(np.uint8))
-    shifted = [([(c - (u0, v0) + 0.5) * scale - 0.5 for c in pieces], colour) for pieces, colour in outlines]
-    _polylines(out, shifted, 1 if scale < 2.5 else 2)
-    return out
+    return _draw_outlines(np.ascontiguousarray(out.astype(np.uint8)), outlines, box, scale)
 
 
 def overlay_picture(target_mask, projection_mask, image=None, target_outline=None, projection_outline=None, *,

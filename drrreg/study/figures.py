@@ -16,9 +16,9 @@ from ..overlay import write_overlay
 from ..pose import world_from_mesh
 from ..registration import Problem
 from ..render.intensity import beer_lambert
-from .protocol import (AMBIGUOUS_DEG, DOFS, FOUND, OBJECTIVES, PLANES, PROJECTIONS, SYMBOLS, UNITS, StudyWorker,
+from .protocol import (AMBIGUOUS_DEG, DOFS, FOUND, OBJECTIVES, PLANES, PROJECTIONS, SYMBOLS, StudyWorker,
                        read_thesis_poses, study_mesh, study_views, weights_text)
-from .store import case_of, far_attempts, summary_column
+from .store import case_of, far_attempts
 
 __all__ = ["write_figures", "ambiguity_figure"]
 
@@ -32,46 +32,80 @@ def _preferred_case(runs, pose: str, projection: str):
                                      -c.range_deg_mm))
 
 
-def write_figures(out: Path, runs, summary, settings, mesh_path, renderer) -> list[str]:
+def write_figures(out: Path, runs, settings, mesh_path, renderer) -> list[str]:
     """Draw the figures into ``out/figures``; their paths relative to `out`."""
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
-    written = [_error_figure(figures / "errors.png", summary), _convergence_figure(figures / "convergence.png", runs),
+    written = [_error_figure(figures / "errors.png", runs), _convergence_figure(figures / "convergence.png", runs),
                ambiguity_figure(figures / "ambiguity.png", runs, settings, mesh_path, renderer)]
     written += _overlays(figures / "overlays", runs, settings, mesh_path, renderer)
     return [str(p.relative_to(out)) for p in written if p is not None]
 
 
-def _error_figure(path: Path, summary):
-    from matplotlib.figure import Figure
+#: Font sizes (pt) of the figures, saved at `DPI`: 10 pt or more, readable on the page as saved.
+FONT = {"title": 11, "label": 11, "tick": 10, "legend": 10}
+DPI = 100
+#: |error| below this is drawn at it (log axes; errors of idealised fits reach 1e-6).
+ERROR_FLOOR = 1e-5
 
-    panels = sorted({(r["planes"], float(r["range_deg_mm"])) for r in summary},
+
+def _style(ax, title: str | None = None, xlabel: str | None = None, ylabel: str | None = None) -> None:
+    if title:
+        ax.set_title(title, fontsize=FONT["title"])
+    if xlabel:
+        ax.set_xlabel(xlabel, fontsize=FONT["label"])
+    if ylabel:
+        ax.set_ylabel(ylabel, fontsize=FONT["label"])
+    ax.tick_params(labelsize=FONT["tick"])
+    ax.grid(True, which="major", axis="y", color="0.9", lw=0.6)
+    ax.set_axisbelow(True)
+
+
+def _error_figure(path: Path, runs):
+    """|error| per DOF over every run, as boxes per objective: rotations (deg) and translations (mm) on own axes."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    panels = sorted({(r["planes"], float(r["range_deg_mm"])) for r in runs},
                     key=lambda k: (list(PLANES).index(k[0]), k[1]))
-    projections = [p for p in PROJECTIONS if any(r["projection"] == p for r in summary)]
+    projections = [p for p in PROJECTIONS if any(r["projection"] == p for r in runs)]
     if not panels:
         return None
-    fig = Figure(figsize=(4.2 * len(projections), 2.6 * len(panels)), dpi=80)
-    axes = np.atleast_2d(fig.subplots(len(panels), len(projections), squeeze=False))
-    labels = [f"{SYMBOLS[d]} {u}" for d, u in zip(DOFS, UNITS)] + ["geo deg"]
+    names = [o for o in OBJECTIVES if any(r["objective"] == o for r in runs)]
+    colours = {o: f"C{k}" for k, o in enumerate(names)}
+    groups = {"deg": ([f"e_{d}_deg" for d in DOFS[:3]] + ["geodesic_deg"], [SYMBOLS[d] for d in DOFS[:3]] + ["geodesic"]),
+              "mm": ([f"e_{d}_mm" for d in DOFS[3:]], [SYMBOLS[d] for d in DOFS[3:]])}
+    fig = Figure(figsize=(3.9 * 2 * len(projections), 3.3 * len(panels) + 0.6), dpi=DPI)
+    axes = fig.subplots(len(panels), 2 * len(projections), squeeze=False)
     for i, (planes, rng) in enumerate(panels):
         for j, projection in enumerate(projections):
-            ax = axes[i, j]
-            names = [o for o in OBJECTIVES if any(r["study_objective"] == o for r in summary)]
-            for k, objective in enumerate(names):
-                rows = [r for r in summary if (r["planes"], float(r["range_deg_mm"]), r["projection"],
-                                               r["study_objective"]) == (planes, rng, projection, objective)
-                        and r["runs"].startswith("all")]
-                if rows:
-                    values = ([np.mean([r[summary_column(d)] for r in rows]) for d in DOFS]
-                              + [np.mean([r["geodesic_deg"] for r in rows])])
-                    x = np.arange(len(labels)) + (k - (len(names) - 1) / 2) * 0.8 / len(names)
-                    ax.bar(x, np.maximum(values, 1e-5), width=0.8 / len(names), label=objective)
-            ax.set_yscale("log")
-            ax.set_xticks(np.arange(len(labels)), labels, fontsize=6)
-            ax.tick_params(axis="y", labelsize=6)
-            ax.set_title(f"{planes} {projection} ±{rng:g}: mean |error| over poses", fontsize=7)
-            ax.legend(fontsize=5)
-    fig.tight_layout()
+            part = [r for r in runs if (r["planes"], float(r["range_deg_mm"]), r["projection"]) == (planes, rng,
+                                                                                                    projection)]
+            for g, (unit, (columns, labels)) in enumerate(groups.items()):
+                ax = axes[i, 2 * j + g]
+                present = [o for o in names if any(r["objective"] == o for r in part)]
+                width = 0.8 / max(1, len(present))
+                for k, objective in enumerate(present):
+                    rows = [r for r in part if r["objective"] == objective]
+                    data = [np.maximum(np.abs([r[c] for r in rows]), ERROR_FLOOR) for c in columns]
+                    x = np.arange(len(columns)) + (k - (len(present) - 1) / 2) * width
+                    ax.boxplot(data, positions=x, widths=0.85 * width, patch_artist=True, manage_ticks=False,
+                               boxprops={"facecolor": colours[objective], "alpha": 0.75, "lw": 0.8},
+                               medianprops={"color": "black", "lw": 1.2}, whiskerprops={"lw": 0.8},
+                               capprops={"lw": 0.8}, flierprops={"marker": ".", "markersize": 3,
+                                                                  "markeredgecolor": colours[objective]})
+                ax.set_yscale("log")
+                ax.set_xticks(np.arange(len(columns)), labels)
+                ax.set_xlim(-0.6, len(columns) - 0.4)
+                n = len({(r["pose"], r["seed"]) for r in part})
+                _style(ax, f"{planes}, {projection}, ±{rng:g}: {unit} ({n} runs a box)", ylabel=f"|error| ({unit})")
+    handles = [Patch(facecolor=colours[o], alpha=0.75, label=f"{o} ({OBJECTIVES[o].thesis_name})") for o in names]
+    height = fig.get_figheight()
+    fig.suptitle("|found - true| over every run and pose: boxes 25-75%, whiskers 1.5 IQR, black line the median "
+                 f"(below {ERROR_FLOOR:g} drawn at it)", fontsize=FONT["title"], y=1 - 0.08 / height, va="top")
+    fig.legend(handles=handles, loc="center", bbox_to_anchor=(0.5, 1 - 0.45 / height), ncol=len(names),
+               fontsize=FONT["legend"], frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.65 / height))
     fig.savefig(path)
     return path
 
@@ -87,7 +121,7 @@ def _convergence_figure(path: Path, runs):
     names = [o for o in OBJECTIVES if any(r["objective"] == o and r["history"] for r in runs)]
     if not names:
         return None
-    fig = Figure(figsize=(3.2 * len(names), 2.6), dpi=80)
+    fig = Figure(figsize=(4.6 * len(names), 3.8), dpi=DPI)
     axes = np.atleast_1d(fig.subplots(1, len(names), squeeze=False)[0])
     for ax, objective in zip(axes, names):
         part = [r for r in runs if r["objective"] == objective and r["history"]]
@@ -105,11 +139,10 @@ def _convergence_figure(path: Path, runs):
                 ax.axvline(edge, color="0.85", lw=0.5)
         ax.set_xscale("log")
         ax.set_yscale("log")
-        ax.set_xlabel("evaluation", fontsize=7)
-        ax.set_title(f"{objective}: {case.planes} {case.projection} ±{case.range_deg_mm:g}, median run", fontsize=7)
-        ax.tick_params(labelsize=6)
-        ax.legend(fontsize=5)
-    axes[0].set_ylabel("best objective so far (per stage)", fontsize=7)
+        _style(ax, f"{objective}: {case.planes} {case.projection} ±{case.range_deg_mm:g}\nmedian run per pose",
+               "evaluation")
+        ax.legend(fontsize=FONT["legend"], ncol=2)
+    axes[0].set_ylabel("best objective so far (per stage)", fontsize=FONT["label"])
     fig.tight_layout()
     fig.savefig(path)
     return path
@@ -137,7 +170,7 @@ def ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: i
         return None
     worker = StudyWorker(mesh_path, settings, "", renderer=renderer)
     names = [o for o in OBJECTIVES if any(k[0] == o for k in far)]
-    fig = Figure(figsize=(3.4 * len(names), 2.6), dpi=80)
+    fig = Figure(figsize=(5.6 * len(names), 5.2), dpi=DPI)
     axes = np.atleast_1d(fig.subplots(1, len(names), squeeze=False)[0])
     t = np.linspace(-0.5, 1.5, samples)
     for ax, objective in zip(axes, names):
@@ -157,11 +190,10 @@ def ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: i
         ax.axvline(0, color="0.6", lw=0.5)
         ax.axvline(1, color="0.6", lw=0.5)
         ax.set_yscale("log")
-        ax.set_xlabel("0: truth, 1: the attempt's result", fontsize=7)
-        ax.set_title(f"{OBJECTIVES[objective].thesis_name}: {weights_text(OBJECTIVES[objective].refine)} "
-                     "from the truth to the farthest attempt", fontsize=7)
-        ax.tick_params(labelsize=6)
-        ax.legend(fontsize=5)
+        _style(ax, f"{OBJECTIVES[objective].thesis_name}: {weights_text(OBJECTIVES[objective].refine)}\n"
+                   "from the truth to the farthest attempt", "0: truth, 1: the attempt's result")
+        ax.legend(fontsize=FONT["legend"], loc="upper center",
+                  bbox_to_anchor=(0.5, -0.2), frameon=False)
     fig.tight_layout()
     fig.savefig(path)
     return path

@@ -303,7 +303,7 @@ def write_report(out: Path, runs, summary, settings: StudySettings, mesh_path, t
     thesis = read_thesis_errors()
     poses = list(read_thesis_poses())
     index = _index(summary)
-    figures = write_figures(out, runs, summary, settings, mesh_path, renderer)
+    figures = write_figures(out, runs, settings, mesh_path, renderer)
     mesh = study_mesh(mesh_path, settings.model_faces)
     s = settings
     lines = [
