@@ -395,12 +395,14 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
     notes = [*notes, *([] if span is None else [f"right: residual (mid-grey 0, black / white ±{span:.3g})"])]
     lines = [(text, f) for text, f in ((title, bold), (fit_text(fit), font), *((n, font) for n in notes)) if text]
     line_px, pad = round(1.4 * size), size // 2
-    header_h = 2 * pad + line_px * (len(lines) + bool(shown))
+    full = box == (0, 0, shape[1], shape[0])
+    with_thumbnail = thumbnail and not full
+    # the thumbnail at least 3 lines high, to be read
+    header_h = 2 * pad + line_px * max(len(lines) + bool(shown), 3 if with_thumbnail else 0)
     text_w = max([_text_width(text, f) for text, f in lines] + [_legend_width(shown, font, size)])
     thumb_h = header_h - 2 * pad
     thumb_scale = thumb_h / shape[0]
-    full = box == (0, 0, shape[1], shape[0])
-    thumb_w = 0 if full or not thumbnail else max(1, round(shape[1] * thumb_scale))
+    thumb_w = max(1, round(shape[1] * thumb_scale)) if with_thumbnail else 0
     n_panels, gap = 1 + (residual is not None), size // 2
     width = max(n_panels * round((box[2] - box[0]) * scale) + (n_panels - 1) * gap,
                 pad + text_w + 2 * pad + thumb_w + pad)

@@ -220,3 +220,15 @@ def test_residual_panel_shows_what_the_fitted_drr_leaves(masks):
     assert abs(at(150, 120)[0] - 128) < 20 and abs(at(100, 80)[0] - 128) < 20
     assert at(112, 120)[0] < 40 and at(192, 120)[0] > 220  # dark bone the DRR misses: -; DRR bone beyond it: +
     assert _colour(right, RED).sum() > 100  # the model's outline drawn on it
+
+
+def test_sequence_truth_is_read_and_checked(tmp_path):
+    from drrreg.io.files import write_json
+    from drrreg.io.scene import SceneError
+
+    poses = np.stack([np.eye(4)] * 3)
+    assert read_sequence_truth(write_json(tmp_path / "none.json", {"bones": [], "views": []})) is None
+    truth = read_sequence_truth(write_json(tmp_path / "t.json", {"truth": {"humerus": poses}}))
+    np.testing.assert_array_equal(truth["humerus"], poses)
+    with pytest.raises(SceneError, match="truth"):
+        read_sequence_truth(write_json(tmp_path / "bad.json", {"truth": {"humerus": [[1, 2, 3]]}}))

@@ -75,7 +75,7 @@ def _error_figure(path: Path, runs):
     colours = {o: f"C{k}" for k, o in enumerate(names)}
     groups = {"deg": ([f"e_{d}_deg" for d in DOFS[:3]] + ["geodesic_deg"], [SYMBOLS[d] for d in DOFS[:3]] + ["geodesic"]),
               "mm": ([f"e_{d}_mm" for d in DOFS[3:]], [SYMBOLS[d] for d in DOFS[3:]])}
-    fig = Figure(figsize=(3.9 * 2 * len(projections), 3.3 * len(panels) + 0.6), dpi=DPI)
+    fig = Figure(figsize=(3.9 * 2 * len(projections), 3.3 * len(panels) + 0.9), dpi=DPI)
     axes = fig.subplots(len(panels), 2 * len(projections), squeeze=False)
     for i, (planes, rng) in enumerate(panels):
         for j, projection in enumerate(projections):
@@ -98,14 +98,14 @@ def _error_figure(path: Path, runs):
                 ax.set_xticks(np.arange(len(columns)), labels)
                 ax.set_xlim(-0.6, len(columns) - 0.4)
                 n = len({(r["pose"], r["seed"]) for r in part})
-                _style(ax, f"{planes}, {projection}, ±{rng:g}: {unit} ({n} runs a box)", ylabel=f"|error| ({unit})")
+                _style(ax, f"{planes}, {projection}, ±{rng:g}: {unit}\n{n} runs a box", ylabel=f"|error| ({unit})")
     handles = [Patch(facecolor=colours[o], alpha=0.75, label=f"{o} ({OBJECTIVES[o].thesis_name})") for o in names]
     height = fig.get_figheight()
-    fig.suptitle("|found - true| over every run and pose: boxes 25-75%, whiskers 1.5 IQR, black line the median "
-                 f"(below {ERROR_FLOOR:g} drawn at it)", fontsize=FONT["title"], y=1 - 0.08 / height, va="top")
-    fig.legend(handles=handles, loc="center", bbox_to_anchor=(0.5, 1 - 0.45 / height), ncol=len(names),
+    fig.suptitle("|found - true| over every run and pose\nboxes 25-75%, whiskers 1.5 IQR, black line the median; "
+                 f"below {ERROR_FLOOR:g} drawn at it", fontsize=FONT["title"], y=1 - 0.08 / height, va="top")
+    fig.legend(handles=handles, loc="center", bbox_to_anchor=(0.5, 1 - 0.68 / height), ncol=min(len(names), 2 * len(projections)),
                fontsize=FONT["legend"], frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.65 / height))
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.85 / height))
     fig.savefig(path)
     return path
 
@@ -170,7 +170,7 @@ def ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: i
         return None
     worker = StudyWorker(mesh_path, settings, "", renderer=renderer)
     names = [o for o in OBJECTIVES if any(k[0] == o for k in far)]
-    fig = Figure(figsize=(5.6 * len(names), 5.2), dpi=DPI)
+    fig = Figure(figsize=(5.6 * len(names), 6.4), dpi=DPI)
     axes = np.atleast_1d(fig.subplots(1, len(names), squeeze=False)[0])
     t = np.linspace(-0.5, 1.5, samples)
     for ax, objective in zip(axes, names):
@@ -194,6 +194,7 @@ def ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: i
                    "from the truth to the farthest attempt", "0: truth, 1: the attempt's result")
         ax.legend(fontsize=FONT["legend"], loc="upper center",
                   bbox_to_anchor=(0.5, -0.2), frameon=False)
+    axes[0].set_ylabel("refinement objective", fontsize=FONT["label"])
     fig.tight_layout()
     fig.savefig(path)
     return path
@@ -210,13 +211,17 @@ def _overlays(folder: Path, runs, settings, mesh_path, renderer) -> list[Path]:
             best = min((r for r in runs if case_of(r) == case), key=lambda r: r["objective_value"])
             found = world_from_mesh([best[c] for c in FOUND[:3]], [best[c] for c in FOUND[3:]], "thesis")
             truth = world_from_mesh(*poses[pose], "thesis")
+            error_mm = float(np.linalg.norm([best[f"e_{d}_mm"] for d in DOFS[3:]]))
             for name, view in study_views(projection, case.planes, settings).items():
                 target = renderer.render(view, mesh, truth, "silhouette")
                 projected = renderer.render(view, mesh, found, "silhouette")
                 image = beer_lambert(renderer.render(view, mesh, truth, "path_length"), settings.mu_per_mm)
                 written.append(write_overlay(
                     folder / f"{pose}_{projection}_{name}.png", target, projected, image,
-                    outline_contours(target.astype(np.float32)), outline_contours(projected.astype(np.float32))))
+                    outline_contours(target.astype(np.float32)), outline_contours(projected.astype(np.float32)),
+                    title=f"{pose}, {projection}, view {name}: {case.objective}, {case.planes} ±{case.range_deg_mm:g}",
+                    notes=[f"best run (seed {best['seed']}): error {best['geodesic_deg']:.3g}° (geodesic), "
+                           f"{error_mm:.3g} mm (centroid)"]))
     return written
 
 
