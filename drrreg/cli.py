@@ -210,7 +210,8 @@ def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
             write_overlay(out / f"{stem}_overlay.png", target.mask, coverage >= 0.5 if target.has_silhouette else None,
                           image, list(target.contours), outline_contours(coverage),
                           title=f"view {name} ({bone.name}): fit {quality.get('flag', 'not assessed')}",
-                          fit=quality.get("views", {}).get(name), residual=residual)
+                          fit=quality.get("views", {}).get(name), residual=residual,
+                          notes=[] if quality.get("flag", "good") == "good" else quality["reason"].split("; "))
 
 
 def _standard_errors_text(result) -> str:

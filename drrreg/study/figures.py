@@ -134,13 +134,15 @@ def _convergence_figure(path: Path, runs):
                 continue
             run = rows[len(rows) // 2]  # the median run by final objective
             x, y = _history(run["history"])
-            ax.plot(x, np.maximum(y, 1e-12), label=pose, lw=1)
+            (line,) = ax.plot(x, np.maximum(y, 1e-12), label=pose, lw=1.4)
+            for other in rows:  # the spread: every run of the pose, faint in its colour
+                ax.plot(*_history(other["history"]), color=line.get_color(), lw=0.6, alpha=0.2)
             for edge in np.cumsum([int(e) for e in run["stage_evals"].split()])[:-1]:
                 ax.axvline(edge, color="0.85", lw=0.5)
         ax.set_xscale("log")
         ax.set_yscale("log")
-        _style(ax, f"{objective}: {case.planes} {case.projection} ±{case.range_deg_mm:g}\nmedian run per pose",
-               "evaluation")
+        _style(ax, f"{objective}: {case.planes} {case.projection} ±{case.range_deg_mm:g}\n"
+                   f"median run per pose (bold), every run (faint)", "evaluation")
         ax.legend(fontsize=FONT["legend"], ncol=2)
     axes[0].set_ylabel("best objective so far (per stage)", fontsize=FONT["label"])
     fig.tight_layout()
