@@ -211,7 +211,18 @@ def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
                           image, list(target.contours), outline_contours(coverage),
                           title=f"view {name} ({bone.name}): fit {quality.get('flag', 'not assessed')}",
                           fit=quality.get("views", {}).get(name), residual=residual,
-                          notes=[] if quality.get("flag", "good") == "good" else quality["reason"].split("; "))
+                          notes=_overlay_notes(quality, name))
+
+
+def _overlay_notes(quality: dict, view: str) -> list[str]:
+    """The reasons of a fit that is not good that a view's overlay shows: the whole registration's, and the
+    view's own when its fit line (`drrreg.overlay.fit_text`) does not already say it."""
+    if quality.get("flag", "good") == "good":
+        return []
+    own = f"view {view}: "
+    fit_said = bool(quality.get("views", {}).get(view))
+    return [r for r in quality["reason"].split("; ")
+            if not r.startswith("view ") or (r.startswith(own) and not fit_said)]
 
 
 def _standard_errors_text(result) -> str:

@@ -39,6 +39,8 @@ __all__ = ["BLUE", "RED", "GREEN", "LEGEND", "OverlayPicture", "SheetCell", "con
 BLUE, RED, GREEN = (0, 90, 255), (255, 40, 40), (40, 200, 40)  # RGB
 CROP_RGB = (255, 210, 0)  # the crop's rectangle on the thumbnail
 HEADER_RGB, PANEL_RGB, TEXT_RGB = (28, 28, 28), (12, 12, 12), (235, 235, 235)
+#: The full-frame thumbnail's height, at least and at most, in header lines.
+THUMBNAIL_LINES = (3, 4)
 #: What each colour of an overlay shows.
 LEGEND = (("target (image)", BLUE), ("model projection", RED), ("overlap", GREEN))
 
@@ -252,6 +254,17 @@ def _text_width(text: str, font) -> int:
     return int(np.ceil(ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength(text, font=font)))
 
 
+def _wrap(text: str, font, width: float) -> list[str]:
+    """`text` broken at spaces into lines at most `width` px wide (a longer word keeps its own line)."""
+    lines = []
+    for word in text.split(" "):
+        if lines and _text_width(f"{lines[-1]} {word}", font) <= width:
+            lines[-1] += f" {word}"
+        else:
+            lines.append(word)
+    return lines
+
+
 def _legend_width(entries, font, size_px: int) -> int:
     return sum(size_px + size_px // 3 + _text_width(label, font) + size_px for label, _ in entries)
 
@@ -397,13 +410,17 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
     line_px, pad = round(1.4 * size), size // 2
     full = box == (0, 0, shape[1], shape[0])
     with_thumbnail = thumbnail and not full
-    # the thumbnail at least 3 lines high, to be read
-    header_h = 2 * pad + line_px * max(len(lines) + bool(shown), 3 if with_thumbnail else 0)
+    n_panels, gap = 1 + (residual is not None), size // 2
+    # long lines wrap at the panels' width (less the thumbnail's, as tall as the lines before wrapping)
+    guess_w = line_px * THUMBNAIL_LINES[1] * shape[1] / shape[0] if with_thumbnail else 0
+    budget = max(max(n_panels * round((box[2] - box[0]) * scale), min_size_px) - 4 * pad - guess_w,
+                 _legend_width(shown, font, size))
+    lines = [(piece, f) for text, f in lines for piece in _wrap(text, f, budget)]
+    header_h = 2 * pad + line_px * max(len(lines) + bool(shown), THUMBNAIL_LINES[0] if with_thumbnail else 0)
     text_w = max([_text_width(text, f) for text, f in lines] + [_legend_width(shown, font, size)])
-    thumb_h = header_h - 2 * pad
+    thumb_h = min(header_h - 2 * pad, line_px * THUMBNAIL_LINES[1])
     thumb_scale = thumb_h / shape[0]
     thumb_w = max(1, round(shape[1] * thumb_scale)) if with_thumbnail else 0
-    n_panels, gap = 1 + (residual is not None), size // 2
     width = max(n_panels * round((box[2] - box[0]) * scale) + (n_panels - 1) * gap,
                 pad + text_w + 2 * pad + thumb_w + pad)
     if crop:  # show more of the frame beside a narrow bone rather than an empty band
