@@ -405,7 +405,7 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
     shown = [e for e, present in zip(LEGEND, (t.any() or outlines[0][0], p.any() or outlines[1][0],
                                               (t & p).any())) if present]
     span = None if residual is None else _span(residual, box)
-    notes = [*notes, *([] if span is None else [f"right: residual (mid-grey 0, black / white ±{span:.3g})"])]
+    notes = [*notes, *([] if span is None else [f"right: residual (grey 0, black/white ±{span:.3g})"])]
     lines = [(text, f) for text, f in ((title, bold), (fit_text(fit), font), *((n, font) for n in notes)) if text]
     line_px, pad = round(1.4 * size), size // 2
     full = box == (0, 0, shape[1], shape[0])
