@@ -23,7 +23,7 @@ Output folder
 The summary files are regenerated from the whole ``runs.csv`` at the end.
 """
 
-from .figures import ambiguity_figure, write_figures
+from .figures import ambiguity_figure, convergence_figure, error_figure, write_figures
 from .protocol import (AIMS, DEFAULT_MESH, OBJECTIVES, PLANES, PROJECTIONS, RANGES, THESIS_ERRORS, THESIS_POSES, Aim,
                        Case, Objective, StudySettings, StudyWorker, euler_error_deg, read_thesis_errors,
                        read_thesis_poses, run_case, study_mesh, study_views, thesis_cases)
@@ -60,6 +60,8 @@ __all__ = [
     "run_study",
     "write_report",
     "write_figures",
+    "error_figure",
+    "convergence_figure",
     "comparison_lines",
     "minima_lines",
     "uniform_check",

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..features import outline_contours
+from ..io.files import write_atomic
 from ..overlay import write_overlay
 from ..pose import world_from_mesh
 from ..registration import Problem
@@ -20,7 +21,7 @@ from .protocol import (AMBIGUOUS_DEG, DOFS, FOUND, OBJECTIVES, PLANES, PROJECTIO
                        read_thesis_poses, study_mesh, study_views, weights_text)
 from .store import case_of, far_attempts
 
-__all__ = ["write_figures", "ambiguity_figure"]
+__all__ = ["write_figures", "ambiguity_figure", "convergence_figure", "error_figure"]
 
 
 def _preferred_case(runs, pose: str, projection: str):
@@ -36,7 +37,8 @@ def write_figures(out: Path, runs, settings, mesh_path, renderer) -> list[str]:
     """Draw the figures into ``out/figures``; their paths relative to `out`."""
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
-    written = [_error_figure(figures / "errors.png", runs), _convergence_figure(figures / "convergence.png", runs),
+    written = [_save(error_figure(runs), figures / "errors.png"),
+               _save(convergence_figure(runs), figures / "convergence.png"),
                ambiguity_figure(figures / "ambiguity.png", runs, settings, mesh_path, renderer)]
     written += _overlays(figures / "overlays", runs, settings, mesh_path, renderer)
     return [str(p.relative_to(out)) for p in written if p is not None]
@@ -47,6 +49,15 @@ FONT = {"title": 11, "label": 11, "tick": 10, "legend": 10}
 DPI = 100
 #: |error| below this is drawn at it (log axes; errors of idealised fits reach 1e-6).
 ERROR_FLOOR = 1e-5
+
+
+def _save(fig, path: Path):
+    """Write a figure (None: none to draw) as a PNG; its path or None."""
+    if fig is None:
+        return None
+    with write_atomic(path, "wb") as f:
+        fig.savefig(f, format="png")
+    return path
 
 
 def _style(ax, title: str | None = None, xlabel: str | None = None, ylabel: str | None = None) -> None:
@@ -61,8 +72,12 @@ def _style(ax, title: str | None = None, xlabel: str | None = None, ylabel: str 
     ax.set_axisbelow(True)
 
 
-def _error_figure(path: Path, runs):
-    """|error| per DOF over every run, as boxes per objective: rotations (deg) and translations (mm) on own axes."""
+def error_figure(runs):
+    """|error| per DOF over every run, as boxes per objective: rotations (deg) and translations (mm) on own axes.
+
+    One row of axes per (planes, range), two per projection (deg, then mm);
+    a matplotlib Figure (None without runs).
+    """
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
 
@@ -106,8 +121,7 @@ def _error_figure(path: Path, runs):
     fig.legend(handles=handles, loc="center", bbox_to_anchor=(0.5, 1 - 0.68 / height), ncol=min(len(names), 2 * len(projections)),
                fontsize=FONT["legend"], frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.85 / height))
-    fig.savefig(path)
-    return path
+    return fig
 
 
 def _history(text: str):
@@ -115,7 +129,11 @@ def _history(text: str):
     return np.array([int(i) for i, _ in pairs]), np.array([float(v) for _, v in pairs])
 
 
-def _convergence_figure(path: Path, runs):
+def convergence_figure(runs):
+    """Best objective so far against evaluations, per objective: the median run of each pose and every run faint.
+
+    A matplotlib Figure (None without histories).
+    """
     from matplotlib.figure import Figure
 
     names = [o for o in OBJECTIVES if any(r["objective"] == o and r["history"] for r in runs)]
@@ -146,8 +164,7 @@ def _convergence_figure(path: Path, runs):
         ax.legend(fontsize=FONT["legend"], ncol=2)
     axes[0].set_ylabel("best objective so far (per stage)", fontsize=FONT["label"])
     fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return fig
 
 
 
@@ -198,8 +215,7 @@ def ambiguity_figure(path: Path, runs, settings, mesh_path, renderer, samples: i
                   bbox_to_anchor=(0.5, -0.2), frameon=False)
     axes[0].set_ylabel("refinement objective", fontsize=FONT["label"])
     fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return _save(fig, path)
 
 
 def _overlays(folder: Path, runs, settings, mesh_path, renderer) -> list[Path]:
