@@ -448,7 +448,8 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
     if thumb_w:
         import cv2
 
-        small = cv2.resize(overlay_image(t, p, image, alpha=max(alpha, 0.6)), (thumb_w, thumb_h), interpolation=cv2.INTER_AREA)
+        small = cv2.resize(overlay_image(t, p, image, alpha=max(alpha, 0.6)), (thumb_w, thumb_h),
+                           interpolation=cv2.INTER_AREA)
         x0 = width - pad - thumb_w
         canvas.paste(Image.fromarray(small), (x0, pad))
         thumb_box = (x0, pad, x0 + thumb_w, pad + thumb_h)

@@ -1,4 +1,4 @@
-"""Study figures a person reads: degrees and millimetres on their own axes, spreads over runs, fonts of 10 pt or more."""
+"""Study figures a person reads: degrees and millimetres on their own axes, spreads over runs, fonts >= 10 pt."""
 
 import numpy as np
 import pytest

@@ -26,7 +26,8 @@ def _ellipse(cu, cv, ru=40.0, rv=25.0):
 @pytest.fixture
 def masks():
     target, projection = _ellipse(150, 120), _ellipse(158, 124)
-    return target, projection, outline_contours(target.astype(np.float32)), outline_contours(projection.astype(np.float32))
+    outlines = [outline_contours(m.astype(np.float32)) for m in (target, projection)]
+    return target, projection, *outlines
 
 
 def _colour(rgb, colour):
@@ -136,7 +137,8 @@ def test_crop_box_and_fit_text():
     u0, v0, u1, v1 = crop_box(mask.shape, [mask], margin_fraction=0.25, min_margin_px=0, min_aspect=0)
     assert (u0, v0, u1, v1) == (40, 35, 60, 65)  # 5 px (25% of 20) on every side
     assert crop_box(mask.shape, [np.zeros_like(mask)]) == (0, 0, 100, 100)
-    assert crop_box(mask.shape, outlines=[np.array([[-30.0, 20.0], [-10.0, 40.0]])], min_margin_px=2) == (0, 0, 100, 100)
+    outside = np.array([[-30.0, 20.0], [-10.0, 40.0]])
+    assert crop_box(mask.shape, outlines=[outside], min_margin_px=2) == (0, 0, 100, 100)
     assert crop_box(mask.shape, [mask], min_margin_px=50) == (0, 0, 100, 100)  # clipped to the frame
     assert fit_text({"rms_px": 0.5, "rms_mm": 0.25}) == "RMS outline distance 0.50 px (0.25 mm at the bone)"
     assert fit_text({"gradient_correlation_correlation": 0.99}) == "gradient correlation 0.9900"

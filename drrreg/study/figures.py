@@ -88,7 +88,8 @@ def error_figure(runs):
         return None
     names = [o for o in OBJECTIVES if any(r["objective"] == o for r in runs)]
     colours = {o: f"C{k}" for k, o in enumerate(names)}
-    groups = {"deg": ([f"e_{d}_deg" for d in DOFS[:3]] + ["geodesic_deg"], [SYMBOLS[d] for d in DOFS[:3]] + ["geodesic"]),
+    groups = {"deg": ([f"e_{d}_deg" for d in DOFS[:3]] + ["geodesic_deg"],
+                      [SYMBOLS[d] for d in DOFS[:3]] + ["geodesic"]),
               "mm": ([f"e_{d}_mm" for d in DOFS[3:]], [SYMBOLS[d] for d in DOFS[3:]])}
     fig = Figure(figsize=(3.9 * 2 * len(projections), 3.3 * len(panels) + 0.9), dpi=DPI)
     axes = fig.subplots(len(panels), 2 * len(projections), squeeze=False)
@@ -118,8 +119,8 @@ def error_figure(runs):
     height = fig.get_figheight()
     fig.suptitle("|found - true| over every run and pose\nboxes 25-75%, whiskers 1.5 IQR, black line the median; "
                  f"below {ERROR_FLOOR:g} drawn at it", fontsize=FONT["title"], y=1 - 0.08 / height, va="top")
-    fig.legend(handles=handles, loc="center", bbox_to_anchor=(0.5, 1 - 0.68 / height), ncol=min(len(names), 2 * len(projections)),
-               fontsize=FONT["legend"], frameon=False)
+    fig.legend(handles=handles, loc="center", bbox_to_anchor=(0.5, 1 - 0.68 / height),
+               ncol=min(len(names), 2 * len(projections)), fontsize=FONT["legend"], frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.85 / height))
     return fig
 
