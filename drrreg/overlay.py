@@ -62,9 +62,9 @@ def _pieces(outline) -> list:
 
 
 def _blend(rgb, t, p, alpha) -> np.ndarray:
-    for region, colour in ((t & ~p, BLUE), (p & ~t, RED), (t & p, GREEN)):
-        rgb[region] = (1 - alpha) * rgb[region] + alpha * np.asarray(colour, np.float32)
-    return np.ascontiguousarray(np.clip(rgb, 0, 255).astype(np.uint8))
+    tint = np.asarray([(0, 0, 0), BLUE, RED, GREEN], np.float32)[t.astype(np.uint8) + 2 * p.astype(np.uint8)]
+    weight = np.float32(alpha) * (t | p)[..., None]
+    return np.ascontiguousarray(np.clip(rgb + weight * (tint - rgb), 0, 255).astype(np.uint8))
 
 
 def _alpha(alpha, image) -> float:
@@ -446,10 +446,7 @@ def overlay_picture(target_mask, projection_mask, image=None, target_outline=Non
     canvas.paste(Image.fromarray(panel), panel_xy)
     thumb_box = None
     if thumb_w:
-        import cv2
-
-        small = cv2.resize(overlay_image(t, p, image, alpha=max(alpha, 0.6)), (thumb_w, thumb_h),
-                           interpolation=cv2.INTER_AREA)
+        small = _panel(image, t, p, [], (0, 0, shape[1], shape[0]), thumb_scale, max(alpha, 0.6))
         x0 = width - pad - thumb_w
         canvas.paste(Image.fromarray(small), (x0, pad))
         thumb_box = (x0, pad, x0 + thumb_w, pad + thumb_h)
