@@ -21,7 +21,7 @@ A sequence file (JSON)::
                    "xtol_deg": 0.001, "xtol_mm": 0.001, "fallback_threshold": null,
                    "mask_others": false, "mask_margin_px": 5},
       "search": {...}, "objective": {...}, "optimizer": {...},   # the global fallback, as in scenes
-      "truth": {...}                              # optional, ignored (synthetic sequences' true poses)
+      "truth": {...}                              # optional: synthetic sequences' true poses (read_sequence_truth)
     }
 
 Paths are relative to the sequence file.  A frame number missing from one
