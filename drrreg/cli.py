@@ -26,14 +26,15 @@ from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_writable, write_atomic, write_folder, write_json
 from .io.images import check_mask_path, read_image, read_mask, write_mask, write_outline_csv
 from .io.scene import load_scene
+from .io.sequence import read_sequence_truth
 from .io.volumes import read_volume
 from .mesh import load_mesh, mesh_centroid
 from .model import BoneModel
-from .overlay import write_overlay
+from .overlay import residual_image, write_overlay
 from .phantoms import phantom_path
 from .pose import geodesic_angle_deg, transform_points, world_from_mesh
 from .registration import register_bones, targets_from_scene
-from .render import PLATFORMS, GLUnavailableError
+from .render import PLATFORMS, DRRRenderer, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
 from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
 from .synthetic import write_case, write_synthetic_sequence
@@ -252,16 +253,42 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
 
 
 def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
+    drr = DRRRenderer(renderer)
+    poses = {b.name: results[b.name].world_from_mesh if b.name in results else b.initial_world_from_mesh
+             for b in scene.bones}
     for bone in (b for b in scene.bones if b.name in results):
-        pose = results[bone.name].world_from_mesh
-        targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone, pose)
+        result = results[bone.name]
+        targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone,
+                                     result.world_from_mesh)
         for name, view in scene.views.items():
-            projection = renderer.render(view.fluoroscope, bone.model.mesh, pose, "silhouette")
+            # coverage: its outline is sub-pixel smooth where a silhouette's is a staircase
+            coverage = renderer.render(view.fluoroscope, bone.model.mesh, result.world_from_mesh, "coverage")
             target = targets[name]
             image = read_image(view.image) if view.image is not None else None
+            residual = None
+            if target.image is not None:  # beside the radiograph: what the DRR of every bone leaves unexplained
+                rendered = drr.render([view.fluoroscope], [b.model for b in scene.bones],
+                                      [poses[b.name] for b in scene.bones])[0]
+                residual = residual_image(target.image, rendered, target.roi)
             stem = name if len(results) == 1 else f"{name}_{bone.name}"
-            write_overlay(out / f"{stem}_overlay.png", target.mask, projection, image,
-                          list(target.contours), outline_contours(projection))
+            quality = result.quality or {}
+            # over a radiograph alone (no target outline), the model's outline only: a filled projection hides the bone
+            write_overlay(out / f"{stem}_overlay.png", target.mask, coverage >= 0.5 if target.has_silhouette else None,
+                          image, list(target.contours), outline_contours(coverage),
+                          title=f"view {name} ({bone.name}): fit {quality.get('flag', 'not assessed')}",
+                          fit=quality.get("views", {}).get(name), residual=residual,
+                          notes=_overlay_notes(quality, name))
+
+
+def _overlay_notes(quality: dict, view: str) -> list[str]:
+    """The reasons of a fit that is not good that a view's overlay shows: the whole registration's, and the
+    view's own when its fit line (`drrreg.overlay.fit_text`) does not already say it."""
+    if quality.get("flag", "good") == "good":
+        return []
+    own = f"view {view}: "
+    fit_said = bool(quality.get("views", {}).get(view))
+    return [r for r in quality["reason"].split("; ")
+            if not r.startswith("view ") or (r.startswith(own) and not fit_said)]
 
 
 def _standard_errors_text(result) -> str:
@@ -515,7 +542,8 @@ def cmd_track(args) -> int:
         finally:
             if bar is not None:
                 bar.close()
-        sheet = write_overlays(sequence, result.rows, Path(args.overlay), renderer) if args.overlay else None
+        sheet = (write_overlays(sequence, result.rows, Path(args.overlay), renderer,
+                                truth=read_sequence_truth(args.sequence)) if args.overlay else None)
     counts = ", ".join(f"{len(result.frames_with(flag))} {flag}" for flag in FLAGS)
     rate = result.computed / result.seconds if result.seconds > 0 else 0.0
     print(f"tracked {result.computed} frame(s) of {len(sequence.bones)} bone(s) in {result.seconds:.1f} s "

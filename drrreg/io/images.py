@@ -34,13 +34,13 @@ from pathlib import Path
 import numpy as np
 
 from ..checks import MAX_IMAGE_PIXELS, MAX_IMAGE_SIZE_PX, check_image_size
-from ..errors import InputError
+from ..errors import InputError, OutputError
 from .dicom import read_dicom_fluoroscopy
 from .files import check_writable, read_text, write_atomic
 
 __all__ = ["IMAGE_SUFFIXES", "MASK_SUFFIXES", "TARGET_KINDS", "check_mask_path", "read_image", "read_mask",
            "read_outline_csv", "read_soft_mask", "read_target_file", "read_view_targets", "write_mask",
-           "write_outline_csv"]
+           "write_outline_csv", "write_png"]
 
 logger = logging.getLogger(__name__)
 
@@ -140,6 +140,27 @@ def write_outline_csv(path, points) -> None:
         fh.write("x,y\n")
         for x, y in pts:
             fh.write(f"{float(x)!r},{float(y)!r}\n")
+
+
+def write_png(path, picture) -> Path:
+    """Write a uint8 picture, grey ``(h, w)`` or RGB ``(h, w, 3)``, as a PNG, atomically; returns the path."""
+    picture = np.asarray(picture)
+    if picture.dtype != np.uint8 or picture.ndim not in (2, 3):
+        raise OutputError(f"{path}: a PNG picture must be uint8 (h, w) or (h, w, 3), got {picture.dtype} "
+                          f"{picture.shape}")
+    return _write_encoded(path, ".png", picture if picture.ndim == 2 else picture[..., ::-1])
+
+
+def _write_encoded(path, suffix: str, pixels) -> Path:
+    """Encode ``pixels`` (OpenCV's channel order) as `suffix` and write them atomically."""
+    import cv2
+
+    ok, data = cv2.imencode(suffix, np.ascontiguousarray(pixels))
+    if not ok:
+        raise OutputError(f"{path}: cannot encode the picture as {suffix}")
+    with write_atomic(path, "wb") as fh:
+        fh.write(data.tobytes())
+    return Path(path)
 
 
 def read_image(path) -> np.ndarray:
@@ -290,13 +311,7 @@ def write_mask(path, mask) -> Path:
         with write_atomic(target, "wb") as f:
             np.save(f, mask)
         return Path(path)
-    import cv2
-
-    ok, data = cv2.imencode(target.suffix.lower(), mask.astype(np.uint8) * 255)
-    if not ok:
-        raise InputError(f"{path}: cannot encode the mask as {target.suffix}")
-    with write_atomic(target, "wb") as f:
-        f.write(data.tobytes())
+    _write_encoded(target, target.suffix.lower(), mask.astype(np.uint8) * 255)
     return Path(path)
 
 
