@@ -18,7 +18,7 @@ import numpy as np
 from . import calibration, checks
 from .batch import run_batch
 from .errors import DrrregError, InputError
-from .evaluate import error_figure, evaluate, read_pose_table, summarise, write_errors
+from .evaluate import error_figure, evaluate, read_pose_table, read_truth, summarise, write_errors
 from .features import outline_contours
 from .fluoroscope import biplane
 from .io import cameras
@@ -26,7 +26,6 @@ from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_writable, write_atomic, write_folder, write_json
 from .io.images import check_mask_path, read_image, read_mask, write_mask, write_outline_csv
 from .io.scene import load_scene
-from .io.sequence import read_sequence_truth
 from .io.volumes import read_volume
 from .mesh import load_mesh, mesh_centroid
 from .model import BoneModel
@@ -543,7 +542,7 @@ def cmd_track(args) -> int:
             if bar is not None:
                 bar.close()
         sheet = (write_overlays(sequence, result.rows, Path(args.overlay), renderer,
-                                truth=read_sequence_truth(args.sequence)) if args.overlay else None)
+                                truth=read_truth(args.sequence, required=False)) if args.overlay else None)
     counts = ", ".join(f"{len(result.frames_with(flag))} {flag}" for flag in FLAGS)
     rate = result.computed / result.seconds if result.seconds > 0 else 0.0
     print(f"tracked {result.computed} frame(s) of {len(sequence.bones)} bone(s) in {result.seconds:.1f} s "

@@ -203,7 +203,7 @@ def _centroids(parsed) -> dict:
     return {b.name: np.asarray(b.model.centroid_mm, dtype=float) for b in parsed.bones}
 
 
-def read_truth(path, pivots=None) -> dict:
+def read_truth(path, pivots=None, required: bool = True) -> dict | None:
     """The true poses of a pose table, a scene file or a sequence file: ``{(bone, frame): world_from_mesh}``.
 
     A scene's poses have frame None; a ``{"world_from_mesh": ...}`` truth is its first bone's (named
@@ -214,6 +214,9 @@ def read_truth(path, pivots=None) -> dict:
     path : path
     pivots : dict or (3,) array_like, optional
         The centroids of a pose table's 6-DOF columns (see `read_pose_table`).
+    required : bool
+        Whether a scene or sequence file without a "truth" section is an
+        error (otherwise None is returned).
 
     Raises
     ------
@@ -225,6 +228,8 @@ def read_truth(path, pivots=None) -> dict:
         return read_pose_table(path, pivots)
     doc = _read_json(path)
     truth = doc.get("truth")
+    if truth is None and not required:
+        return None
     if not isinstance(truth, dict) or not truth:
         raise InputError(f"{path}: no 'truth' section (the known poses): give a pose table (CSV) or a scene or "
                          "sequence file that has one")

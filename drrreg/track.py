@@ -652,9 +652,9 @@ def _frame_caption(rows: dict, sequence, truth) -> tuple[str, list[str]]:
             lines.append(f"{name}no pose")
             continue
         text = f"{name}objective {row['objective']:.3g}"
-        poses = (truth or {}).get(bone.name)
-        if poses is not None and 0 <= row["frame"] < len(poses):
-            pose, true = _pose(row), np.asarray(poses[row["frame"]], dtype=float)
+        true = (truth or {}).get((bone.name, row["frame"]))
+        if true is not None:
+            pose = _pose(row)
             pivot = np.asarray(bone.pivot_mm, dtype=float)
             mm = np.linalg.norm(transform_points(pose, pivot[None])[0] - transform_points(true, pivot[None])[0])
             text += f"; truth {geodesic_angle_deg(pose, true):.2f}° {mm:.2f} mm"
@@ -677,8 +677,8 @@ def write_overlays(sequence: Sequence, rows, out_dir, renderer, thumbnail_px: in
     Parameters
     ----------
     truth : dict, optional
-        Per bone name, the true ``world_from_mesh`` of each frame number (a
-        synthetic sequence's "truth" section).
+        The true ``world_from_mesh`` of ``(bone name, frame number)`` keys, as
+        `drrreg.evaluate.read_truth` reads a synthetic sequence's "truth" section.
 
     Returns
     -------

@@ -17,7 +17,6 @@ import drrreg
 from drrreg.batch import run_batch, run_jobs
 from drrreg.io.files import lock_folder
 from drrreg.cli import main
-from drrreg.errors import OutputError
 from drrreg.fluoroscope import biplane
 from drrreg.io.manifest import read_manifest
 from drrreg.mesh import mesh_centroid

@@ -6,7 +6,6 @@ landmark arithmetic.  No rendering: the results are written by hand in the
 formats that register, track and batch write.
 """
 
-import json
 
 import numpy as np
 import pytest
@@ -214,6 +213,9 @@ def test_truth_of_a_sequence_file_by_frame(tmp_path):
     np.testing.assert_array_equal(got["ulna", 5], poses[1])
     with pytest.raises(InputError, match="no 'truth'"):
         read_truth(write_json(tmp_path / "c.json", {"bones": []}))
+    assert read_truth(tmp_path / "c.json", required=False) is None
+    with pytest.raises(InputError, match="truth"):
+        read_truth(write_json(tmp_path / "d.json", {"truth": {"ulna": [[1, 2, 3]]}}), required=False)
 
 
 def test_summary_is_of_magnitudes():

@@ -6,7 +6,7 @@ import pytest
 
 from drrreg.features import outline_contours
 from drrreg.fluoroscope import biplane
-from drrreg.io.sequence import read_sequence_truth
+from drrreg.evaluate import read_truth
 from drrreg.mesh import mesh_centroid
 from drrreg.overlay import (BLUE, GREEN, LEGEND, RED, SheetCell, contact_sheet, crop_box, fit_text, overlay_image,
                             overlay_picture, residual_image, write_overlay)
@@ -187,7 +187,7 @@ def test_tracking_overlays_are_cropped_labelled_and_flagged(tmp_path, renderer, 
     rows = [{"frame": k, "bone": "humerus", **dict(zip(POSE_COLUMNS, (moved if k == 1 else T).ravel())),
              "objective": 5.0 if k == 1 else 0.1, "flag": "poor" if k == 1 else "ok"} for k, T in enumerate(truth)]
     sheet_path = write_overlays(sequence, rows, tmp_path / "ov", renderer, thumbnail_px=96,
-                                truth=read_sequence_truth(path))
+                                truth=read_truth(path))
     sheet = cv2.imread(str(sheet_path))[..., ::-1]
     n, _, stats, _ = cv2.connectedComponentsWithStats(_colour(sheet, FLAG_COLOURS["poor"]).astype(np.uint8))
     assert sum(s[cv2.CC_STAT_AREA] > 200 for s in stats[1:]) == 1  # frame 1's border
@@ -222,15 +222,3 @@ def test_residual_panel_shows_what_the_fitted_drr_leaves(masks):
     assert abs(at(150, 120)[0] - 128) < 20 and abs(at(100, 80)[0] - 128) < 20
     assert at(112, 120)[0] < 40 and at(192, 120)[0] > 220  # dark bone the DRR misses: -; DRR bone beyond it: +
     assert _colour(right, RED).sum() > 100  # the model's outline drawn on it
-
-
-def test_sequence_truth_is_read_and_checked(tmp_path):
-    from drrreg.io.files import write_json
-    from drrreg.io.scene import SceneError
-
-    poses = np.stack([np.eye(4)] * 3)
-    assert read_sequence_truth(write_json(tmp_path / "none.json", {"bones": [], "views": []})) is None
-    truth = read_sequence_truth(write_json(tmp_path / "t.json", {"truth": {"humerus": poses}}))
-    np.testing.assert_array_equal(truth["humerus"], poses)
-    with pytest.raises(SceneError, match="truth"):
-        read_sequence_truth(write_json(tmp_path / "bad.json", {"truth": {"humerus": [[1, 2, 3]]}}))

@@ -21,7 +21,7 @@ A sequence file (JSON)::
                    "xtol_deg": 0.001, "xtol_mm": 0.001, "fallback_threshold": null,
                    "mask_others": false, "mask_margin_px": 5},
       "search": {...}, "objective": {...}, "optimizer": {...},   # the global fallback, as in scenes
-      "truth": {...}                              # optional: synthetic sequences' true poses (read_sequence_truth)
+      "truth": {...}                              # optional: synthetic sequences' true poses (drrreg.evaluate.read_truth)
     }
 
 Paths are relative to the sequence file.  A frame number missing from one
@@ -47,7 +47,7 @@ from .files import read_text
 from .images import TARGET_KINDS
 from .scene import SceneError, parse_bone, parse_views, registration_options, resolve_path, search_half_width
 
-__all__ = ["FRAME_TYPES", "TRACKING_KEYS", "Bone", "SequenceFile", "read_sequence", "read_sequence_truth"]
+__all__ = ["FRAME_TYPES", "TRACKING_KEYS", "Bone", "SequenceFile", "read_sequence"]
 
 #: Kinds of frame files (`drrreg.io.images.TARGET_KINDS`).
 FRAME_TYPES = tuple(TARGET_KINDS)
@@ -248,21 +248,3 @@ def read_sequence(path) -> SequenceFile:
     numbers = sorted({n for b in bone_objects for files in b.frames.values() for n in files})
     return SequenceFile(path, views, bone_objects, numbers, frame_type, polarity,
                         {TRACKING_KEYS[k]: v for k, v in tracking.items()}, registration_options(doc, where))
-
-
-def read_sequence_truth(path) -> dict | None:
-    """The "truth" section of a sequence file (a synthetic sequence's true poses), or None without one.
-
-    Returns ``{bone name: (frames, 4, 4) ndarray}`` of ``world_from_mesh`` per frame number.
-    """
-    path = Path(path)
-    truth = _read_json(path).get("truth")
-    if truth is None:
-        return None
-    try:
-        poses = {str(name): np.asarray(p, dtype=float) for name, p in dict(truth).items()}
-    except (TypeError, ValueError):
-        poses = {}
-    if not poses or any(p.ndim != 3 or p.shape[1:] != (4, 4) for p in poses.values()):
-        raise SceneError(f"{path}: truth: give per bone a list of 4x4 world_from_mesh matrices, one per frame")
-    return poses
