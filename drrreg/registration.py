@@ -792,8 +792,10 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
                               covariance=covariance, standard_errors=errors, quality=quality)
 
 
-#: Two searches agree on a pose when they end within these of each other (search coordinates, deg and mm).
-AGREEMENT_DEG, AGREEMENT_MM = 0.5, 0.5
+#: Two searches agree on a pose when they end within these of each other (search coordinates, deg and mm):
+#: wide enough for the spread of one basin along its flattest direction (up to 1.7 deg about the humerus's
+#: long axis on the realistic-radiograph benchmark), narrower than the distance to other basins there.
+AGREEMENT_DEG, AGREEMENT_MM = 2.0, 2.0
 
 
 def _agree(x, y) -> bool:
