@@ -14,6 +14,15 @@ for a mean) both forms give the same ``C = 2 f / (n - p) H^-1``
 is correlated).  Both scale with the residual noise actually left at the
 optimum: a model that cannot explain the image gets wide intervals.
 
+Residuals along an outline are not independent: a segmentation error, a
+blurred edge or a facet of a coarse mesh moves many neighbouring outline
+points together.  Treating them as independent would shrink the intervals by
+the square root of the number of points each error spans (about 3x for errors
+correlated over 15 px of outline sampled every 2 px).  `covariance_from_residuals`
+therefore counts ``n / tau`` effective independent samples, ``tau`` the
+residuals' integrated autocorrelation along each ordered run of them
+(`correlation_inflation`).
+
 The search coordinates are ``x = (r, t)``: a rotation vector (deg) in the
 world frame about the pivot and the pivot's displacement (mm), see
 `drrreg.registration.pose_from_x`.  `pose_standard_errors` turns ``C`` into
@@ -35,24 +44,96 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["covariance_from_hessian", "covariance_from_residuals", "hessian", "pose_standard_errors"]
+__all__ = ["correlation_inflation", "covariance_from_hessian", "covariance_from_residuals", "hessian",
+           "pose_standard_errors"]
 
 
-def covariance_from_residuals(residuals, jacobian) -> np.ndarray:
-    """Gauss-Newton covariance ``s^2 (J^T J)^+`` with ``s^2 = sum r^2 / (n - p)``.
+def covariance_from_residuals(residuals, jacobian, runs=None) -> np.ndarray:
+    """Gauss-Newton covariance ``s^2 (J^T J)^+`` with ``s^2 = sum r^2 / (n / tau - p)``.
+
+    With ``n`` residuals correlated over ``tau`` samples the fit's variance is
+    ``tau`` times that of independent ones, and the residuals keep about
+    ``n - p tau`` samples' worth of the noise: both give this ``s^2``.  As
+    ``tau`` is estimated from the residuals, which lack the slow part of the
+    errors that the fit absorbed, short outlines with errors correlated over
+    many pixels get intervals somewhat narrow (``benchmarks/uncertainty_coverage.py``).
+
+    Parameters
+    ----------
+    residuals : (n,) array_like
+    jacobian : (n, p) array_like
+    runs : sequence of int, optional
+        Lengths of the consecutive runs of `residuals` that are ordered
+        samples along a curve (e.g. one outline per view), whose neighbours
+        may be correlated: ``tau`` is their `correlation_inflation`.  None:
+        independent residuals (``tau = 1``).
 
     Directions the residuals do not constrain get an infinite variance
-    (pseudo-inverse of the constrained part; ``inf`` on the rest).
+    (pseudo-inverse of the constrained part; ``inf`` on the rest), and so
+    does everything when there are no more effective samples than parameters.
+
+    Examples
+    --------
+    Residuals that repeat each value 4 times carry a quarter of the information:
+
+    >>> rng = np.random.default_rng(0)
+    >>> r = np.repeat(rng.normal(size=500), 4)
+    >>> J = np.ones((2000, 1))
+    >>> wide = covariance_from_residuals(r, J, runs=[2000])[0, 0] / covariance_from_residuals(r, J)[0, 0]
+    >>> bool(3 < wide < 5)
+    True
     """
     r = np.asarray(residuals, dtype=float).ravel()
     J = np.asarray(jacobian, dtype=float)
     n, p = J.shape
     if len(r) != n:
         raise InputError(f"{len(r)} residuals but a Jacobian of {n} rows")
-    if n <= p:
+    tau = 1.0 if runs is None else correlation_inflation(r, runs)
+    if n / tau <= p:
         return np.full((p, p), np.inf)
-    s2 = float(r @ r) / (n - p)
+    s2 = float(r @ r) / (n / tau - p)
     return s2 * _inverse(J.T @ J)
+
+
+def correlation_inflation(residuals, runs) -> float:
+    """How many neighbouring residuals one independent error spans: ``tau = 1 + 2 sum_k rho_k`` (>= 1).
+
+    ``rho_k`` is the residuals' autocorrelation at lag ``k`` within each run
+    (pooled over runs, about zero: residuals at a least-squares optimum have
+    no mean to remove), summed over lags while the sums of pairs of lags ``rho_2m + rho_2m+1``
+    stay positive (Geyer's initial positive sequence; this stops before the noise
+    of long lags adds up).  The variance of a fit to ``n`` such residuals is
+    ``tau`` times that of ``n`` independent ones.
+
+    Parameters
+    ----------
+    residuals : (n,) array_like
+    runs : sequence of int
+        Lengths of the consecutive ordered runs; they sum to ``n``.
+    """
+    r = np.asarray(residuals, dtype=float).ravel()
+    runs = [int(k) for k in runs]
+    if sum(runs) != len(r) or min(runs, default=0) < 0:
+        raise InputError(f"runs of {sum(runs)} residuals for {len(r)} residuals")
+    pieces = np.split(r, np.cumsum(runs)[:-1])
+    c0 = float(r @ r) / max(len(r), 1)
+    if not c0 > 0:
+        return 1.0
+    longest = max(len(piece) for piece in pieces)
+
+    def rho(lag: int) -> float:
+        pairs = [(piece[:-lag], piece[lag:]) for piece in pieces if len(piece) > lag]
+        count = sum(len(a) for a, _ in pairs)
+        return sum(float(a @ b) for a, b in pairs) / count / c0 if count else 0.0
+
+    tau, lag = -1.0, 0
+    while lag + 1 < longest // 2:
+        pair = (1.0 if lag == 0 else rho(lag)) + rho(lag + 1)
+        if pair <= 0:
+            break
+        tau += 2.0 * pair
+        lag += 2
+    return max(tau, 1.0)
 
 
 def covariance_from_hessian(value: float, hess, n_samples: float) -> np.ndarray:

@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 
-from drrreg.uncertainty import covariance_from_hessian, covariance_from_residuals, hessian, pose_standard_errors
+from drrreg.errors import InputError
+from drrreg.uncertainty import (
+    correlation_inflation,
+    covariance_from_hessian,
+    covariance_from_residuals,
+    hessian,
+    pose_standard_errors,
+)
 
 
 def _line_fit(rng, sigma=0.3, n=40):
@@ -81,3 +88,89 @@ def test_fit_quality_flags_in_plain_units():
     assert left["flag"] == "failed" and "leaves the view" in left["reason"]
     bound = fit_quality({"contour_distance": {name: 0.25}}, targets, view, pivot, on_bound=True)
     assert bound["flag"] == "failed" and "bound" in bound["reason"]
+
+
+def _correlated_line_fit(rng, width=6, sigma=0.3, n=240):
+    """A line fit to noise that is a moving average over `width` samples: errors span `width` neighbours."""
+    x = np.linspace(-1, 1, n)
+    noise = np.convolve(rng.normal(size=n + width - 1), np.ones(width) / np.sqrt(width), "valid") * sigma
+    y = 0.5 - 2.0 * x + noise
+    J = np.column_stack([np.ones(n), x])
+    est, *_ = np.linalg.lstsq(J, y, rcond=None)
+    return est, J, y - J @ est
+
+
+def test_correlated_residuals_count_as_fewer_samples():
+    rng = np.random.default_rng(2)
+    runs, inside, naive, taus = 1000, 0, 0, []
+    for _ in range(runs):
+        est, J, r = _correlated_line_fit(rng)
+        taus.append(correlation_inflation(r, [len(r)]))
+        se = np.sqrt(np.diag(covariance_from_residuals(r, J, runs=[len(r)])))
+        inside += abs(est[1] + 2.0) <= 1.96 * se[1]
+        naive += abs(est[1] + 2.0) <= 1.96 * np.sqrt(covariance_from_residuals(r, J)[1, 1])
+    assert 5.0 < np.median(taus) < 7.0  # a moving average of 6 has tau = 6
+    assert naive / runs < 0.75         # independent residuals assumed: intervals 2.4x too narrow
+    assert 0.92 <= inside / runs <= 0.98
+
+
+def test_independent_residuals_are_not_inflated():
+    rng = np.random.default_rng(3)
+    taus = [correlation_inflation(rng.normal(size=400), [150, 250]) for _ in range(200)]
+    assert 1.0 <= np.median(taus) < 1.2
+    with pytest.raises(InputError, match="runs of 300 residuals for 400"):
+        correlation_inflation(np.zeros(400), [300])
+
+
+def _noisy_outline(coverage, rng, sigma_px=0.5, length_px=1.0):
+    """The outline of a rendered coverage displaced along its normal by smooth noise (sigma_px, over length_px)."""
+    from scipy import ndimage
+
+    from drrreg.features import outline_contours
+
+    pieces = []
+    for piece in outline_contours(coverage):
+        tangent = np.roll(piece, -1, axis=0) - np.roll(piece, 1, axis=0)
+        normal = np.c_[tangent[:, 1], -tangent[:, 0]] / np.maximum(np.linalg.norm(tangent, axis=1), 1e-9)[:, None]
+        step = float(np.mean(np.linalg.norm(np.roll(piece, -1, axis=0) - piece, axis=1)))
+        noise = ndimage.gaussian_filter1d(rng.normal(size=len(piece)), length_px / step, mode="wrap")
+        pieces.append(piece + (sigma_px / noise.std() * noise)[:, None] * normal)
+    return pieces
+
+
+@pytest.mark.slow
+def test_single_plane_depth_interval_covers_the_depth_error(renderer, humerus):
+    """100 single-plane fits to noisy outlines (128 px): the 95% depth interval holds 90-99% of the errors.
+
+    Counting the outline's residuals as independent, the coverage was 81% here (benchmarks/uncertainty_coverage.py
+    --noise outline --length 1 prints every DOF, and other noise).
+    """
+    from drrreg.fluoroscope import single_plane
+    from drrreg.mesh import levels_of_detail, mesh_centroid
+    from drrreg.pose import transform_points, world_from_mesh
+    from drrreg.registration import RegistrationSettings, beam_directions, register
+    from drrreg.targets import make_target
+
+    mesh = levels_of_detail(humerus, [2000])[0]
+    pivot = mesh_centroid(mesh)
+    size = 128
+    views = single_plane(1000.0, 700.0, 300 * 1000 / 700 / (0.8 * size), (size, size))
+    base = world_from_mesh([10, 15, 20], [0, 0, 0], "thesis", pivot)
+    settings = RegistrationSettings(global_algorithm=None, objective={"distance": 1.0}, coarse_size_px=size,
+                                    rotation_range_deg=15, translation_range_mm=40, restarts=0)
+    rng = np.random.default_rng(7)
+    inside, runs, z = 0, 100, []
+    for _ in range(runs):
+        truth = world_from_mesh(rng.uniform(-5, 5, 3), rng.uniform(-5, 5, 3), "rotvec",
+                                transform_points(base, pivot)) @ base
+        centre = transform_points(truth, pivot)
+        start = world_from_mesh(rng.uniform(-2, 2, 3), rng.uniform(-2, 2, 3), "rotvec", centre) @ truth
+        outline = _noisy_outline(renderer.render(views["A"], mesh, truth, "coverage"), rng)
+        result = register(mesh, views, {"A": make_target((size, size), outline=outline)}, start, pivot, settings,
+                          renderer)
+        beam = beam_directions(views, transform_points(result.world_from_mesh, pivot))["A"]
+        depth_error = float(beam @ (transform_points(result.world_from_mesh, pivot) - centre))
+        se = result.standard_errors["views"]["A"]["translation_along_beam_mm"]
+        inside += abs(depth_error) <= 1.96 * se
+        z.append(depth_error / se)
+    assert 0.90 <= inside / runs <= 0.99, (inside, np.sqrt(np.mean(np.square(z))))
