@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     parser.add_argument("--length", type=float, default=4.0, help="outline noise correlation length, px")
     parser.add_argument("--start", type=float, default=2.0, help="start off the truth, deg and mm per axis")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--csv", default="benchmarks/results/uncertainty_coverage.csv")
+    parser.add_argument("--csv", default="benchmarks/uncertainty_coverage.csv", help="per-run CSV (default: %(default)s)")
     args = parser.parse_args(argv)
     args.sigma = (0.3 if args.noise == "segmented" else 0.5) if args.sigma is None else args.sigma
     mesh = levels_of_detail(load_mesh(phantom_path("humerus")), [args.faces])[0]

@@ -409,6 +409,11 @@ def cmd_track(args) -> int:
     for flag in FLAGS[1:]:
         if result.frames_with(flag):
             print(f"{flag}: frames {' '.join(map(str, result.frames_with(flag)))}")
+    thresholds = ", ".join(f"{name} {t:.4g}" for name, t in result.thresholds.items() if t is not None)
+    if thresholds and sequence.tracking.fallback_threshold is None:
+        print(f"fallback threshold from the sequence's floor: {thresholds}")
+    if result.advice:
+        print(result.advice)
     if args.smooth:
         smoothed = out.with_name(f"{out.stem}_smoothed{out.suffix}")
         write_poses(smoothed, smooth_poses(result.rows, {b.name: b.pivot_mm for b in sequence.bones}, args.smooth))

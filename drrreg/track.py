@@ -8,11 +8,26 @@ SE(3), from the last two tracked frames a < b::
 which is ``T_k-1 (T_k-2^-1 T_k-1)`` without gaps (a fractional power,
 through the matrix logarithm, across missing frames), and runs a narrow local search around it (`TrackingSettings`:
 +/-5 deg / mm, the local algorithm only, at full or half resolution).  When
-the fit is poor (objective above ``fallback_threshold``) the frame is
-registered again with the global search of the file's "search", "objective"
-and "optimizer" sections, centred on the prediction.  The first frame is
-predicted by the initial pose, the second by the first frame's pose.  Poses
-flagged ``poor`` or missing do not feed the prediction.
+the fit is poor (objective above the fallback threshold) the local search
+runs again in a box `WIDEN_FACTOR` times wider around the same prediction (a
+jump beyond the narrow box), and if that is still poor the frame is
+registered with the global search of the file's "search", "objective" and
+"optimizer" sections, centred on the prediction; the best of the searches is
+kept.  The first frame is predicted by the initial pose, the second by the
+first frame's pose.  Poses flagged ``poor`` or missing do not feed the
+prediction while a good pose exists: a poor frame never sends the next
+searches back to an old pose (before any good frame, the poor ones predict).
+
+The fallback threshold is ``tracking.fallback_threshold`` when given, else
+each bone's own (`threshold_from_floor`): `FLOOR_MULTIPLE` times the median
+objective of its first `FLOOR_FRAMES` frames (the floor a model reaches on
+this sequence: a coarse mesh's is above a fine one's), and for
+``contour_distance`` at least `THRESHOLD_PER_VIEW` px^2 a view.  Until it
+is known, the threshold of the frames so far serves (the first frame falls
+back when its fit is not "good" in plain units,
+`drrreg.registration.fit_quality`), and those frames' rows are written,
+flagged with the threshold, once it is known; the value is logged.  `TrackResult.advice`
+says what to change when many frames are poor.
 
 The sequence file (JSON) is read by `drrreg.io.sequence` (its docstring has the
 format); `load_sequence` builds the settings from it.
@@ -24,9 +39,9 @@ about X, Y, Z; ``x_mm, y_mm, z_mm``: the centroid's displacement), the final
 ``objective`` of the search that gave the pose (px^2 of ``contour_distance``
 at that search's resolution, summed over the views), the ``evaluations`` and
 ``seconds`` of all searches of the frame, and ``flag``: ``ok`` (the narrow
-search fits), ``global_fallback`` (the global search was needed and fits),
-``poor`` (neither fits; the global search's pose is written) or
-``missing_frame`` (no pose).  Each frame's rows are appended in one write,
+search fits), ``global_fallback`` (a fallback, the widened or the global
+search, was needed and fits), ``poor`` (none fits; the best pose is
+written) or ``missing_frame`` (no pose).  Each frame's rows are appended in one write,
 flushed and fsync'ed: an interrupted run loses at most the frame in
 progress, and a rerun skips the frames already in the file (their poses feed
 the prediction), so it writes the same poses as an uninterrupted run.
@@ -38,7 +53,7 @@ import csv
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,8 +72,8 @@ from .targets import make_target
 _log = logging.getLogger(__name__)
 
 __all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "FLAGS", "TrackingSettings", "Sequence", "TrackResult",
-           "load_sequence", "predict_pose", "track", "read_poses", "write_poses", "smooth_poses",
-           "write_overlays"]
+           "load_sequence", "predict_pose", "threshold_from_floor", "track", "read_poses", "write_poses",
+           "smooth_poses", "write_overlays"]
 
 FLAGS = ("ok", "global_fallback", "poor", "missing_frame")
 GOOD_FLAGS = ("ok", "global_fallback")  # frames whose poses feed the prediction and the smoothing
@@ -66,8 +81,15 @@ POSE_COLUMNS = [f"T{i}{j}" for i in range(4) for j in range(4)]
 DOF_COLUMNS = ["alpha_deg", "beta_deg", "gamma_deg", "x_mm", "y_mm", "z_mm"]
 COLUMNS = ["frame", "bone", *POSE_COLUMNS, *DOF_COLUMNS, "objective", "evaluations", "seconds", "flag"]
 
-#: Default fallback threshold per view, px^2 of contour_distance (a converged fit of whole-pixel masks gives ~0.1).
+#: Least fallback threshold per view, px^2 of contour_distance (a converged fit of whole-pixel masks gives ~0.1).
 THRESHOLD_PER_VIEW = 0.25
+#: Without a given fallback threshold: FLOOR_MULTIPLE x the median objective of each bone's first FLOOR_FRAMES frames.
+FLOOR_FRAMES = 3
+FLOOR_MULTIPLE = 3.0
+#: The search box of the second try around the prediction, in narrow boxes.
+WIDEN_FACTOR = 3.0
+#: `TrackResult.advice` speaks up when more than this fraction of a bone's frames are poor.
+POOR_FRACTION = 0.2
 
 logger = logging.getLogger(__name__)
 
@@ -87,8 +109,9 @@ class TrackingSettings:
     xtol_deg, xtol_mm : float
         The local search stops when its steps are below these.
     fallback_threshold : float or None
-        Objective above which the global search runs (px^2 of the tracking
-        resolution for ``contour_distance``); None: 0.25 px^2 per view.
+        Objective above which the widened, then the global search run (px^2
+        of the tracking resolution for ``contour_distance``); None: each
+        bone's from its first frames (`threshold_from_floor`).
     mask_others : bool
         With several bones: leave out of each bone's comparison the pixels
         that the other bones' renders cover (their poses of this frame, or
@@ -162,10 +185,9 @@ class Sequence:
     settings: object
 
     @property
-    def threshold(self) -> float:
-        """Objective above which a frame falls back to the global search."""
-        t = self.tracking.fallback_threshold
-        return THRESHOLD_PER_VIEW * len(self.fluoroscopes) if t is None else float(t)
+    def contour_only(self) -> bool:
+        """Whether the frames' objective is ``contour_distance`` alone (px^2, whose floor has a known least value)."""
+        return {n for n, w in self.settings.refine_objective.items() if w} == {"contour_distance"}
 
 
 @dataclass
@@ -181,12 +203,19 @@ class TrackResult:
         Frames tracked by this call, and frames found already in the CSV.
     seconds : float
         Wall time of this call.
+    thresholds : dict[str, float or None]
+        The fallback threshold per bone (None where no frame set it yet).
+    advice : str
+        What to change when more than `POOR_FRACTION` of a bone's frames are
+        poor (its floor, the threshold, the remedies); empty otherwise.
     """
 
     rows: list
     computed: int
     resumed: int
     seconds: float
+    thresholds: dict = field(default_factory=dict)
+    advice: str = ""
 
     def frames_with(self, flag: str) -> list[int]:
         """Sorted frame numbers with at least one bone flagged `flag`."""
@@ -225,10 +254,6 @@ def load_sequence(path) -> Sequence:
                          "calibrate the SID first (drrreg register with estimate_sid) and remove them")
     if settings.local_algorithm is None:
         raise SceneError(f"{where}: optimizer.local: tracking needs a local algorithm (e.g. 'LN_BOBYQA')")
-    if tracking.fallback_threshold is None and set(settings.refine_objective) != {"contour_distance"}:
-        raise SceneError(f"{where}: tracking.fallback_threshold: give it for the objective "
-                         f"{settings.refine_objective} (the default {THRESHOLD_PER_VIEW} px^2 per view is for "
-                         "contour_distance)")
     intensity = any(obj.OBJECTIVES[n].needs == "image" for n in {**settings.objective, **settings.refine_objective})
     if file.frame_type == "image" and not intensity:
         raise SceneError(f"{where}: frame_type 'image' (grey frames) needs the intensity objectives ('ncc', "
@@ -360,11 +385,50 @@ def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag) -> dict
     return row
 
 
-def _track_frame(sequence, frame, history, renderer, narrow, views_narrow) -> list[dict]:
-    """Rows of one frame, bone by bone."""
+def threshold_from_floor(objectives, least: float = 0.0) -> float:
+    """The fallback threshold of a sequence from its own floor: ``FLOOR_MULTIPLE x median(objectives)``, >= `least`.
+
+    Parameters
+    ----------
+    objectives : sequence of float
+        The best objective of each of a bone's first frames (`FLOOR_FRAMES`).
+    least : float
+        The lowest threshold allowed (`track` gives `THRESHOLD_PER_VIEW` px^2
+        a view for ``contour_distance``, where a floor of whole-pixel masks
+        is ~0.1 px^2 a view; 0 for the other objectives).
+
+    Examples
+    --------
+    A coarse mesh whose fits stay 3 px^2 off each of two views: frames up to 18 px^2 are good.
+
+    >>> threshold_from_floor([6.1, 5.9, 6.0], least=0.5)
+    18.0
+    """
+    values = np.asarray(objectives, dtype=float)
+    values = values[np.isfinite(values)]
+    if len(values) == 0:
+        raise ValueError("no finite objective to take the floor from")
+    return max(FLOOR_MULTIPLE * float(np.median(values)), float(least))
+
+
+def _flag(objectives, threshold) -> str:
+    """A frame's flag from its searches' objectives (narrow first) and the fallback threshold."""
+    if objectives[0] <= threshold:
+        return "ok"
+    return "global_fallback" if min(objectives) <= threshold else "poor"
+
+
+def _track_frame(sequence, frame, history, renderer, narrow, views_narrow, thresholds) -> tuple[list, dict]:
+    """Rows of one frame, bone by bone, and per bone the objectives of the searches it ran (narrow first).
+
+    A bone without a threshold (None) falls back while its fit's quality is
+    not "good".
+    """
     factor = sequence.tracking.downsample
     predicted = {b.name: predict_pose(history[b.name], frame, b.initial_world_from_mesh) for b in sequence.bones}
-    files_read, rows = {}, []
+    wide = replace(narrow, rotation_range_deg=WIDEN_FACTOR * sequence.tracking.rotation_range_deg,
+                   translation_range_mm=WIDEN_FACTOR * sequence.tracking.translation_range_mm)
+    files_read, rows, tries = {}, [], {}
     for bone in sequence.bones:
         start = time.perf_counter()
         try:
@@ -374,21 +438,36 @@ def _track_frame(sequence, frame, history, renderer, narrow, views_narrow) -> li
             rows.append(_row(frame, bone, None, math.nan, 0, time.perf_counter() - start, "missing_frame"))
             continue
         guess = predicted[bone.name]
+        threshold = thresholds[bone.name]
+
+        def poor(result) -> bool:
+            return result.objective > threshold if threshold is not None else result.quality.get("flag") != "good"
+
         # for grey images the other bones are drawn into the DRR, so their overlap is explained
         fixed = [(b.model, predicted[b.name]) for b in sequence.bones
                  if b is not bone] if sequence.frame_type == "image" else []
-        result = register(bone.model, views_narrow, {n: t.downsampled(factor) for n, t in targets.items()}, guess,
-                          bone.pivot_mm, narrow, renderer, fixed=fixed)
-        evaluations, flag = result.evaluations, "ok"
-        if result.objective > sequence.threshold:
-            result = register(bone.model, sequence.fluoroscopes, targets, guess, bone.pivot_mm, sequence.settings,
-                              renderer, fixed=fixed)
-            evaluations += result.evaluations
-            flag = "global_fallback" if result.objective <= sequence.threshold else "poor"
-        predicted[bone.name] = result.world_from_mesh  # the other bones' masks use this frame's pose
-        rows.append(_row(frame, bone, result.world_from_mesh, result.objective, evaluations,
+        coarse = {n: t.downsampled(factor) for n, t in targets.items()}
+        results = [register(bone.model, views_narrow, coarse, guess, bone.pivot_mm, narrow, renderer, fixed=fixed)]
+        if poor(results[-1]):
+            # the same local search in a wider box, on from where the narrow one stopped (a jump beyond its box)
+            results.append(register(bone.model, views_narrow, coarse, guess, bone.pivot_mm, wide, renderer,
+                                    start_x=np.asarray(results[0].attempts[-1]["x"])[:6], fixed=fixed))
+        if poor(min(results, key=lambda r: r.objective)):
+            results.append(register(bone.model, sequence.fluoroscopes, targets, guess, bone.pivot_mm,
+                                    sequence.settings, renderer, fixed=fixed))
+        best = min(results, key=lambda r: r.objective)
+        objectives = [r.objective for r in results]
+        if len(results) > 1:
+            logger.info("frame %d, bone %r: objective %.3g after the narrow search; %s", frame, bone.name,
+                        objectives[0], ", ".join(f"{o:.3g} after the {n} search"
+                                                 for n, o in zip(("widened", "global"), objectives[1:])))
+        flag = _flag(objectives, threshold) if threshold is not None else (
+            "ok" if len(results) == 1 else "global_fallback" if not poor(best) else "poor")
+        predicted[bone.name] = best.world_from_mesh  # the other bones' masks use this frame's pose
+        rows.append(_row(frame, bone, best.world_from_mesh, best.objective, sum(r.evaluations for r in results),
                          time.perf_counter() - start, flag))
-    return rows
+        tries[bone.name] = objectives
+    return rows, tries
 
 
 def track(sequence: Sequence, out_csv, renderer, progress=None) -> TrackResult:
@@ -422,29 +501,97 @@ def track(sequence: Sequence, out_csv, renderer, progress=None) -> TrackResult:
         return _track(sequence, out, renderer, progress)
 
 
+def _history(rows, bones) -> dict:
+    """Per bone, the last two (frame, pose) that feed the prediction: good frames, or before any the posed ones."""
+    good = {b.name: [] for b in bones}
+    posed = {b.name: [] for b in bones}
+    for row in reversed(rows):  # rows run in frame order
+        name = row["bone"]
+        if row["flag"] in GOOD_FLAGS and len(good[name]) < 2:
+            good[name].insert(0, (row["frame"], _pose(row)))
+        elif row["flag"] != "missing_frame" and len(posed[name]) < 2:
+            posed[name].insert(0, (row["frame"], _pose(row)))
+        if all(len(g) == 2 for g in good.values()):
+            break
+    return {name: good[name] or posed[name] for name in good}
+
+
 def _track(sequence: Sequence, out: Path, renderer, progress) -> TrackResult:
     start = time.perf_counter()
     rows = sorted(_resume(out, sequence), key=lambda r: r["frame"])
-    history = {b.name: [] for b in sequence.bones}
-    for row in rows:
-        if row["flag"] in GOOD_FLAGS:
-            history[row["bone"]].append((row["frame"], _pose(row)))
+    given = sequence.tracking.fallback_threshold
+    least = THRESHOLD_PER_VIEW * len(sequence.fluoroscopes) if sequence.contour_only else 0.0
+    thresholds = {b.name: given for b in sequence.bones}
+    floors = {b.name: [] for b in sequence.bones}  # the best objective of each bone's first frames
+
+    def learn(rows_of_frame) -> None:
+        for row in rows_of_frame:
+            if thresholds[row["bone"]] is None and row["flag"] != "missing_frame":
+                floors[row["bone"]].append(row["objective"])
+                if len(floors[row["bone"]]) == FLOOR_FRAMES:
+                    settle(row["bone"])
+
+    def settle(name) -> None:
+        thresholds[name] = threshold_from_floor(floors[name], least)
+        logger.info("bone %r: fallback threshold %.4g, %g x the median objective %.4g of its first %d frame(s)%s",
+                    name, thresholds[name], FLOOR_MULTIPLE, float(np.median(floors[name])), len(floors[name]),
+                    f" (at least {least:g} px^2: {THRESHOLD_PER_VIEW:g} a view)" if least else "")
+
+    learn(rows)  # the rows of an earlier run: their flags were given with the same thresholds
+    history = _history(rows, sequence.bones)
     done = {r["frame"] for r in rows}
     pending = [f for f in sequence.frames if f not in done]
     narrow = _narrow_settings(sequence)
     views_narrow = {n: f.downsampled(sequence.tracking.downsample) for n, f in sequence.fluoroscopes.items()}
+    held = []  # frames tracked before every bone's threshold was known: (rows, tries), written once it is
+
+    def write(frames) -> None:
+        for new, tries in frames:
+            for row in new:
+                if row["bone"] in tries and thresholds[row["bone"]] is not None:
+                    row["flag"] = _flag(tries[row["bone"]], thresholds[row["bone"]])
+        append_text(out, "".join(_line(r) for new, _ in frames for r in new))
+
     for i, frame in enumerate(pending, 1):
-        new = _track_frame(sequence, frame, history, renderer, narrow, views_narrow)
-        append_text(out, "".join(_line(r) for r in new))
-        for row in new:
-            if row["flag"] in GOOD_FLAGS:
-                history[row["bone"]].append((frame, _pose(row)))
+        # until a bone's threshold is known, that of its frames so far (none before the first: the fit's quality)
+        limits = {name: threshold_from_floor(floors[name], least) if t is None and floors[name] else t
+                  for name, t in thresholds.items()}
+        new, tries = _track_frame(sequence, frame, history, renderer, narrow, views_narrow, limits)
+        learn(new)
         rows.extend(new)
+        held.append((new, tries))
+        if all(t is not None for t in thresholds.values()) or i == len(pending):
+            for name, t in thresholds.items():
+                if t is None and floors[name]:
+                    settle(name)  # a sequence shorter than FLOOR_FRAMES
+            write(held)
+            held = []
+        history = _history(rows, sequence.bones)
         if progress is not None:
             progress(i, len(pending))
     order = {b.name: i for i, b in enumerate(sequence.bones)}
     rows.sort(key=lambda r: (r["frame"], order[r["bone"]]))
-    return TrackResult(rows, len(pending), len(done), time.perf_counter() - start)
+    advice = _advice(rows, thresholds)
+    if advice:
+        logger.warning("%s", advice)
+    return TrackResult(rows, len(pending), len(done), time.perf_counter() - start, dict(thresholds), advice)
+
+
+def _advice(rows, thresholds) -> str:
+    """What to change when many of a bone's frames are poor (see `TrackResult.advice`)."""
+    lines = []
+    for name, threshold in thresholds.items():
+        posed = [r for r in rows if r["bone"] == name and r["flag"] != "missing_frame"]
+        poor = sum(r["flag"] == "poor" for r in posed)
+        if threshold is None or poor <= POOR_FRACTION * len(posed):
+            continue
+        floor = float(np.median([r["objective"] for r in posed]))
+        lines.append(f"{poor} of {len(posed)} frames poor for bone {name!r}: the model's floor on this sequence is "
+                     f"{floor:.3g} (the median objective) and the fallback threshold {threshold:.3g}. If the poses "
+                     "look right (drrreg track --overlay), raise tracking.fallback_threshold above the floor; if the "
+                     "floor is high, use a finer mesh (drrreg mesh --subdivide for a faceted one); else check the "
+                     "initial pose and widen tracking's search.")
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------

@@ -11,12 +11,24 @@ import pytest
 
 from drrreg.cli import main
 from drrreg.fluoroscope import biplane
-from drrreg.mesh import load_mesh, mesh_centroid
+from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
 from drrreg.phantoms import phantom_path
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.io.scene import SceneError
 from drrreg.synthetic import write_synthetic_sequence
-from drrreg.track import COLUMNS, DOF_COLUMNS, POSE_COLUMNS, load_sequence, predict_pose, read_poses, smooth_poses, track
+from drrreg.track import (
+    COLUMNS,
+    DOF_COLUMNS,
+    FLOOR_FRAMES,
+    FLOOR_MULTIPLE,
+    POSE_COLUMNS,
+    load_sequence,
+    predict_pose,
+    read_poses,
+    smooth_poses,
+    threshold_from_floor,
+    track,
+)
 
 FRAMES = 6
 TOLERANCE = (0.2, 0.1)  # deg, mm at the centroid: 384 px images of 1.33 mm pixels (0.95 mm at the bone)
@@ -169,6 +181,7 @@ def test_cli_resumes_a_finished_run_and_writes_overlays_and_smoothing(case, tmp_
                  "--quiet", "--platform", gl_platform]) == 0
     stdout = capsys.readouterr().out
     assert "tracked 0 frame(s)" in stdout and f"{FRAMES} already in" in stdout and f"{FRAMES} ok" in stdout
+    assert "fallback threshold from the sequence's floor: humerus" in stdout
     sheet = cv2.imread(str(tmp_path / "ov" / "contact_sheet.png"))
     assert sheet.shape == (2 * 192, 3 * 2 * 192, 3)  # 6 frames in 3 columns, 2 views of 192 px each
     assert (tmp_path / "ov" / "frame_00005_B.png").is_file()
@@ -260,3 +273,63 @@ def test_a_second_writer_is_refused_and_resume_drops_duplicated_rows(case, rende
     assert (result.resumed, result.computed) == (FRAMES, 0)
     assert "3 duplicated row(s)" in caplog.text
     assert [r["frame"] for r in read_poses(out)] == list(range(FRAMES))
+
+
+@pytest.fixture(scope="module")
+def coarse_case(tmp_path_factory, renderer, humerus, decimated_file):
+    """Masks of a 3000-face humerus tracked with a 300-face one: its floor (~6 px^2) is far above 0.25 px^2 a view."""
+    folder = tmp_path_factory.mktemp("coarse")
+    fine = decimated_file(humerus, 3000, folder / "fine.stl")
+    decimated_file(humerus, 300, folder / "coarse.stl")
+    truth = true_poses(mesh_centroid(fine))[:4]
+    path = write_synthetic_sequence(folder / "case", biplane(1000, 700, 512 / 384, (384, 384)),
+                                    {"humerus": (folder / "fine.stl", fine)}, {"humerus": truth}, renderer,
+                                    optimizer={"max_evals": 100, "local_max_evals": 50})
+    doc = json.loads(path.read_text())
+    doc["bones"][0]["mesh"] = str(folder / "coarse.stl")
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_a_coarse_model_sets_its_own_threshold_and_tracks_at_narrow_search_speed(coarse_case, renderer, tmp_path,
+                                                                                 caplog):
+    with caplog.at_level(logging.INFO, logger="drrreg.track"):
+        result = track(load_sequence(coarse_case), tmp_path / "poses.csv", renderer)
+    objectives = [r["objective"] for r in result.rows]
+    assert min(objectives) > 2 * 0.5  # the floor is above the old fixed threshold of 0.25 px^2 a view
+    threshold = result.thresholds["humerus"]
+    assert threshold == pytest.approx(FLOOR_MULTIPLE * np.median(objectives[:FLOOR_FRAMES]))
+    assert f"fallback threshold {threshold:.4g}" in caplog.text
+    assert [r["flag"] for r in result.rows] == ["ok"] * 4 and result.advice == ""
+    # the first frame, from the initial pose, falls back; the others run the narrow search only (200 evaluations)
+    assert all(r["evaluations"] <= 200 for r in result.rows[1:]), [r["evaluations"] for r in result.rows]
+    assert read_poses(tmp_path / "poses.csv") == result.rows  # the held first frames were written, flagged
+    resumed = track(load_sequence(coarse_case), tmp_path / "poses.csv", renderer)
+    assert resumed.thresholds == result.thresholds and resumed.computed == 0
+
+
+@pytest.mark.slow
+def test_many_poor_frames_say_what_to_change(coarse_case, renderer, tmp_path, caplog):
+    doc = json.loads(coarse_case.read_text())
+    doc["tracking"] = {"fallback_threshold": 1.0}  # below the coarse model's floor: every frame poor
+    path = coarse_case.parent / "low.json"
+    path.write_text(json.dumps(doc))
+    with caplog.at_level(logging.WARNING, logger="drrreg.track"):
+        result = track(load_sequence(path), tmp_path / "poses.csv", renderer)
+    assert [r["flag"] for r in result.rows] == ["poor"] * 4
+    assert "4 of 4 frames poor for bone 'humerus'" in result.advice and "raise tracking.fallback_threshold" in \
+        result.advice and "finer mesh" in result.advice
+    assert result.advice in caplog.text
+    truth = np.array(doc["truth"]["humerus"])
+    pivot = mesh_centroid(load_mesh(coarse_case.parent.parent / "coarse.stl"))
+    # the poor frames still predict the next ones (never the initial pose again): every frame near its truth
+    for row in result.rows:
+        rotation, translation = errors(pose_of(row), truth[row["frame"]], pivot)
+        assert rotation < 10 and translation < 2, (row["frame"], rotation, translation)
+
+
+def test_threshold_from_floor():
+    assert threshold_from_floor([1.0, 2.0, 30.0]) == FLOOR_MULTIPLE * 2.0  # the median: one bad frame does not count
+    assert threshold_from_floor([0.01, 0.02, 0.02], least=0.5) == 0.5
+    with pytest.raises(ValueError, match="no finite objective"):
+        threshold_from_floor([float("nan")])
