@@ -26,7 +26,7 @@ from .io.files import check_writable, write_atomic, write_json
 from .io.images import read_image, read_mask, write_outline_csv
 from .io.scene import load_scene
 from .io.volumes import read_volume
-from .mesh import load_mesh, mesh_centroid
+from .mesh import SUPPORTED_EXTENSIONS, facet_deviation_mm, load_mesh, mesh_centroid, smooth_subdivide
 from .model import BoneModel
 from .overlay import write_overlay
 from .phantoms import phantom_path
@@ -434,16 +434,37 @@ def cmd_batch(args) -> int:
 
 
 def cmd_mesh(args) -> int:
-    if args.threshold <= -1000:
+    if args.subdivide is not None and args.subdivide < 1:
+        raise UsageError(f"--subdivide must be a whole number >= 1, got {args.subdivide}")
+    from_mesh = Path(args.volume).suffix.lower() in SUPPORTED_EXTENSIONS
+    if from_mesh:
+        if args.threshold is not None or args.faces is not None:
+            raise UsageError(f"{args.volume} is a mesh: --threshold and --faces are for CT volumes; give --subdivide")
+        if args.subdivide is None:
+            raise UsageError(f"{args.volume} is a mesh: give --subdivide N to smooth it (N Loop subdivisions)")
+    elif args.threshold is None:
+        raise UsageError("give --threshold HU, the CT number of the bone surface (e.g. 200)")
+    elif args.threshold <= -1000:
         raise UsageError(f"--threshold {args.threshold:g} HU is at or below air (-1000 HU): give a bone threshold "
                          "such as 200")
     out = check_writable(args.out)
-    volume = read_volume(args.volume, voxel_size_mm=args.voxel_size, origin_mm=args.origin, flip=args.flip,
-                         frame=args.frame, rescale=args.rescale)
-    mesh = mesh_from_volume(volume, float(hu_to_attenuation(args.threshold)), max_faces=args.faces)
+    if from_mesh:
+        mesh = load_mesh(args.volume)
+        before = (len(mesh.faces), facet_deviation_mm(mesh), mesh.volume)
+        frame = "the mesh's frame"
+    else:
+        volume = read_volume(args.volume, voxel_size_mm=args.voxel_size, origin_mm=args.origin, flip=args.flip,
+                             frame=args.frame, rescale=args.rescale)
+        mesh = mesh_from_volume(volume, float(hu_to_attenuation(args.threshold)), max_faces=args.faces)
+        frame = "the volume's mm frame"
+    if args.subdivide:
+        mesh = smooth_subdivide(mesh, args.subdivide, name=str(args.volume))
     with write_atomic(out, "wb") as f:
         f.write(mesh.export(file_type="stl"))
-    print(f"{len(mesh.faces)} faces, {mesh.volume / 1000:.3g} cm^3, in the volume's mm frame -> {args.out}")
+    if from_mesh:
+        print(f"{before[0]} -> {len(mesh.faces)} faces; facets off a smooth surface by {before[1]:.3g} -> "
+              f"{facet_deviation_mm(mesh):.3g} mm; {before[2] / 1000:.4g} -> {mesh.volume / 1000:.4g} cm^3")
+    print(f"{len(mesh.faces)} faces, {mesh.volume / 1000:.3g} cm^3, in {frame} -> {args.out}")
     return 0
 
 
@@ -625,15 +646,18 @@ def build_parser() -> argparse.ArgumentParser:
     platform_option(p)
     p.set_defaults(func=cmd_batch)
 
-    p = sub.add_parser("mesh", help="a bone mesh (STL) from a CT volume: the surface at a CT-number threshold",
+    p = sub.add_parser("mesh", help="a bone mesh (STL) from a CT volume: the surface at a CT-number threshold; or a "
+                                    "coarse mesh smoothed",
                        description="Read VOLUME (a DICOM series folder, NIfTI, NRRD or TIFF stack; see "
                                    "drrreg.io.volumes for each format's mm frame), take the surface where it crosses "
                                    "--threshold (marching cubes), keep the largest piece, optionally re-mesh it on a "
                                    "coarser grid to at most --faces faces, and write a watertight binary STL in the "
-                                   "volume's mm frame, so the mesh shares the volume's poses.")
-    p.add_argument("volume", help="volume file or DICOM series folder")
-    p.add_argument("--threshold", type=float, required=True, metavar="HU",
-                   help="CT number (HU, after --rescale) of the bone surface, e.g. 200")
+                                   "volume's mm frame, so the mesh shares the volume's poses.  Or read a mesh "
+                                   "(STL, PLY, OBJ, VTP) and with --subdivide N smooth its facets (N Loop "
+                                   "subdivisions, faces x 4 each; drrreg.mesh.smooth_subdivide), same frame.")
+    p.add_argument("volume", help="volume file or DICOM series folder, or a mesh file to --subdivide")
+    p.add_argument("--threshold", type=float, metavar="HU",
+                   help="CT number (HU, after --rescale) of the bone surface, e.g. 200 (volumes: required)")
     p.add_argument("--voxel-size", type=float, nargs=3, metavar=("SX", "SY", "SZ"),
                    help="voxel size along columns, rows, slices, mm (TIFF stacks)")
     p.add_argument("--origin", type=float, nargs=3, metavar=("X", "Y", "Z"), help="added to every position, mm (TIFF)")
@@ -643,6 +667,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rescale", type=float, nargs=2, metavar=("SLOPE", "INTERCEPT"),
                    help="stored values to HU (default: 1 -1024 for TIFF, 1 0 otherwise)")
     p.add_argument("--faces", type=int, metavar="N", help="at most N faces (the surface of a coarser grid)")
+    p.add_argument("--subdivide", type=int, metavar="N",
+                   help="N Loop subdivisions (faces x 4 each): a smooth bone from a coarsely faceted mesh, as "
+                        "registration's 'faceted coarsely' warning asks")
     p.add_argument("--out", required=True, help="STL file (written atomically)")
     p.set_defaults(func=cmd_mesh)
     return parser

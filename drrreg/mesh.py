@@ -46,6 +46,8 @@ __all__ = [
     "validate_mesh",
     "mesh_centroid",
     "levels_of_detail",
+    "facet_deviation_mm",
+    "smooth_subdivide",
 ]
 
 #: File extensions `load_mesh` reads.
@@ -694,3 +696,94 @@ def offset_surface(mesh: trimesh.Trimesh, distance_mm: float, smoothing_iteratio
         normals = adjacency @ normals
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     return trimesh.Trimesh(mesh.vertices + distance_mm * normals, mesh.faces.copy(), process=False)
+
+
+# --------------------------------------------------------------------------
+# faceting: coarse meshes of smooth bones
+# --------------------------------------------------------------------------
+#: Percentile of the edges' sagittas that `facet_deviation_mm` reports (a few sharp ridges are bone, not facets).
+FACET_PERCENTILE = 90.0
+
+
+def facet_deviation_mm(mesh: trimesh.Trimesh) -> float:
+    """How far a smooth surface through the vertices departs from the facets, mm.
+
+    Each edge of length ``L`` between faces whose normals turn by the
+    dihedral angle ``theta`` is taken as the chord of an arc that turns by
+    ``theta`` over its length, whose sagitta (the gap between chord and arc)
+    is ``L theta / 8``; this returns the `FACET_PERCENTILE` percentile over
+    the edges.  (For equilateral faces the arc through the vertices turns by
+    ``theta`` over the ``L / sqrt(3)`` between the faces' centres and bulges
+    ``sqrt(3)`` times more; measured over the edge's own length the estimate
+    stays sound on the slivers of decimated meshes.)  A silhouette outline
+    runs along such edges, so this is about how far (mm at the bone) a
+    coarse mesh's outline is off the smooth bone's: multiply by the pixels
+    per mm at the bone for the outline error in pixels.  The 676-face
+    OpenSim humerus gives 0.78 mm, its Loop-subdivided twins 0.044 (10k
+    faces) and 0.011 mm (43k); the bundled humerus decimated to 3000 faces
+    0.22 mm.
+
+    Examples
+    --------
+    >>> sphere = trimesh.creation.icosphere(subdivisions=1, radius=20.0)
+    >>> finer = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
+    >>> bool(facet_deviation_mm(sphere) > 20 * facet_deviation_mm(finer))
+    True
+    """
+    if len(mesh.face_adjacency) == 0:
+        return 0.0
+    ends = np.asarray(mesh.vertices)[np.asarray(mesh.face_adjacency_edges)]
+    length = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)
+    return float(np.percentile(length * np.asarray(mesh.face_adjacency_angles) / 8.0, FACET_PERCENTILE))
+
+
+def smooth_subdivide(mesh: trimesh.Trimesh, iterations: int = 2, keep_volume: bool = True,
+                     name: str = "mesh") -> trimesh.Trimesh:
+    """A faceted mesh made smooth: Loop subdivision (each iteration 4x the faces), its volume kept.
+
+    The surface approaches Loop's smooth limit surface (two iterations are
+    within about 5% of it).  Loop's vertices move off the facets, inward
+    where the surface is convex, so the volume shrinks (7% for the 676-face
+    OpenSim humerus, 13% for a 20-face icosahedron): with `keep_volume` the
+    result is then moved along its vertex normals by the one offset that
+    gives back the input's volume (a coarse mesh's vertices were sampled on
+    the bone, which bulges out of the facets between them, so this keeps the
+    smooth surface about the bone's size).  A watertight mesh stays
+    watertight.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    iterations : int
+        Number of subdivisions, >= 1 (faces x 4 each).
+    keep_volume : bool
+        Restore the input's volume (watertight meshes), or keep Loop's surface as it is.
+    name : str
+        What to call the mesh in messages.
+
+    Returns
+    -------
+    trimesh.Trimesh
+
+    Examples
+    --------
+    >>> coarse = trimesh.creation.icosphere(subdivisions=1, radius=20.0)
+    >>> smooth = smooth_subdivide(coarse, 2)
+    >>> len(smooth.faces), bool(facet_deviation_mm(smooth) < facet_deviation_mm(coarse) / 3)
+    (1280, True)
+    >>> round(float(smooth.volume / coarse.volume), 4)
+    1.0
+    """
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+        raise ValueError(f"iterations must be a whole number >= 1, got {iterations!r}")
+    if len(mesh.faces) * 4 ** int(iterations) > 5_000_000:
+        raise ValueError(f"{name}: {len(mesh.faces)} faces subdivided {iterations} times would make "
+                         f"{len(mesh.faces) * 4 ** int(iterations)} faces; subdivide fewer times")
+    smooth = mesh.subdivide_loop(iterations=int(iterations))
+    if mesh.is_watertight and not smooth.is_watertight:
+        raise MeshError(f"{name}: Loop subdivision opened the surface (a non-manifold edge?): repair the mesh first")
+    if keep_volume and mesh.is_watertight and mesh.volume > 0:
+        for _ in range(3):  # the volume is nearly linear in the offset (area x offset): a few steps are exact
+            offset_mm = (mesh.volume - smooth.volume) / smooth.area
+            smooth = trimesh.Trimesh(smooth.vertices + offset_mm * smooth.vertex_normals, smooth.faces, process=False)
+    return smooth

@@ -37,7 +37,7 @@ from .contour import contour_model, projected_contour, silhouette_outline
 from .errors import GeometryError, InputError
 from .fluoroscope import pixel_jacobian, pixel_sid_derivative
 from .io.images import read_view_targets
-from .mesh import levels_of_detail
+from .mesh import facet_deviation_mm, levels_of_detail
 from .model import BoneModel
 from .optimize import (
     GLOBAL_ALGORITHMS,
@@ -611,6 +611,8 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
         if tuple(targets[name].image_size_px) != tuple(f.image_size_px):
             raise ValueError(f"view {name!r}: target is {targets[name].image_size_px} px but the fluoroscope "
                              f"images are {f.image_size_px} px (width, height)")
+    if model.drr != "volume" or {obj.OBJECTIVES[n].render_kind for n in settings.refine_objective} != {"path_length"}:
+        _warn_faceting(model, fluoroscopes, transform_points(T0, pivot))
     own_renderer = renderer is None
     if own_renderer:
         from .render import Renderer
@@ -804,6 +806,30 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> Non
         if view["translation_along_beam_mm"] > DEPTH_WARNING_MM:
             _log.warning("single plane: the depth along the beam is weakly determined (standard error %.3g mm); "
                          "add a second view or trust the in-plane pose only", view["translation_along_beam_mm"])
+
+
+#: A mesh whose facets put its outline this far (px) off a smooth bone's is warned about.
+FACET_WARNING_PX = 0.5
+_faceting_warned: set = set()  # (mesh, px) already warned about in this process: tracking registers every frame
+
+
+def _warn_faceting(model: BoneModel, fluoroscopes: dict, point_world) -> None:
+    """Warn (once per mesh and pixel size) when the mesh's facets are coarse for the views' pixels at the bone."""
+    px_per_mm = {name: float(np.mean(np.linalg.svd(pixel_jacobian(f, np.asarray(point_world)[None])[0],
+                                                   compute_uv=False))) for name, f in fluoroscopes.items()}
+    view = max(px_per_mm, key=px_per_mm.get)
+    deviation_mm = facet_deviation_mm(model.mesh)
+    error_px = deviation_mm * px_per_mm[view]
+    key = (id(model.mesh), len(model.mesh.faces), round(error_px, 2))
+    if error_px <= FACET_WARNING_PX or key in _faceting_warned:
+        return
+    _faceting_warned.add(key)
+    _log.warning("mesh %r (%d faces) is faceted coarsely for these images: its facets depart from a smooth surface "
+                 "by about %.2f mm, %.1f px at the bone in view %s, so expect outline errors of that size and poses "
+                 "off by degrees about the bone's long axis; subdivide it (drrreg mesh MESH --subdivide 2 --out "
+                 "SMOOTH.stl, or drrreg.mesh.smooth_subdivide) or use a finer mesh",
+                 model.mesh.metadata.get("name") or model.name,
+                 len(model.mesh.faces), deviation_mm, error_px, view)
 
 
 #: Finite-difference steps of the Hessian: rotation deg, translation mm, SID mm.

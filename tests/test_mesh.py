@@ -1,4 +1,4 @@
-"""Mesh loading (STL, PLY, OBJ, VTK XML PolyData), validation, repair, centroid and LODs."""
+"""Mesh loading (STL, PLY, OBJ, VTK XML PolyData), validation, repair, centroid, LODs, faceting and its remedy."""
 
 from __future__ import annotations
 
@@ -15,10 +15,12 @@ import trimesh
 
 from drrreg.mesh import (
     MeshError,
+    facet_deviation_mm,
     levels_of_detail,
     load_mesh,
     mesh_centroid,
     read_vtp,
+    smooth_subdivide,
     validate_mesh,
 )
 
@@ -546,3 +548,101 @@ def test_decimated_marching_cubes_mesh_stays_closed_without_slivers():
     lod = levels_of_detail(mesh, [40000])[0]
     assert lod.is_watertight and len(lod.faces) <= 40000
     assert validate_mesh(lod) is not None
+
+
+# --------------------------------------------------------------------------
+# faceting
+# --------------------------------------------------------------------------
+OPENSIM_HUMERUS = "/work/shared/data/opensim/humerus_rv.stl"
+
+
+def _surface_distances(points, mesh, candidates=12):
+    """Distances from points to a mesh's surface (exact point-triangle distances to the nearest faces)."""
+    from scipy.spatial import cKDTree
+
+    triangles = np.asarray(mesh.triangles)
+    _, nearest = cKDTree(triangles.mean(axis=1)).query(points, k=candidates)
+    closest = trimesh.triangles.closest_point(triangles[nearest.ravel()], np.repeat(points, candidates, axis=0))
+    return np.linalg.norm(closest - np.repeat(points, candidates, axis=0), axis=1).reshape(-1, candidates).min(axis=1)
+
+
+def test_facet_deviation_is_the_gap_between_facets_and_the_smooth_surface():
+    radius = 20.0
+    for level in (1, 2, 3):
+        ico = trimesh.creation.icosphere(subdivisions=level, radius=radius)
+        ends = ico.vertices[ico.edges_unique]
+        gap = radius - np.linalg.norm(ends.mean(axis=1), axis=1)  # the sphere's height above each edge's middle
+        # the arc turning by the dihedral angle over the edge's length: sqrt(3) below the sphere's over its faces'
+        assert facet_deviation_mm(ico) == pytest.approx(gap.max() / np.sqrt(3), rel=0.15), level
+
+
+@pytest.fixture(scope="module")
+def coarse_humerus():
+    """The OpenSim humerus as published (676 faces) where present, else the bundled one decimated to 676 faces."""
+    import os
+
+    if os.path.isfile(OPENSIM_HUMERUS):
+        return load_mesh(OPENSIM_HUMERUS)
+    from drrreg.phantoms import phantom_path
+
+    return levels_of_detail(load_mesh(phantom_path("humerus")), [676])[0]
+
+
+def test_subdivision_approaches_the_smooth_limit_closed_and_of_the_same_volume(coarse_humerus):
+    limit = smooth_subdivide(coarse_humerus, 3, keep_volume=False)
+    loop = smooth_subdivide(coarse_humerus, 2, keep_volume=False)
+    assert len(loop.faces) == 16 * len(coarse_humerus.faces) and loop.is_watertight
+    off_raw = np.sqrt(np.mean(_surface_distances(limit.vertices, coarse_humerus) ** 2))
+    assert np.sqrt(np.mean(_surface_distances(limit.vertices, loop) ** 2)) < 0.2 * off_raw
+    assert facet_deviation_mm(loop) < 0.2 * facet_deviation_mm(coarse_humerus)
+    assert loop.volume < coarse_humerus.volume  # Loop shrinks the convex parts ...
+    kept = smooth_subdivide(coarse_humerus, 2)
+    assert kept.volume == pytest.approx(coarse_humerus.volume, rel=1e-3)  # ... which keep_volume gives back
+    assert kept.is_watertight and facet_deviation_mm(kept) < 0.2 * facet_deviation_mm(coarse_humerus)
+    with pytest.raises(ValueError, match="whole number >= 1"):
+        smooth_subdivide(coarse_humerus, 0)
+
+
+def test_the_opensim_humerus_is_coarse_at_a_fluoroscope_s_pixels_and_its_smooth_twin_is_not():
+    import os
+
+    if not os.path.isfile(OPENSIM_HUMERUS):
+        pytest.skip(f"{OPENSIM_HUMERUS} absent (the shared OpenSim meshes)")
+    raw = load_mesh(OPENSIM_HUMERUS)
+    px_per_mm = 1000 / 700 / 0.5  # 0.5 mm pixels, magnification 1.43
+    assert facet_deviation_mm(raw) * px_per_mm > 2.0
+    assert facet_deviation_mm(smooth_subdivide(raw, 2)) * px_per_mm < 0.2
+
+
+def test_registration_warns_about_a_coarse_mesh_once_naming_it(renderer, caplog, tmp_path):
+    from drrreg.fluoroscope import single_plane
+    from drrreg.registration import RegistrationSettings, register
+    from drrreg.targets import make_target
+
+    views = single_plane(1000.0, 700.0, 0.25, (64, 64))  # 5.7 px per mm at the isocentre
+    settings = RegistrationSettings(global_algorithm=None, local_max_evals=2, coarse_size_px=64, restarts=0)
+    for level, warned in ((1, True), (4, False)):
+        trimesh.creation.icosphere(subdivisions=level, radius=4.0).export(tmp_path / f"ico{level}.stl")
+        ball = load_mesh(tmp_path / f"ico{level}.stl")
+        target = {"A": make_target((64, 64), mask=renderer.render(views["A"], ball, np.eye(4), "silhouette"))}
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="drrreg.registration"):
+            for _ in range(2):
+                register(ball, views, target, np.eye(4), settings=settings, renderer=renderer)
+        faceted = [r.getMessage() for r in caplog.records if "faceted coarsely" in r.getMessage()]
+        assert len(faceted) == (1 if warned else 0), faceted
+        if warned:
+            assert f"mesh 'ico{level}.stl' ({len(ball.faces)} faces)" in faceted[0]
+            assert "px at the bone" in faceted[0] and "--subdivide" in faceted[0]
+
+
+def test_cli_subdivides_a_mesh_file(coarse_humerus, tmp_path, capsys):
+    from drrreg.cli import main
+
+    coarse_humerus.export(tmp_path / "coarse.stl")
+    assert main(["mesh", str(tmp_path / "coarse.stl"), "--subdivide", "1", "--out", str(tmp_path / "smooth.stl")]) == 0
+    smooth = load_mesh(tmp_path / "smooth.stl")
+    assert len(smooth.faces) == 4 * len(coarse_humerus.faces) and smooth.is_watertight
+    assert "facets off a smooth surface by" in capsys.readouterr().out
+    assert main(["mesh", str(tmp_path / "coarse.stl"), "--out", str(tmp_path / "x.stl")]) == 2
+    assert "give --subdivide N" in capsys.readouterr().err
