@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import weakref
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -810,20 +811,19 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> Non
 
 #: A mesh whose facets put its outline this far (px) off a smooth bone's is warned about.
 FACET_WARNING_PX = 0.5
-_faceting_warned: set = set()  # (mesh, px) already warned about in this process: tracking registers every frame
+_faceting_warned = weakref.WeakSet()  # meshes already warned about: tracking registers every frame
 
 
 def _warn_faceting(model: BoneModel, fluoroscopes: dict, point_world) -> None:
-    """Warn (once per mesh and pixel size) when the mesh's facets are coarse for the views' pixels at the bone."""
+    """Warn (once per mesh) when the mesh's facets are coarse for the views' pixels at the bone."""
     px_per_mm = {name: float(np.mean(np.linalg.svd(pixel_jacobian(f, np.asarray(point_world)[None])[0],
                                                    compute_uv=False))) for name, f in fluoroscopes.items()}
     view = max(px_per_mm, key=px_per_mm.get)
     deviation_mm = facet_deviation_mm(model.mesh)
     error_px = deviation_mm * px_per_mm[view]
-    key = (id(model.mesh), len(model.mesh.faces), round(error_px, 2))
-    if error_px <= FACET_WARNING_PX or key in _faceting_warned:
+    if error_px <= FACET_WARNING_PX or model.mesh in _faceting_warned:
         return
-    _faceting_warned.add(key)
+    _faceting_warned.add(model.mesh)
     _log.warning("mesh %r (%d faces) is faceted coarsely for these images: its facets depart from a smooth surface "
                  "by about %.2f mm, %.1f px at the bone in view %s, so expect outline errors of that size and poses "
                  "off by degrees about the bone's long axis; subdivide it (drrreg mesh MESH --subdivide 2 --out "

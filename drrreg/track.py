@@ -13,7 +13,8 @@ runs again in a box `WIDEN_FACTOR` times wider around the same prediction (a
 jump beyond the narrow box), and if that is still poor the frame is
 registered with the global search of the file's "search", "objective" and
 "optimizer" sections, centred on the prediction; the best of the searches is
-kept.  The first frame is predicted by the initial pose, the second by the
+kept (the global one's with ``downsample`` > 1, whose objectives are at
+another resolution).  The first frame is predicted by the initial pose, the second by the
 first frame's pose.  Poses flagged ``poor`` or missing do not feed the
 prediction while a good pose exists: a poor frame never sends the next
 searches back to an old pose (before any good frame, the poor ones predict).
@@ -452,10 +453,12 @@ def _track_frame(sequence, frame, history, renderer, narrow, views_narrow, thres
             # the same local search in a wider box, on from where the narrow one stopped (a jump beyond its box)
             results.append(register(bone.model, views_narrow, coarse, guess, bone.pivot_mm, wide, renderer,
                                     start_x=np.asarray(results[0].attempts[-1]["x"])[:6], fixed=fixed))
-        if poor(min(results, key=lambda r: r.objective)):
+        best = min(results, key=lambda r: r.objective)
+        if poor(best):
             results.append(register(bone.model, sequence.fluoroscopes, targets, guess, bone.pivot_mm,
                                     sequence.settings, renderer, fixed=fixed))
-        best = min(results, key=lambda r: r.objective)
+            # objectives at the tracking resolution and at full resolution do not compare: the global one's counts
+            best = min(results, key=lambda r: r.objective) if factor == 1 else results[-1]
         objectives = [r.objective for r in results]
         if len(results) > 1:
             logger.info("frame %d, bone %r: objective %.3g after the narrow search; %s", frame, bone.name,
