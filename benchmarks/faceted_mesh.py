@@ -10,8 +10,9 @@ true pose (a few deg / mm about a base pose) and a start ``--start`` deg /
 mm off it, and registers with drrreg's defaults (global search, then
 ``contour_distance`` refinement) within +/-15 deg / mm of the start; the
 same runs with the raw mesh and with it subdivided ``--subdivide`` times
-(`drrreg.mesh.smooth_subdivide`: Loop's surface as it is, the twin's own,
-and with the volume kept, the default, about 0.3 mm outside it).  Prints per mesh: its faces,
+(`drrreg.mesh.smooth_subdivide`: Loop's surface as it is, the default and
+the twin's own, and with the volume kept, about 0.3 mm outside it).
+``--single-plane`` uses the first view only.  Prints per mesh: its faces,
 `drrreg.mesh.facet_deviation_mm` and that in pixels at the bone (what the
 registration's warning says), the final objective, and the rotation error
 about the bone's long axis, the geodesic rotation error and the centroid
@@ -50,6 +51,7 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--size", type=int, default=1024, help="image side, px (over 512 mm)")
     parser.add_argument("--angle", type=float, default=60.0, help="inter-beam angle, deg")
+    parser.add_argument("--single-plane", action="store_true", help="the first view only")
     parser.add_argument("--subdivide", type=int, nargs="+", default=[2], help="subdivision counts to compare")
     parser.add_argument("--start", type=float, default=5.0, help="start off the truth, deg and mm per axis")
     parser.add_argument("--seed", type=int, default=0)
@@ -69,6 +71,8 @@ def main(argv=None) -> int:
     pivot = mesh_centroid(truth_mesh)
     long_axis = int(np.argmax(truth_mesh.extents))  # the mesh frame's axis along the shaft
     views = biplane(1000.0, 700.0, 512.0 / args.size, (args.size, args.size), inter_beam_angle_deg=args.angle)
+    if args.single_plane:
+        views = dict(list(views.items())[:1])
     # the shaft across both beams (they turn about world Z)
     base = world_from_mesh([90.0 if long_axis == 1 else 0.0, 0.0, 20.0], [0, 0, 0], "thesis", pivot)
     px_per_mm = max(float(np.mean(np.linalg.svd(pixel_jacobian(f, transform_points(base, pivot)[None])[0],
@@ -100,7 +104,7 @@ def main(argv=None) -> int:
                              "centroid_mm": float(np.linalg.norm(transform_points(T, pivot) - transform_points(truth, pivot))),
                              "evaluations": result.evaluations, "restarts": result.restarts, "flag": result.quality["flag"],
                              "wall_s": wall, "cpu_s": cpu})
-    print(f"biplane {args.angle:g} deg, {args.size} px of {512 / args.size:.3g} mm ({px_per_mm:.2f} px per mm at the "
+    print(f"{'single plane' if args.single_plane else f'biplane {args.angle:g} deg'}, {args.size} px of {512 / args.size:.3g} mm ({px_per_mm:.2f} px per mm at the "
           f"bone), masks of the {len(truth_mesh.faces)}-face Loop twin, {args.runs} runs, start {args.start:g} deg/mm off")
     print(f"{'mesh':36s} {'facets mm':>9s} {'px':>5s} {'objective':>9s} {'long axis deg':>15s} {'geodesic deg':>13s} "
           f"{'centroid mm':>12s} {'evals':>6s} {'CPU s':>6s}")

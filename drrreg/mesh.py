@@ -737,18 +737,20 @@ def facet_deviation_mm(mesh: trimesh.Trimesh) -> float:
     return float(np.percentile(length * np.asarray(mesh.face_adjacency_angles) / 8.0, FACET_PERCENTILE))
 
 
-def smooth_subdivide(mesh: trimesh.Trimesh, iterations: int = 2, keep_volume: bool = True,
+def smooth_subdivide(mesh: trimesh.Trimesh, iterations: int = 2, keep_volume: bool = False,
                      name: str = "mesh") -> trimesh.Trimesh:
-    """A faceted mesh made smooth: Loop subdivision (each iteration 4x the faces), its volume kept.
+    """A faceted mesh made smooth: Loop subdivision, each iteration 4x the faces.
 
     The surface approaches Loop's smooth limit surface (two iterations are
     within about 5% of it).  Loop's vertices move off the facets, inward
     where the surface is convex, so the volume shrinks (7% for the 676-face
-    OpenSim humerus, 13% for a 20-face icosahedron): with `keep_volume` the
+    OpenSim humerus, 13% for a 20-face icosahedron).  With `keep_volume` the
     result is then moved along its vertex normals by the one offset that
-    gives back the input's volume (a coarse mesh's vertices were sampled on
-    the bone, which bulges out of the facets between them, so this keeps the
-    smooth surface about the bone's size).  A watertight mesh stays
+    gives back the input's volume (0.3 mm for that humerus): for a coarse
+    mesh whose vertices were sampled on the bone, which bulges out of the
+    facets between them.  Where the images are of Loop's surface (the
+    OpenSim meshes' smooth twins) that offset costs accuracy:
+    ``benchmarks/faceted_mesh.py`` measures both.  A watertight mesh stays
     watertight.
 
     Parameters
@@ -771,7 +773,7 @@ def smooth_subdivide(mesh: trimesh.Trimesh, iterations: int = 2, keep_volume: bo
     >>> smooth = smooth_subdivide(coarse, 2)
     >>> len(smooth.faces), bool(facet_deviation_mm(smooth) < facet_deviation_mm(coarse) / 3)
     (1280, True)
-    >>> round(float(smooth.volume / coarse.volume), 4)
+    >>> round(float(smooth_subdivide(coarse, 2, keep_volume=True).volume / coarse.volume), 4)
     1.0
     """
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:

@@ -142,8 +142,8 @@ def _noisy_outline(coverage, rng, sigma_px=0.5, length_px=1.0):
 def test_single_plane_depth_interval_covers_the_depth_error(renderer, humerus):
     """100 single-plane fits to noisy outlines (128 px): the 95% depth interval holds 90-99% of the errors.
 
-    Counting the outline's residuals as independent, the coverage was 81% here (benchmarks/uncertainty_coverage.py
-    --noise outline --length 1 prints every DOF, and other noise).
+    100 runs take ~20 s of CPU.  On this noise benchmarks/uncertainty_coverage.py --noise outline --length 1
+    measures 94% for depth (81% with the residuals counted as independent) and prints every DOF.
     """
     from drrreg.fluoroscope import single_plane
     from drrreg.mesh import levels_of_detail, mesh_centroid
