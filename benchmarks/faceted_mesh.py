@@ -101,13 +101,16 @@ def main(argv=None) -> int:
                              "facet_deviation_mm": facet_deviation_mm(mesh), "objective": result.objective,
                              "long_axis_deg": abs(float(error @ truth[:3, long_axis])),
                              "geodesic_deg": geodesic_angle_deg(T, truth),
-                             "centroid_mm": float(np.linalg.norm(transform_points(T, pivot) - transform_points(truth, pivot))),
-                             "evaluations": result.evaluations, "restarts": result.restarts, "flag": result.quality["flag"],
+                             "centroid_mm": float(np.linalg.norm(transform_points(T, pivot)
+                                                                 - transform_points(truth, pivot))),
+                             "evaluations": result.evaluations, "restarts": result.restarts,
+                             "flag": result.quality["flag"],
                              "wall_s": wall, "cpu_s": cpu})
-    print(f"{'single plane' if args.single_plane else f'biplane {args.angle:g} deg'}, {args.size} px of {512 / args.size:.3g} mm ({px_per_mm:.2f} px per mm at the "
-          f"bone), masks of the {len(truth_mesh.faces)}-face Loop twin, {args.runs} runs, start {args.start:g} deg/mm off")
-    print(f"{'mesh':36s} {'facets mm':>9s} {'px':>5s} {'objective':>9s} {'long axis deg':>15s} {'geodesic deg':>13s} "
-          f"{'centroid mm':>12s} {'evals':>6s} {'CPU s':>6s}")
+    geometry = "single plane" if args.single_plane else f"biplane {args.angle:g} deg"
+    print(f"{geometry}, {args.size} px of {512 / args.size:.3g} mm ({px_per_mm:.2f} px per mm at the bone), masks "
+          f"of the {len(truth_mesh.faces)}-face Loop twin, {args.runs} runs, start {args.start:g} deg/mm off")
+    print(f"{'mesh':36s} {'facets mm':>9s} {'px':>5s} {'objective':>9s} {'long axis deg':>15s} "
+          f"{'geodesic deg':>13s} {'centroid mm':>12s} {'evals':>6s} {'CPU s':>6s}")
     for label in meshes:
         mine = [r for r in rows if r["mesh"] == label]
 
@@ -115,10 +118,11 @@ def main(argv=None) -> int:
             values = np.array([r[key] for r in rows])
             return f"{values.mean():6.2f} ({values.max():5.2f})"
 
-        print(f"{label:36s} {mine[0]['facet_deviation_mm']:9.3f} {mine[0]['facet_deviation_mm'] * px_per_mm:5.2f} "
-              f"{np.mean([r['objective'] for r in mine]):9.3g} {stat('long_axis_deg'):>15s} {stat('geodesic_deg'):>13s} "
-              f"{stat('centroid_mm'):>12s} {np.mean([r['evaluations'] for r in mine]):6.0f} "
-              f"{np.mean([r['cpu_s'] for r in mine]):6.1f}")
+        deviation = mine[0]["facet_deviation_mm"]
+        print(f"{label:36s} {deviation:9.3f} {deviation * px_per_mm:5.2f} "
+              f"{np.mean([r['objective'] for r in mine]):9.3g} {stat('long_axis_deg'):>15s} "
+              f"{stat('geodesic_deg'):>13s} {stat('centroid_mm'):>12s} "
+              f"{np.mean([r['evaluations'] for r in mine]):6.0f} {np.mean([r['cpu_s'] for r in mine]):6.1f}")
     print("errors: mean (max) over runs")
     write_csv(args.csv, rows)
     return 0

@@ -110,7 +110,8 @@ def main(argv=None) -> int:
     parser.add_argument("--length", type=float, default=4.0, help="outline noise correlation length, px")
     parser.add_argument("--start", type=float, default=2.0, help="start off the truth, deg and mm per axis")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--csv", default="benchmarks/uncertainty_coverage.csv", help="per-run CSV (default: %(default)s)")
+    parser.add_argument("--csv", default="benchmarks/uncertainty_coverage.csv",
+                        help="per-run CSV (default: %(default)s)")
     args = parser.parse_args(argv)
     args.sigma = (0.3 if args.noise == "segmented" else 0.5) if args.sigma is None else args.sigma
     mesh = levels_of_detail(load_mesh(phantom_path("humerus")), [args.faces])[0]
@@ -126,7 +127,8 @@ def main(argv=None) -> int:
             rows.append(run_once(renderer, fluoros, mesh, pivot, base, rng, args))
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     print(f"single plane, {args.size} px, {len(mesh.faces)} faces, noise {args.noise} (sigma {args.sigma}"
-          f"{f', length {args.length} px' if args.noise == 'outline' else f', blur {args.blur} px'}), {args.runs} runs, "
+          f"{f', length {args.length} px' if args.noise == 'outline' else f', blur {args.blur} px'}), "
+          f"{args.runs} runs, "
           f"{wall:.1f} s wall, {cpu:.1f} s CPU")
     print(f"{'dof':10s} {'coverage':>9s} {'rms error':>10s} {'rms se':>8s} {'rms z':>6s}")
     for dof in DOFS:

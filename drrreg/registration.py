@@ -842,7 +842,8 @@ def _covariance(problem: Problem, x, value: float) -> np.ndarray:
     if problem.least_squares:
         f, jacobian = problem.residuals(x)
         # each view's residuals run along its outline, where neighbouring errors are correlated
-        return covariance_from_residuals(f, jacobian, [len(obj.contour_points(problem.targets[n])) for n in problem.views(x)])
+        runs = [len(obj.contour_points(problem.targets[n])) for n in problem.views(x)]
+        return covariance_from_residuals(f, jacobian, runs)
     step = np.r_[[_HESSIAN_STEP[0]] * 3, [_HESSIAN_STEP[1]] * 3, [_HESSIAN_STEP[2]] * (len(x) - 6)]
     return covariance_from_hessian(value, hessian(problem, x, step), problem.sample_count())
 

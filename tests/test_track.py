@@ -11,7 +11,7 @@ import pytest
 
 from drrreg.cli import main
 from drrreg.fluoroscope import biplane
-from drrreg.mesh import levels_of_detail, load_mesh, mesh_centroid
+from drrreg.mesh import load_mesh, mesh_centroid
 from drrreg.phantoms import phantom_path
 from drrreg.pose import geodesic_angle_deg, pose_parameters, world_from_mesh
 from drrreg.io.scene import SceneError
