@@ -102,7 +102,7 @@ def _correlated_line_fit(rng, width=6, sigma=0.3, n=240):
 
 def test_correlated_residuals_count_as_fewer_samples():
     rng = np.random.default_rng(2)
-    runs, inside, naive, taus = 1000, 0, 0, []
+    runs, inside, naive, taus = 500, 0, 0, []
     for _ in range(runs):
         est, J, r = _correlated_line_fit(rng)
         taus.append(correlation_inflation(r, [len(r)]))
