@@ -333,3 +333,24 @@ def test_threshold_from_floor():
     assert threshold_from_floor([0.01, 0.02, 0.02], least=0.5) == 0.5
     with pytest.raises(ValueError, match="no finite objective"):
         threshold_from_floor([float("nan")])
+
+
+@pytest.mark.slow
+def test_poor_frames_still_predict_the_next_ones_not_the_initial_pose(case, renderer, tmp_path):
+    doc = json.loads(case["path"].read_text())
+    mesh_path = case["path"].parent / doc["bones"][0]["mesh"]
+    pivot = case["pivot"]
+    base = case["truth"][0]
+    centre = base[:3, :3] @ pivot + base[:3, 3]
+    # 4 mm a frame: frame 4 is 16 mm from the initial pose, beyond a +/-5 mm global search around it
+    truth = np.stack([world_from_mesh([0, 0, 0], [4.0 * k, 0, 0], "rotvec", centre) @ base for k in range(5)])
+    path = write_synthetic_sequence(tmp_path / "far", biplane(1000, 700, 512 / 384, (384, 384)),
+                                    {"humerus": (mesh_path, load_mesh(mesh_path))}, {"humerus": truth}, renderer,
+                                    tracking={"fallback_threshold": 1e-6},  # every frame poor
+                                    search={"rotation_deg": 5, "translation_mm": 5},
+                                    optimizer={"max_evals": 100, "local_max_evals": 50})
+    result = track(load_sequence(path), tmp_path / "poses.csv", renderer)
+    assert [r["flag"] for r in result.rows] == ["poor"] * 5
+    for row in result.rows:
+        rotation, translation = errors(pose_of(row), truth[row["frame"]], pivot)
+        assert rotation < TOLERANCE[0] and translation < TOLERANCE[1], (row["frame"], rotation, translation)
