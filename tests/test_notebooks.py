@@ -31,6 +31,8 @@ from jupyter_client.kernelspec import KernelSpecManager
 from jupyter_client.manager import KernelManager
 from nbclient.exceptions import CellControlSignal, DeadKernelError
 
+from drrreg.registration import DEPTH_WARNING_MM
+
 NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 NOTEBOOKS = sorted(p for p in NOTEBOOK_DIR.rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
 PLATFORM = os.environ.get("DRRREG_TEST_PLATFORM", "egl")
@@ -39,8 +41,11 @@ KERNEL_NAME = "drrreg-test-python"
 # the repository's ../shared, or where $DRRREG_SHARED points (a worktree elsewhere)
 SHARED = Path(os.environ.get("DRRREG_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 WRIST_DATA = SHARED / "data" / "autoscoper_wrist"
+OPENSIM_HUMERUS = SHARED / "data" / "opensim" / "humerus_rv_10k.stl"
 # Per notebook, environment variables of its kernel: smaller runs than the stored outputs'.
-NOTEBOOK_ENV = {"real_wrist_biplane.ipynb": {"DRRREG_SHARED": str(SHARED), "WRIST_STARTS": "3", "WRIST_FACTOR": "8"}}
+NOTEBOOK_ENV = {"real_wrist_biplane.ipynb": {"DRRREG_SHARED": str(SHARED), "WRIST_STARTS": "3", "WRIST_FACTOR": "8"},
+                "bring_your_own_mesh.ipynb": {"DRRREG_SHARED": str(SHARED)},  # the OpenSim humerus, else the phantom
+                "perspective_vs_orthographic.ipynb": {"PVO_RUNS": "3"}, "calibrated_in_vivo_fitting.ipynb": {"CVF_RUNS": "2"}}
 # Notebooks that need data outside the repository, and why they skip without it.
 NEEDS = {"real_wrist_biplane.ipynb": (WRIST_DATA, "the shared Autoscoper wrist data is absent")}
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -247,6 +252,46 @@ def test_calibration_beats_a_wrong_magnification_and_estimation_recovers_the_sid
         for sid in fitted:
             assert abs(sid / true - 1) < 0.02, (view, sid)                # within 2% (started 4-5% off)
             assert abs(sid - true) < 0.5 * abs(nominal - true), (view, sid, nominal)
+
+
+# --- notebooks/bring_your_own_mesh.ipynb (the OpenSim humerus in ../shared, else the bundled phantom) ------
+BYOM = NOTEBOOK_DIR / "bring_your_own_mesh.ipynb"
+
+
+@pytest.fixture(scope="module")
+def byom():
+    return _executed_with_summary(BYOM)
+
+
+def test_own_mesh_is_checked_and_its_abduction_tracked(byom):
+    nb, s = byom
+    _check_platform_and_figures(nb, 4)   # the mesh, the evaluate figure, the overlays, the contact sheet
+    first = _stdout(next(c for c in nb.cells if c.cell_type == "code"))
+    assert s["opensim"] == OPENSIM_HUMERUS.is_file() and s["mesh"] in first, first   # it says which mesh
+    assert s["units_ok"] and 250 < max(s["extent_mm"]) < 350, s["extent_mm"]          # a humerus in mm
+    assert s["faces"] == (10816 if s["opensim"] else 30000), s["faces"]
+    assert s["frames"] == 10 and set(s["flags"]) <= {"ok", "global_fallback"}, s["flags"]
+    # Measured (EGL, 256 px of 2 mm, 1.45 mm a pixel at the bone): at most 0.10-0.23 deg and 0.04 mm, OpenSim
+    # humerus and phantom alike; the bounds leave 2x in rotation and 5x in translation.
+    assert s["max_geodesic_deg"] < 0.5 and s["max_translation_mm"] < 0.2, s
+
+
+def test_single_plane_depth_is_reported_weak_and_warned_of(byom):
+    _, s = byom
+    r = s["registration"]
+    for model in ("exact", "coarse"):
+        single, both = r[f"{model}_single"], r[f"{model}_biplane"]
+        # Measured: the single plane's depth standard error 10-14x the biplane's, for both models.
+        assert single["depth_se_mm"]["A"] > 5 * max(both["depth_se_mm"].values()), (model, single, both)
+        # ... and its actual depth error several times larger than the biplane's (1.5 vs 0.01, 4.3 vs 0.7 mm).
+        assert single["depth_error_A_mm"] > 2 * both["depth_error_A_mm"], (model, single, both)
+        # register warns of the depth exactly when its standard error is above DEPTH_WARNING_MM, and never biplane.
+        assert single["warned_single_plane"] == (single["depth_se_mm"]["A"] > DEPTH_WARNING_MM), (model, single)
+        assert not both["warned_single_plane"], (model, both)
+    assert r["exact_biplane"]["flag"] == "good", r["exact_biplane"]
+    assert r["coarse_biplane"]["flag"] in ("good", "poor"), r["coarse_biplane"]   # poor: the decimated phantom
+    # A coarse model fits the outline worse, and the residual noise scales its standard errors up.
+    assert r["coarse_single"]["depth_se_mm"]["A"] > r["exact_single"]["depth_se_mm"]["A"], r
 
 
 # --- notebooks/real_wrist_biplane.ipynb (needs ../shared) -----------------------------------------
