@@ -24,16 +24,17 @@ from .fluoroscope import biplane
 from .io import cameras
 from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_writable, write_atomic, write_folder, write_json
-from .io.images import read_image, read_mask, write_outline_csv
+from .io.images import check_mask_path, read_image, read_mask, write_mask, write_outline_csv
 from .io.scene import load_scene
+from .io.sequence import read_sequence_truth
 from .io.volumes import read_volume
 from .mesh import load_mesh, mesh_centroid
 from .model import BoneModel
-from .overlay import write_overlay
+from .overlay import residual_image, write_overlay
 from .phantoms import phantom_path
 from .pose import geodesic_angle_deg, transform_points, world_from_mesh
 from .registration import register_bones, targets_from_scene
-from .render import PLATFORMS, GLUnavailableError
+from .render import PLATFORMS, DRRRenderer, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
 from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
 from .synthetic import write_case, write_synthetic_sequence
@@ -125,6 +126,20 @@ def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path)
                          "png_scale": _write_png(out / f"{stem}.png", image, label)}
     write_json(out / "renders.json", written)
     return written
+
+
+def _whole(least: int):
+    """An argparse type: a whole number from `least` to 2^32 - 1."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not least <= value < 2 ** 32:
+            raise argparse.ArgumentTypeError(f"must be a whole number of at least {least} (below 2^32), got {text!r}")
+        return value
+
+    return parse
 
 
 def _scale(text):
@@ -238,16 +253,42 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
 
 
 def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
+    drr = DRRRenderer(renderer)
+    poses = {b.name: results[b.name].world_from_mesh if b.name in results else b.initial_world_from_mesh
+             for b in scene.bones}
     for bone in (b for b in scene.bones if b.name in results):
-        pose = results[bone.name].world_from_mesh
-        targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone, pose)
+        result = results[bone.name]
+        targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone,
+                                     result.world_from_mesh)
         for name, view in scene.views.items():
-            projection = renderer.render(view.fluoroscope, bone.model.mesh, pose, "silhouette")
+            # coverage: its outline is sub-pixel smooth where a silhouette's is a staircase
+            coverage = renderer.render(view.fluoroscope, bone.model.mesh, result.world_from_mesh, "coverage")
             target = targets[name]
             image = read_image(view.image) if view.image is not None else None
+            residual = None
+            if target.image is not None:  # beside the radiograph: what the DRR of every bone leaves unexplained
+                rendered = drr.render([view.fluoroscope], [b.model for b in scene.bones],
+                                      [poses[b.name] for b in scene.bones])[0]
+                residual = residual_image(target.image, rendered, target.roi)
             stem = name if len(results) == 1 else f"{name}_{bone.name}"
-            write_overlay(out / f"{stem}_overlay.png", target.mask, projection, image,
-                          list(target.contours), outline_contours(projection))
+            quality = result.quality or {}
+            # over a radiograph alone (no target outline), the model's outline only: a filled projection hides the bone
+            write_overlay(out / f"{stem}_overlay.png", target.mask, coverage >= 0.5 if target.has_silhouette else None,
+                          image, list(target.contours), outline_contours(coverage),
+                          title=f"view {name} ({bone.name}): fit {quality.get('flag', 'not assessed')}",
+                          fit=quality.get("views", {}).get(name), residual=residual,
+                          notes=_overlay_notes(quality, name))
+
+
+def _overlay_notes(quality: dict, view: str) -> list[str]:
+    """The reasons of a fit that is not good that a view's overlay shows: the whole registration's, and the
+    view's own when its fit line (`drrreg.overlay.fit_text`) does not already say it."""
+    if quality.get("flag", "good") == "good":
+        return []
+    own = f"view {view}: "
+    fit_said = bool(quality.get("views", {}).get(view))
+    return [r for r in quality["reason"].split("; ")
+            if not r.startswith("view ") or (r.startswith(own) and not fit_said)]
 
 
 def _standard_errors_text(result) -> str:
@@ -441,12 +482,17 @@ def cmd_export_tra(args) -> int:
 
 
 def cmd_segment(args) -> int:
-    import cv2
-
-    image = read_image(args.image)
-    h, w = image.shape
     if (args.roi is None) == (args.roi_box is None):
         raise UsageError("give the region of interest as --roi MASK.png or --roi-box U0 V0 U1 V1")
+    check_writable(args.out)  # every output, before any work
+    if args.mask:
+        check_mask_path(args.mask)
+    if args.overlay:
+        if Path(args.overlay).suffix.lower() != ".png":
+            raise UsageError(f"--overlay {args.overlay}: the overlay is a PNG picture; give a .png path")
+        check_writable(args.overlay)
+    image = read_image(args.image)
+    h, w = image.shape
     roi = read_mask(args.roi) if args.roi is not None else roi_from_box((w, h), args.roi_box)
     if roi.shape != image.shape:
         raise UsageError(f"--roi is {roi.shape[1]}x{roi.shape[0]} px but the image is {w}x{h}")
@@ -454,7 +500,7 @@ def cmd_segment(args) -> int:
     pieces = outline_contours(mask)
     write_outline_csv(args.out, max(pieces, key=len))
     if args.mask:
-        cv2.imwrite(str(args.mask), mask.astype(np.uint8) * 255)
+        write_mask(args.mask, mask)
     if args.overlay:
         write_overlay(args.overlay, mask, None, image, pieces)
     print(f"segmented {mask.sum()} px with {args.method}: outline of {len(max(pieces, key=len))} points -> {args.out}")
@@ -496,7 +542,8 @@ def cmd_track(args) -> int:
         finally:
             if bar is not None:
                 bar.close()
-        sheet = write_overlays(sequence, result.rows, Path(args.overlay), renderer) if args.overlay else None
+        sheet = (write_overlays(sequence, result.rows, Path(args.overlay), renderer,
+                                truth=read_sequence_truth(args.sequence)) if args.overlay else None)
     counts = ", ".join(f"{len(result.frames_with(flag))} {flag}" for flag in FLAGS)
     rate = result.computed / result.seconds if result.seconds > 0 else 0.0
     print(f"tracked {result.computed} frame(s) of {len(sequence.bones)} bone(s) in {result.seconds:.1f} s "
@@ -603,8 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene file (JSON or YAML) with views, targets and the initial pose")
     p.add_argument("--out", required=True, help="result JSON file (written atomically)")
     p.add_argument("--overlay", metavar="DIR", help="write overlay pictures into DIR")
-    p.add_argument("--seed", type=int, help="random seed (overrides the scene's optimizer.seed)")
-    p.add_argument("--max-evals", type=int, help="global-stage evaluation budget (overrides optimizer.max_evals)")
+    p.add_argument("--seed", type=_whole(0), help="random seed (overrides the scene's optimizer.seed)")
+    p.add_argument("--max-evals", type=_whole(1), help="global-stage evaluation budget (overrides optimizer.max_evals)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     scale_option(p)
@@ -689,7 +736,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--polarity", choices=["dark", "bright"], default="dark", help="bone darker or brighter")
     p.add_argument("--seed", type=float, nargs=2, metavar=("U", "V"), help="a pixel inside the bone")
     p.add_argument("--out", required=True, help="outline CSV")
-    p.add_argument("--mask", help="also write the mask PNG")
+    p.add_argument("--mask", help="also write the mask (.png, .tif, .tiff: 0 / 255; .npy: bool)")
     p.add_argument("--overlay", help="also write an overlay PNG")
     p.set_defaults(func=cmd_segment)
 
