@@ -5,7 +5,9 @@ interpreter (the venv's Python: a kernel spec written to a temporary folder,
 so a user-wide ``python3`` kernel of another Python cannot shadow it), with
 the working directory set to the notebook's folder and ``PYOPENGL_PLATFORM``
 set from ``DRRREG_TEST_PLATFORM`` (EGL by default) before the kernel starts,
-since PyOpenGL binds its platform when it is first imported.  Notebooks are
+since PyOpenGL binds its platform when it is first imported, and with the
+checkout's root first on ``PYTHONPATH``, so that the notebooks (and the
+``drrreg`` commands they run) import this checkout's package.  Notebooks are
 executed in memory: nothing is written back to notebooks/.
 
 ``DRRREG_NOTEBOOK_CELL_TIMEOUT`` sets the per-cell timeout in seconds (600).
@@ -33,7 +35,8 @@ from nbclient.exceptions import CellControlSignal, DeadKernelError
 
 from drrreg.registration import DEPTH_WARNING_MM
 
-NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
+REPO = Path(__file__).resolve().parent.parent
+NOTEBOOK_DIR = REPO / "notebooks"
 NOTEBOOKS = sorted(p for p in NOTEBOOK_DIR.rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
 PLATFORM = os.environ.get("DRRREG_TEST_PLATFORM", "egl")
 CELL_TIMEOUT_S = int(os.environ.get("DRRREG_NOTEBOOK_CELL_TIMEOUT", "600"))
@@ -72,8 +75,11 @@ def _execute(path: Path):
     import tempfile
 
     nb = nbformat.read(path, as_version=4)
+    # The checkout's package first on the kernel's path (and its subprocesses'): the notebook runs from notebooks/,
+    # where `import drrreg` would find whichever checkout the venv's editable install points to.
+    path_entries = [str(REPO), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
     env = {**os.environ, "PYOPENGL_PLATFORM": PLATFORM, "PYDEVD_DISABLE_FILE_VALIDATION": "1",
-           **NOTEBOOK_ENV.get(path.name, {})}
+           "PYTHONPATH": os.pathsep.join(path_entries), **NOTEBOOK_ENV.get(path.name, {})}
     env.pop("MPLBACKEND", None)  # let the kernel use matplotlib-inline
     with tempfile.TemporaryDirectory(prefix="drrreg-kernels-") as tmp:
         client = nbclient.NotebookClient(nb, km=_kernel_manager(Path(tmp)), timeout=CELL_TIMEOUT_S,
