@@ -212,7 +212,7 @@ def test_any_second_view_beats_the_single_plane_and_a_short_baseline_is_worst(pv
     x, y, z = 3, 4, 5
     # Printed (EGL, 3 runs): the largest mean translation error is 0.076 mm (15 deg) ... 0.019 mm (90 deg),
     # against 0.60 mm for the single perspective plane (its y): whatever the angle, the second view gains
-    # about 8x; the bound leaves 2x.
+    # about 8x; the bound leaves 2x. (The stored outputs, 6 runs: 0.055 mm at 15 deg, 0.59 mm single.)
     worst_translation = {a: max(v[x:z + 1]) for a, v in by_angle.items()}
     assert max(worst_translation.values()) < 0.25 * max(single[x:z + 1]), (worst_translation, single)
     assert max(v[y] for v in by_angle.values()) < 0.25 * single[y], (by_angle, single)
@@ -247,9 +247,9 @@ def test_calibration_beats_a_wrong_magnification_and_estimation_recovers_the_sid
     for key in ("rotation_deg", "translation_mm"):
         assert wrong[key] > 3 * calibrated[key], (key, mean)
         assert wrong[key] > 2 * estimated[key], (key, mean)
-    # Calibrated geometry, 2 cases at 512 px of 0.6 mm: 0.10 and 0.72 deg, 0.12 and 0.39 mm, mean 0.41 deg and
-    # 0.26 mm, the same on EGL and OSMesa (benchmarks/in_vivo.py, 3 cases at 1024 px of 0.3 mm: within 0.28 deg).
-    # The bounds leave ~40% above the worst case for Mesa versions.
+    # Calibrated geometry, 2 cases at 512 px of 0.6 mm: 0.18 and 0.72 deg, 0.12 and 0.39 mm, mean 0.45 deg and
+    # 0.26 mm on EGL (benchmarks/in_vivo.py, 3 cases at 1024 px of 0.3 mm: within 0.28 deg); the stored outputs'
+    # cases 3 and 4: 1.29 and 0.22 deg. The bounds leave ~40% above the worst case of the 2 for Mesa versions.
     fits = s["fits"]["calibrated"]
     assert max(fits["rotation_deg"]) < 1.0 and max(fits["translation_mm"]) < 0.6, fits
     assert calibrated["rotation_deg"] < 0.6 and calibrated["translation_mm"] < 0.4, calibrated
