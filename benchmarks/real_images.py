@@ -34,10 +34,13 @@ Starts are drawn uniformly within +/-RANGE deg (rotation vector) and
 +/-RANGE mm of the truth (seeded); the search box around each start covers
 the truth.  The search: a global nlopt search at the coarsest pyramid level,
 then local refinement level by level to full resolution, restarting where
-the final objective is poor.  Per model and objective it prints the success
-rate (geodesic rotation error <= 0.5 deg and pivot error <= 0.5 mm), median
-and 95th percentile errors, evaluations and wall time per biplane
-registration, and writes every run to CSV.  Rendered images are cached in a
+the final objective is poor (``--restart-threshold '{"gradient_correlation":
+"agree"}' --restarts 2``: until two searches agree on the pose), then the
+Hessian of the standard errors and a line search along its flattest
+direction, as `drrreg.registration.register` does by default.  Per model and
+objective it prints the success rate (geodesic rotation error <= 0.5 deg and
+pivot error <= 0.5 mm), median and 95th percentile errors, evaluations and
+wall time per biplane registration, and writes every run to CSV.  Rendered images are cached in a
 temporary folder keyed by the arguments that make them.
 
     .venv/bin/python benchmarks/real_images.py [--runs 20] [--models volume mesh mesh+shell]
@@ -279,7 +282,8 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--local-evals", type=int, default=100, help="budget of each local stage (default: %(default)s)")
     g.add_argument("--restarts", type=int, default=1, help="extra global searches where the fit is poor")
     g.add_argument("--restart-threshold", type=json.loads, default={"gradient_correlation": 0.95},
-                   help='JSON objective -> final value above which to restart, e.g. \'{"gradient_correlation": 0.6}\'')
+                   help='JSON objective -> final value above which to restart, or "agree", e.g. '
+                        '\'{"gradient_correlation": 0.6}\'')
     g.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                    help="further RegistrationSettings fields (JSON values), e.g. local_algorithm='\"LN_NELDERMEAD\"'")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "drrreg_real_images"),

@@ -807,8 +807,10 @@ def _agree(x, y) -> bool:
 
 
 #: Fit-quality thresholds: RMS outline distance (px) and correlation (1 - loss) of a good and of a poor fit.
+#: Registered real radiographs correlate less than synthetic ones (soft tissue, the carpus and beads are in
+#: no DRR): the wrist's radius and ulna at their optimum have a gradient correlation of 0.37-0.41 a view.
 GOOD_RMS_PX, POOR_RMS_PX = 1.0, 3.0
-GOOD_CORRELATION, POOR_CORRELATION = 0.5, 0.2
+GOOD_CORRELATION, POOR_CORRELATION = 0.3, 0.15
 #: A single-plane depth standard error above this (mm) is warned about.
 DEPTH_WARNING_MM = 1.0
 

@@ -115,8 +115,9 @@ class RoiSpec:
     margin_px, margin_mm : float or None
         The dilation, in image pixels or in mm at the bone (one of them).
     follow : bool
-        Re-centre the region on the bone's projection as the pose moves
-        (False: fixed where the initial pose put it).
+        Re-make the region from the bone's projection at the current
+        estimate before each stage of the search, and shift it with the bone
+        within a stage (False: fixed where the initial pose put it).
     """
 
     margin_px: float | None = None

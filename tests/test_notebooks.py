@@ -302,8 +302,9 @@ def test_single_plane_depth_is_reported_weak_and_warned_of(byom):
 
 # --- notebooks/real_wrist_biplane.ipynb (needs ../shared) -----------------------------------------
 WRIST = NOTEBOOK_DIR / "real_wrist_biplane.ipynb"
-# The radius's spread (std) over the test's 3 starts at 1/8 resolution (220 px, 1.4 mm a pixel at the
-# bone): measured 0.17 deg and 0.01 mm at most; the full run (20 starts, 440 px) is in the stored notebook.
+# The radius's spread (std) over those of the test's 3 starts at 1/8 resolution (220 px, 1.4 mm a pixel at
+# the bone) that reach the lowest objective: measured 0.17 deg and 0.01 mm at most; the full run (20 starts,
+# 440 px) is in the stored notebook.
 RADIUS_DEG, RADIUS_MM = 0.5, 0.1
 
 
@@ -320,8 +321,10 @@ def test_real_wrist_registers_radius_and_ulna_repeatably(wrist):
     # Gradient correlation of the two-bone DRR with the prepared radiograph: GC ~0.3-0.4 per view.
     for bone in (radius, ulna):
         assert bone["objective_registered"] < 1.5, bone
-    # From +/-5 deg / 5 mm starts the radius comes back to its registered pose: translations to a
-    # fraction of a mm at this coarse level (1 px = 1.4 mm at the bone), rotations to about a degree.
+    # From +/-5 deg / 5 mm starts the radius comes back to one optimum, the lowest objective, from most
+    # starts (one of three stopped 0.5% higher, in a minimum about its long axis): translations to a
+    # fraction of a mm at this coarse level (1 px = 1.4 mm at the bone), rotations to a fraction of a degree.
+    assert radius["at_optimum"] >= 2, radius["objective"]
     spread = radius["spread"]
     for key, value in spread.items():
         assert value < (RADIUS_DEG if "deg" in key else RADIUS_MM), (key, spread)

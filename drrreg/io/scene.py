@@ -12,6 +12,7 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
          "roi": "a_roi.png",                 # optional region of interest: a mask, or
                                              #   {"margin_px": 20} / {"margin_mm": 5, "follow": true}:
                                              #   the bone's projection at the initial pose, dilated
+                                             #   ("follow": re-made at the estimate of each stage)
          "preparation": {"log": true},       # optional, image targets: see drrreg.preparation
          "exclude": "a_collimator.png",      # optional mask of pixels no model explains
          "fluoroscope": {"projection": "perspective", "source_to_image_mm": 1000.0,
@@ -23,7 +24,9 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
       "initial_pose": {"world_from_mesh": 4x4}
          # or {"rotation_deg": [a, b, g], "translation_mm": [x, y, z],
          #     "convention": "thesis", "pivot": "centroid" | [x, y, z]}
-      "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration
+      "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration: the
+         # fields of drrreg.registration.RegistrationSettings, e.g. "optimizer": {"restarts": 2,
+         # "restart_threshold": "agree"} searches again until two searches agree on the pose
       "truth": {"world_from_mesh": 4x4}        # optional, ignored (a synthetic case's true pose)
       "notes": [...], "autoscoper": {...}      # optional, ignored (what `drrreg import-autoscoper` records)
     }
