@@ -72,7 +72,7 @@ from .targets import make_target
 
 _log = logging.getLogger(__name__)
 
-__all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "FLAGS", "TrackingSettings", "Sequence", "TrackResult",
+__all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "SE_COLUMNS", "FLAGS", "TrackingSettings", "Sequence", "TrackResult",
            "load_sequence", "predict_pose", "threshold_from_floor", "track", "read_poses", "write_poses",
            "smooth_poses", "write_overlays"]
 
@@ -80,7 +80,11 @@ FLAGS = ("ok", "global_fallback", "poor", "missing_frame")
 GOOD_FLAGS = ("ok", "global_fallback")  # frames whose poses feed the prediction and the smoothing
 POSE_COLUMNS = [f"T{i}{j}" for i in range(4) for j in range(4)]
 DOF_COLUMNS = ["alpha_deg", "beta_deg", "gamma_deg", "x_mm", "y_mm", "z_mm"]
-COLUMNS = ["frame", "bone", *POSE_COLUMNS, *DOF_COLUMNS, "objective", "evaluations", "seconds", "flag"]
+#: Standard errors of each frame's pose (`drrreg.registration.RegistrationResult.standard_errors`): rotation
+#: about the bone's own x, y, z axes (deg), and translation along and across the beams (mm, the largest over
+#: the views: a single plane's depth is its along-beam error).
+SE_COLUMNS = ["se_rotation_x_deg", "se_rotation_y_deg", "se_rotation_z_deg", "se_along_beam_mm", "se_across_beam_mm"]
+COLUMNS = ["frame", "bone", *POSE_COLUMNS, *DOF_COLUMNS, *SE_COLUMNS, "objective", "evaluations", "seconds", "flag"]
 
 #: Least fallback threshold per view, px^2 of contour_distance (a converged fit of whole-pixel masks gives ~0.1).
 THRESHOLD_PER_VIEW = 0.25
@@ -374,7 +378,7 @@ def _narrow_settings(sequence: Sequence):
                    coarse_size_px=longest, restarts=0, restart_threshold=None, xtol_deg=t.xtol_deg, xtol_mm=t.xtol_mm)
 
 
-def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag) -> dict:
+def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag, errors=None) -> dict:
     row = {"frame": int(frame), "bone": bone.name}
     if pose is None:
         row.update({c: math.nan for c in POSE_COLUMNS + DOF_COLUMNS})
@@ -382,6 +386,12 @@ def _row(frame, bone: Bone, pose, objective, evaluations, seconds, flag) -> dict
         row.update(zip(POSE_COLUMNS, np.asarray(pose, dtype=float).ravel().tolist()))
         rotation, translation = pose_parameters(pose, "thesis", bone.pivot_mm)
         row.update(zip(DOF_COLUMNS, np.r_[rotation, translation].tolist()))
+    row.update(dict.fromkeys(SE_COLUMNS, math.nan))
+    if errors:
+        views = errors["views"].values()
+        row.update(zip(SE_COLUMNS, [*map(float, errors["rotation_bone_deg"]),
+                                    max(v["translation_along_beam_mm"] for v in views),
+                                    max(v["translation_across_beam_mm"] for v in views)]))
     row.update(objective=float(objective), evaluations=int(evaluations), seconds=float(seconds), flag=flag)
     return row
 
@@ -468,7 +478,7 @@ def _track_frame(sequence, frame, history, renderer, narrow, views_narrow, thres
             "ok" if len(results) == 1 else "global_fallback" if not poor(best) else "poor")
         predicted[bone.name] = best.world_from_mesh  # the other bones' masks use this frame's pose
         rows.append(_row(frame, bone, best.world_from_mesh, best.objective, sum(r.evaluations for r in results),
-                         time.perf_counter() - start, flag))
+                         time.perf_counter() - start, flag, best.standard_errors))
         tries[bone.name] = objectives
     return rows, tries
 
@@ -622,7 +632,7 @@ def _parse(fields: list[str], where: str) -> dict:
         out = {"frame": int(row["frame"]), "bone": row["bone"], "evaluations": int(row["evaluations"]),
                "flag": row["flag"]}
         out.update({c: float(row[c]) if row[c] else math.nan
-                    for c in POSE_COLUMNS + DOF_COLUMNS + ["objective", "seconds"]})
+                    for c in POSE_COLUMNS + DOF_COLUMNS + SE_COLUMNS + ["objective", "seconds"]})
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
     if out["flag"] not in FLAGS:

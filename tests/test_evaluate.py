@@ -105,7 +105,7 @@ def _track_csv(path, poses: dict, flags=None):
                "flag": (flags or {}).get((bone, frame), "ok" if pose is not None else "missing_frame")}
         row.update({c: np.nan for c in POSE_COLUMNS + DOF_COLUMNS} if pose is None else
                    {**dict(zip(POSE_COLUMNS, pose.ravel().tolist())), **dict(zip(DOF_COLUMNS, [0.0] * 6))})
-        rows.append({c: row[c] for c in COLUMNS})
+        rows.append({c: row.get(c, np.nan) for c in COLUMNS})  # no standard errors
     return write_poses(path, rows)
 
 

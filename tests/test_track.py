@@ -23,6 +23,7 @@ from drrreg.track import (
     FLOOR_MULTIPLE,
     FLAG_COLOURS,
     POSE_COLUMNS,
+    SE_COLUMNS,
     load_sequence,
     predict_pose,
     read_poses,
@@ -80,6 +81,9 @@ def test_tracking_recovers_every_frame(case):
         assert rotation < TOLERANCE[0] and translation < TOLERANCE[1], (row["frame"], rotation, translation)
         dofs = np.r_[pose_parameters(pose_of(row), "thesis", case["pivot"])]
         np.testing.assert_allclose([row[c] for c in DOF_COLUMNS], dofs, atol=1e-9)
+        # each frame's standard errors: biplane, so every one small, yet above the floating-point floor
+        standard_errors = [row[c] for c in SE_COLUMNS]
+        assert all(1e-5 < e < 0.5 for e in standard_errors), (row["frame"], standard_errors)
     assert read_poses(case["csv"]) == result.rows
     assert case["csv"].read_text().splitlines()[0] == ",".join(COLUMNS)
 
