@@ -771,12 +771,13 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
     if settings.uncertainty:
         first, began = final.evaluations, time.perf_counter()
         covariance, polished = _covariance(final, x, value, lower, upper)
-        if not np.array_equal(polished, x):
+        moved = not np.array_equal(polished, x)
+        if moved:
             x, pose = polished, pose_from_x(polished, T0, pivot)
             value, terms = final.terms(pose, final.views(x))
         stages.append({"algorithm": "uncertainty", "level": 1, "evaluations": final.evaluations - first,
                        "seconds": time.perf_counter() - began, "value": float(value),
-                       "status": "moved along the flattest direction" if x is polished else "covariance"})
+                       "status": "moved along the flattest direction" if moved else "covariance"})
     rotation, translation = pose_parameters(pose, settings.convention, pivot)
     fitted = final.views(x)
     errors = ({} if covariance is None else
@@ -811,8 +812,6 @@ def _agree(x, y) -> bool:
 #: no DRR): the wrist's radius and ulna at their optimum have a gradient correlation of 0.37-0.41 a view.
 GOOD_RMS_PX, POOR_RMS_PX = 1.0, 3.0
 GOOD_CORRELATION, POOR_CORRELATION = 0.3, 0.15
-#: A single-plane depth standard error above this (mm) is warned about.
-DEPTH_WARNING_MM = 1.0
 
 
 def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_bound: bool = False,
@@ -878,10 +877,13 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> Non
     if restarts:
         _log.info("the global search was restarted %d time(s) (restart_threshold)", restarts)
     if len(fluoroscopes) == 1 and errors:
+        # Always: a sub-mm standard error still hid depth errors of 3-4 of them (the model's and the
+        # target's systematic errors are in no standard error), and in-plane errors are far smaller.
         (view,) = errors["views"].values()
-        if view["translation_along_beam_mm"] > DEPTH_WARNING_MM:
-            _log.warning("single plane: the depth along the beam is weakly determined (standard error %.3g mm); "
-                         "add a second view or trust the in-plane pose only", view["translation_along_beam_mm"])
+        along, across = view["translation_along_beam_mm"], view["translation_across_beam_mm"]
+        _log.warning("single plane: the depth along the beam is weakly determined (standard error %.3g mm, %.0fx "
+                     "the %.2g mm across it; errors of the model or the target add to it); add a second view or "
+                     "trust the in-plane pose only", along, along / across if across > 0 else math.inf, across)
 
 
 #: A mesh whose facets put its outline this far (px) off a smooth bone's is warned about.

@@ -33,7 +33,6 @@ from jupyter_client.kernelspec import KernelSpecManager
 from jupyter_client.manager import KernelManager
 from nbclient.exceptions import CellControlSignal, DeadKernelError
 
-from drrreg.registration import DEPTH_WARNING_MM
 
 REPO = Path(__file__).resolve().parent.parent
 NOTEBOOK_DIR = REPO / "notebooks"
@@ -291,8 +290,9 @@ def test_single_plane_depth_is_reported_weak_and_warned_of(byom):
         assert single["depth_se_mm"]["A"] > 5 * max(both["depth_se_mm"].values()), (model, single, both)
         # ... and its actual depth error several times larger than the biplane's (1.5 vs 0.01, 4.3 vs 0.7 mm).
         assert single["depth_error_A_mm"] > 2 * both["depth_error_A_mm"], (model, single, both)
-        # register warns of the depth exactly when its standard error is above DEPTH_WARNING_MM, and never biplane.
-        assert single["warned_single_plane"] == (single["depth_se_mm"]["A"] > DEPTH_WARNING_MM), (model, single)
+        # register warns of the depth of every single-plane fit (a 0.47 mm standard error hid a 1.5 mm
+        # error), and never biplane.
+        assert single["warned_single_plane"], (model, single)
         assert not both["warned_single_plane"], (model, both)
     assert r["exact_biplane"]["flag"] == "good", r["exact_biplane"]
     assert r["coarse_biplane"]["flag"] in ("good", "poor"), r["coarse_biplane"]   # poor: the decimated phantom
