@@ -769,15 +769,16 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
     value, terms, pose, x, final = best
     covariance = None
     if settings.uncertainty:
-        first, began = final.evaluations, time.perf_counter()
-        covariance, polished = _covariance(final, x, value, lower, upper)
+        began, values = time.perf_counter(), []
+        covariance, polished = _covariance(final, x, value, lower, upper, values)
         moved = not np.array_equal(polished, x)
         if moved:
             x, pose = polished, pose_from_x(polished, T0, pivot)
             value, terms = final.terms(pose, final.views(x))
-        stages.append({"algorithm": "uncertainty", "level": 1, "evaluations": final.evaluations - first,
+        stages.append({"algorithm": "uncertainty", "level": 1, "evaluations": len(values),
                        "seconds": time.perf_counter() - began, "value": float(value),
                        "status": "moved along the flattest direction" if moved else "covariance"})
+        history.extend(values)
     rotation, translation = pose_parameters(pose, settings.convention, pivot)
     fitted = final.views(x)
     errors = ({} if covariance is None else
@@ -920,25 +921,32 @@ _HESSIAN_STEP = (0.25, 0.25, 0.5)
 _VALLEY_SPAN, _VALLEY_SAMPLES = 1.5, 9
 
 
-def _covariance(problem: Problem, x, value: float, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+def _covariance(problem: Problem, x, value: float, lower, upper, values: list) -> tuple[np.ndarray, np.ndarray]:
     """The covariance of the search coordinates at the optimum x (see `drrreg.uncertainty`), and x polished.
 
     Without residuals the objective's Hessian gives the covariance, and its
     flattest direction a last line search (`_along_flattest`); x is returned
-    unchanged where that finds nothing lower.
+    unchanged where that finds nothing lower.  The objective's value at every
+    evaluation is appended to `values` (the registration's history).
     """
     if problem.least_squares:
         f, jacobian = problem.residuals(x)
+        values.append(float(f @ f))
         # each view's residuals run along its outline, where neighbouring errors are correlated
         runs = [len(obj.contour_points(problem.targets[n])) for n in problem.views(x)]
         return covariance_from_residuals(f, jacobian, runs), x
+
+    def evaluate(y):
+        values.append(problem(y))
+        return values[-1]
+
     step = np.r_[[_HESSIAN_STEP[0]] * 3, [_HESSIAN_STEP[1]] * 3, [_HESSIAN_STEP[2]] * (len(x) - 6)]
-    H = hessian(problem, np.asarray(x, dtype=float), step)
-    polished, lowest = _along_flattest(problem, x, value, H, lower, upper)
+    H = hessian(evaluate, np.asarray(x, dtype=float), step)
+    polished, lowest = _along_flattest(evaluate, x, value, H, lower, upper)
     return covariance_from_hessian(lowest, H, problem.sample_count()), polished
 
 
-def _along_flattest(problem: Problem, x, value: float, hess, lower, upper) -> tuple[np.ndarray, float]:
+def _along_flattest(problem, x, value: float, hess, lower, upper) -> tuple[np.ndarray, float]:
     """x moved to the vertex of a parabola fitted along the Hessian's flattest direction, where that is lower.
 
     A derivative-free search stops anywhere along a valley whose floor changes

@@ -44,8 +44,12 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["correlation_inflation", "covariance_from_hessian", "covariance_from_residuals", "hessian",
+__all__ = ["MIN_SAMPLES_PER_PARAMETER", "correlation_inflation", "covariance_from_hessian", "covariance_from_residuals", "hessian",
            "pose_standard_errors"]
+
+
+#: The fewest effective (independent) residuals per parameter that `covariance_from_residuals` assumes.
+MIN_SAMPLES_PER_PARAMETER = 10
 
 
 def covariance_from_residuals(residuals, jacobian, runs=None) -> np.ndarray:
@@ -68,9 +72,10 @@ def covariance_from_residuals(residuals, jacobian, runs=None) -> np.ndarray:
         may be correlated: ``tau`` is their `correlation_inflation`.  None:
         independent residuals (``tau = 1``).
 
-    Directions the residuals do not constrain get an infinite variance
-    (pseudo-inverse of the constrained part; ``inf`` on the rest), and so
-    does everything when there are no more effective samples than parameters.
+    ``tau`` is at most ``n / (MIN_SAMPLES_PER_PARAMETER p)``.  Directions the
+    residuals do not constrain get an infinite variance (pseudo-inverse of the
+    constrained part; ``inf`` on the rest), and so does everything when there
+    are no more samples than parameters.
 
     Examples
     --------
@@ -88,7 +93,9 @@ def covariance_from_residuals(residuals, jacobian, runs=None) -> np.ndarray:
     n, p = J.shape
     if len(r) != n:
         raise InputError(f"{len(r)} residuals but a Jacobian of {n} rows")
-    tau = 1.0 if runs is None else correlation_inflation(r, runs)
+    # Residuals correlated over a whole outline are a systematic error of the model or the target, which
+    # no interval covers; at most n / (MIN_SAMPLES_PER_PARAMETER p), or it would call the pose unconstrained.
+    tau = 1.0 if runs is None else min(correlation_inflation(r, runs), max(n / (MIN_SAMPLES_PER_PARAMETER * p), 1.0))
     if n / tau <= p:
         return np.full((p, p), np.inf)
     s2 = float(r @ r) / (n / tau - p)

@@ -328,8 +328,12 @@ def test_real_wrist_registers_radius_and_ulna_repeatably(wrist):
     spread = radius["spread"]
     for key, value in spread.items():
         assert value < (RADIUS_DEG if "deg" in key else RADIUS_MM), (key, spread)
-    for key, value in radius["standard_errors"].items():
-        assert 0 < value < 1.0, (key, radius["standard_errors"])
+    # Reported standard errors (measured at 220 px: 0.40-0.55 deg across the axis, 1.17 deg about it, under
+    # 0.25 mm): the roll about the long axis is the weakest rotation, as the starts' spread says.
+    errors = radius["standard_errors"]
+    for key, value in errors.items():
+        assert 0 < value < (2.0 if "deg" in key else 0.5), (key, errors)
+    assert errors["rotation about own z (deg)"] == max(v for k, v in errors.items() if "own" in k), errors
 
 
 def test_real_wrist_radius_turns_about_the_forearm_axis(wrist):

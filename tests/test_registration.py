@@ -259,7 +259,9 @@ def test_least_squares_refinement_needs_few_evaluations(renderer, case):
                                         restarts=0, restart_threshold=None)
         results[algorithm] = register(model, views, targets, near, pivot, settings, renderer)
     lsq, bobyqa = results["least_squares"], results["LN_BOBYQA"]
-    assert lsq.stages[0]["algorithm"] == "least_squares" and len(lsq.stages) == 1  # no repeated last level
+    # no repeated last level; the covariance takes one more evaluation (the residuals' Jacobian)
+    assert [s["algorithm"] for s in lsq.stages] == ["least_squares", "uncertainty"], lsq.stages
+    assert lsq.stages[1]["evaluations"] == 1
     assert lsq.evaluations < 30 < bobyqa.evaluations
     assert lsq.objective <= bobyqa.objective * 1.01  # the same floor (its kinks stop both a little apart)
     rotation, translation = _errors(lsq, truth, pivot)

@@ -328,7 +328,7 @@ def test_many_poor_frames_say_what_to_change(coarse_case, renderer, tmp_path, ca
     assert "4 of 4 frames poor for bone 'humerus'" in result.advice and "raise tracking.fallback_threshold" in \
         result.advice and "finer mesh" in result.advice
     assert result.advice in caplog.text
-    truth = np.array(doc["truth"]["humerus"])
+    truth = np.array(doc["truth"]["humerus"]["world_from_mesh"])
     pivot = mesh_centroid(load_mesh(coarse_case.parent.parent / "coarse.stl"))
     # the poor frames still predict the next ones (never the initial pose again): every frame near its truth
     for row in result.rows:
