@@ -286,7 +286,7 @@ def test_single_plane_depth_is_reported_weak_and_warned_of(byom):
     r = s["registration"]
     for model in ("exact", "coarse"):
         single, both = r[f"{model}_single"], r[f"{model}_biplane"]
-        # Measured: the single plane's depth standard error 10-14x the biplane's, for both models.
+        # Measured: the single plane's depth standard error 8-9x the biplane's, for both models.
         assert single["depth_se_mm"]["A"] > 5 * max(both["depth_se_mm"].values()), (model, single, both)
         # ... and its actual depth error several times larger than the biplane's (1.5 vs 0.01, 4.3 vs 0.7 mm).
         assert single["depth_error_A_mm"] > 2 * both["depth_error_A_mm"], (model, single, both)
