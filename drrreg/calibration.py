@@ -197,7 +197,8 @@ def _rms(residuals_uv: np.ndarray) -> float:
 
 
 def calibrate_dlt(points_mm, uv_px, image_size_px, pixel_spacing_mm: float | None = None,
-                  estimate_skew: bool = False) -> tuple[PerspectiveFluoroscope, dict]:
+                  estimate_skew: bool = False, markers_file: str | None = None
+                  ) -> tuple[PerspectiveFluoroscope, dict]:
     """Calibrate a fluoroscope from markers of a 3D calibration object seen in one image.
 
     DLT (`dlt_projection_matrix`), decomposition, then Levenberg-Marquardt
@@ -218,6 +219,8 @@ def calibrate_dlt(points_mm, uv_px, image_size_px, pixel_spacing_mm: float | Non
         it SID is reported in pixels (spacing 1 along u).
     estimate_skew : bool
         Refine the skew ``K[0, 1]`` too (it is 0 for a real detector).
+    markers_file : str, optional
+        The file the markers came from, named in the warnings.
 
     Returns
     -------
@@ -265,10 +268,10 @@ def calibrate_dlt(points_mm, uv_px, image_size_px, pixel_spacing_mm: float | Non
                                        x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12)
     K, R, source = _unpack(fit.x, R0, estimate_skew)
     fluoro = fluoroscope_from_camera_matrix(K, rigid(R, source), size, spacing)
-    return fluoro, _report(fluoro, linear, fit, pts, uv, estimate_skew, pixel_spacing_mm is None)
+    return fluoro, _report(fluoro, linear, fit, pts, uv, estimate_skew, pixel_spacing_mm is None, markers_file)
 
 
-def _report(fluoro, linear, fit, pts, uv, estimate_skew: bool, spacing_missing: bool) -> dict:
+def _report(fluoro, linear, fit, pts, uv, estimate_skew: bool, spacing_missing: bool, markers_file=None) -> dict:
     residuals = fluoro.project(pts) - uv
     dof = residuals.size - len(fit.x)  # >= 1: at least 6 points, at most 11 parameters
     cov = np.linalg.pinv(fit.jac.T @ fit.jac) * float(np.sum(residuals ** 2)) / dof
@@ -299,7 +302,7 @@ def _report(fluoro, linear, fit, pts, uv, estimate_skew: bool, spacing_missing: 
         notes.append(f"suspect fit: the principal point ({cx:.1f}, {cy:.1f}) px lies outside the {w}x{h} px image; "
                      "check the image size and the markers")
     for note in notes[1 if spacing_missing else 0:]:
-        logger.warning("%s", note)
+        logger.warning("%s%s", f"{markers_file}: " if markers_file else "", note)
     fx, fy = fluoro.focal_length_px
     return {
         "n_points": len(pts),
@@ -331,7 +334,7 @@ def calibrate_dlt_file(points_csv, image_size_px, pixel_spacing_mm: float | None
     """
     pts, uv = read_calibration_points(points_csv)
     try:
-        fluoro, report = calibrate_dlt(pts, uv, image_size_px, pixel_spacing_mm)
+        fluoro, report = calibrate_dlt(pts, uv, image_size_px, pixel_spacing_mm, markers_file=str(points_csv))
     except GeometryError as exc:
         raise GeometryError(f"{points_csv}: {exc}") from None
     except ValueError as exc:

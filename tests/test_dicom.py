@@ -8,6 +8,7 @@ pydicom = pytest.importorskip("pydicom")
 from pydicom.dataset import FileDataset, FileMetaDataset  # noqa: E402
 from pydicom.uid import ExplicitVRLittleEndian, generate_uid  # noqa: E402
 
+from drrreg.errors import InputError  # noqa: E402
 from drrreg.io.dicom import read_dicom_fluoroscopy, read_dicom_geometry  # noqa: E402
 
 
@@ -199,3 +200,12 @@ def test_magnification_factor_gives_and_checks_the_source_distance(tmp_path, cap
                                        EstimatedRadiographicMagnificationFactor=1.6)).fluoroscope
     assert "off.dcm" in caplog.text and "disagrees with SID / SOD" in caplog.text
     np.testing.assert_allclose(np.linalg.norm(f.source_position_mm), 760.0)  # the distances win
+
+
+def test_an_image_too_large_is_refused_from_its_header_before_decoding(tmp_path):
+    from drrreg.checks import MAX_IMAGE_PIXELS
+
+    path = _write(tmp_path / "huge.dcm", np.zeros((4, 4)), **GEOMETRY, Rows=20000, Columns=20000)  # 8 pixel bytes
+    with pytest.raises(InputError, match=r"huge.dcm.*20000"):
+        read_dicom_fluoroscopy(path)
+    assert 20000 * 20000 > MAX_IMAGE_PIXELS

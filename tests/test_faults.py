@@ -19,7 +19,7 @@ Covered here:
 - corrupt STL files (random bytes, truncated binary, empty, cut ASCII);
 - search ranges written as ``[20, -20]``, ``{"min", "max"}`` or a string, in
   scene and sequence files, and optimizer keys, named as written; an all-zero objective;
-- non-UTF-8 scene, sequence, manifest, Autoscoper trial, outline, calibration and track CSV files;
+- non-UTF-8 scene, sequence, manifest, Autoscoper trial, outline, calibration, track and study CSV files;
 - a target of the wrong size (no Python call suggested), an EGL driver failure;
 - ``calibrate dlt`` of a poor fit (RMS, principal point outside the image) warns with the figures.
 
@@ -53,6 +53,7 @@ import pytest
 import tifffile
 import trimesh
 
+from drrreg import study
 from drrreg.calibration import calibration_cage
 from drrreg.checks import MAX_IMAGE_PIXELS
 from drrreg.cli import main
@@ -402,6 +403,10 @@ def test_non_utf8_text_files_are_named(ball_scene, ball_sequence, tmp_path, caps
     outline.write_bytes(b"x,y\n1,2\n3,4\n5,6 " + LATIN1 + b"\n")
     with pytest.raises(InputError, match="outline.csv: the outline CSV is not UTF-8 text"):
         read_outline_csv(outline)
+    runs = tmp_path / "runs.csv"
+    runs.write_bytes(b"case,seed," + LATIN1 + b"\n")
+    with pytest.raises(InputError, match="runs.csv: the study's runs.csv is not UTF-8 text"):
+        study.read_runs(runs)
     assert not any((tmp_path / name).exists() for name in ("r.json", "p.csv", "batch", "f.json", "p.tra", "s.json"))
 
 
@@ -454,7 +459,7 @@ def test_a_poor_dlt_fit_is_written_with_a_warning_giving_the_figures(tmp_path, c
                  "--out", str(out)]) == 0
     err = capsys.readouterr().err
     rms = json.loads(out.read_text())["calibration"]["rms_reprojection_px"]
-    assert rms > 5 and f"drrreg: warning: suspect fit: reprojection RMS {rms:.3g} px" in err, err
+    assert rms > 5 and f"drrreg: warning: {points}: suspect fit: reprojection RMS {rms:.3g} px" in err, err
     assert "principal point" not in err  # it lies inside the image
 
     # A camera aimed beside the cage, its image cropped to the markers: the principal point lies outside.

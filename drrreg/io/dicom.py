@@ -180,6 +180,8 @@ def read_dicom_fluoroscopy(path, frame: int = 0) -> DicomFluoroscopy:
     if "PixelData" not in ds and "FloatPixelData" not in ds and "DoubleFloatPixelData" not in ds:
         raise InputError(f"{where}: the file has no pixel data (a header-only file: use read_dicom_geometry)")
     check_image_size(ds.get("Columns") or 0, ds.get("Rows") or 0, where)  # from the header, before decoding
+    if geometry.frames > 1:
+        ds.pixel_array_options(index=frame)  # decode that frame only, not the whole run
     try:
         pixels = ds.pixel_array
     except Exception as exc:  # a missing decoder, a corrupt stream: say which transfer syntax
@@ -188,8 +190,6 @@ def read_dicom_fluoroscopy(path, frame: int = 0) -> DicomFluoroscopy:
         raise InputError(f"{where}: cannot decode the pixel data (transfer syntax {name}; JPEG, JPEG-LS and "
                          f"JPEG 2000 need pylibjpeg, pylibjpeg-libjpeg and pylibjpeg-openjpeg): "
                          f"{type(exc).__name__}: {exc}") from None
-    if geometry.frames > 1:
-        pixels = pixels[frame]
     if pixels.ndim != 2:
         raise InputError(f"{where}: expected a grey image, got pixel data of shape {pixels.shape}")
     image = pixels.astype(np.float32) * float(getattr(ds, "RescaleSlope", 1) or 1) + float(
@@ -210,6 +210,7 @@ def _geometry(ds, where: str) -> DicomFluoroscopy:
         h, w = int(ds.Rows), int(ds.Columns)
     except (AttributeError, TypeError, ValueError):
         raise InputError(f"{where}: Rows and Columns (the image size) are missing or not numbers") from None
+    check_image_size(w, h, where)
     sid = _number(ds, "DistanceSourceToDetector", where)
     if not SID_RANGE_MM[0] <= sid <= SID_RANGE_MM[1]:
         raise InputError(f"{where}: DistanceSourceToDetector (SID) = {sid:g} mm is outside the plausible "

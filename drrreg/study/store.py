@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io.files import append_text, write_atomic
+from ..io.files import append_text, read_text, write_atomic
 from .protocol import (AMBIGUOUS_DEG, DOFS, ERR, FOUND, OBJECTIVES, PLANES, PROJECTIONS, THESIS_TABLES, UNITS, Case,
                        StudySettings, read_thesis_poses)
 
@@ -90,7 +90,7 @@ def read_runs(path, pose_names=None) -> list[dict]:
     if not path.exists():
         return []
     pose_names = list(read_thesis_poses()) if pose_names is None else pose_names
-    with path.open(newline="") as f:
+    with io.StringIO(read_text(path, "study's runs.csv"), newline="") as f:
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None:
