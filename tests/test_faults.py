@@ -20,6 +20,7 @@ Covered here:
 - search ranges written as ``[20, -20]``, ``{"min", "max"}`` or a string, in
   scene and sequence files, and optimizer keys, named as written; an all-zero objective;
 - non-UTF-8 scene, sequence, manifest, Autoscoper trial, outline, calibration, track and study CSV files;
+- `render` that fails at a later view (nothing written);
 - a target of the wrong size (no Python call suggested), an EGL driver failure;
 - ``calibrate dlt`` of a poor fit (RMS, principal point outside the image) warns with the figures.
 
@@ -443,6 +444,25 @@ def test_an_egl_driver_failure_says_which_platform_failed_and_what_to_try(tmp_pa
     assert "EGL_NOT_INITIALIZED" in proc.stderr and "PYOPENGL_PLATFORM=osmesa" in proc.stderr
     assert "scripts/setup.sh" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "demo").exists()
+
+
+def test_render_writes_nothing_when_a_later_view_fails(ball_scene, tmp_path, capsys, monkeypatch):
+    from drrreg.errors import GeometryError
+    from drrreg.render import Renderer
+
+    scene = write_json(tmp_path / "scene.json", ball_scene)  # views A and B
+    render, calls = Renderer.render, []
+
+    def second_view_fails(self, fluoroscope, *args, **kwargs):
+        calls.append(fluoroscope)
+        if len(calls) > 1:  # view A rendered; view B's driver call fails
+            raise GeometryError("view B: the driver lost the context")
+        return render(self, fluoroscope, *args, **kwargs)
+
+    monkeypatch.setattr(Renderer, "render", second_view_fails)
+    out = tmp_path / "renders"
+    fails(["render", scene, "--kind", "silhouette", "--out", out], capsys, "view B")
+    assert len(calls) == 2 and not out.exists()  # view A's image was made, and not written
 
 
 # --- calibration -----------------------------------------------------------------------------------------------------
