@@ -831,6 +831,7 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
     """
     views = {name: {} for name in fluoroscopes}
     flag, reasons = "good", []
+    far = False  # a view far from any fit: most often units or geometry
 
     def worse(new: str, why: str) -> None:
         nonlocal flag
@@ -845,6 +846,7 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
             bound = objective.bound(targets[view], **{**objective.options, **(options or {}).get(term, {})})
             if value >= obj.PENALTY_OFFSET * bound:
                 worse("failed", f"view {view}: the bone leaves the view or its render is empty ({term} = {value:.3g})")
+                far = True
                 continue
             if term in ("contour_distance", "distance"):
                 rms = math.sqrt(max(value, 0.0))
@@ -852,6 +854,7 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
                                                               compute_uv=False)))
                 views[view].update(rms_px=rms, rms_mm=rms * mm_per_px)
                 if rms > GOOD_RMS_PX:
+                    far = far or rms > POOR_RMS_PX
                     worse("poor" if rms <= POOR_RMS_PX else "failed",
                           f"view {view}: RMS outline distance {rms:.2f} px ({rms * mm_per_px:.2f} mm at the bone)")
             elif term in ("iou", "contour_iou"):
@@ -862,6 +865,9 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
                 if corr < GOOD_CORRELATION:
                     worse("poor" if corr >= POOR_CORRELATION else "failed",
                           f"view {view}: {term} correlation {corr:.2f} only")
+    if far:
+        reasons.append("far from any fit: check the initial pose, the mesh's units (mesh_scale) and the "
+                       "fluoroscope's geometry")
     if on_bound:
         worse("failed", "the pose ended on the search box's bound: widen the search or check the initial pose "
                         "(mesh units, fluoroscope geometry)")

@@ -216,6 +216,19 @@ def demo_scene(tmp_path_factory, renderer, humerus):
                       truth, renderer, target="mask", optimizer={"seed": 0})
 
 
+@pytest.mark.slow
+def test_a_mesh_in_metres_read_as_mm_is_flagged_failed_naming_units(demo_scene, tmp_path, humerus, gl_platform):
+    metres = tmp_path / "humerus_m.stl"
+    humerus.copy().apply_scale(0.001).export(metres)
+    doc = json.loads(demo_scene.read_text())
+    doc["mesh"] = str(metres)
+    scene = write_json(demo_scene.parent / "metres.json", doc)
+    out = tmp_path / "result.json"
+    assert main(["register", str(scene), "--out", str(out), "--quiet", "--platform", gl_platform]) == 0
+    quality = json.loads(out.read_text())["quality"]
+    assert quality["flag"] == "failed" and "units" in quality["reason"], quality
+
+
 @pytest.mark.parametrize("change, fragment", [
     ({"optimizer": {"seed": "x"}}, "seed must be a whole number"),
     ({"optimizer": {"seed": -1}}, "seed must be a whole number"),
