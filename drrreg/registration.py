@@ -639,6 +639,7 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
                              f"images are {f.image_size_px} px (width, height)")
     if model.drr != "volume" or {obj.OBJECTIVES[n].render_kind for n in settings.refine_objective} != {"path_length"}:
         _warn_faceting(model, fluoroscopes, transform_points(T0, pivot))
+    _warn_outside(fluoroscopes, transform_points(T0, pivot))
     own_renderer = renderer is None
     if own_renderer:
         from .render import Renderer
@@ -891,6 +892,17 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> Non
         _log.warning("single plane: the depth along the beam is weakly determined (standard error %.3g mm, %.0fx "
                      "the %.2g mm across it; errors of the model or the target add to it); add a second view or "
                      "trust the in-plane pose only", along, along / across if across > 0 else math.inf, across)
+
+
+def _warn_outside(fluoroscopes: dict, point_world) -> None:
+    """Warn of the views whose image the bone's pivot does not project into at the initial pose."""
+    for name, f in fluoroscopes.items():
+        u, v = f.project(np.asarray(point_world, dtype=float)[None])[0]
+        w, h = f.image_size_px
+        if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):  # NaN too
+            _log.warning("view %s: the bone's centre projects outside the %dx%d px image at the initial pose "
+                         "(at %.0f, %.0f px): check the initial pose, the mesh's units and the fluoroscope", name,
+                         w, h, u, v)
 
 
 #: A mesh whose facets put its outline this far (px) off a smooth bone's is warned about.

@@ -1,5 +1,7 @@
 """Registration end to end on small synthetic cases (the benchmarks hold the full-size figures)."""
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -120,6 +122,17 @@ def test_mismatched_targets_are_refused(renderer, case):
     wrong = {"A": targets["A"].downsampled(2), "B": targets["B"]}
     with pytest.raises(ValueError, match="target is"):
         register(model, views, wrong, start, pivot, RegistrationSettings(), renderer)
+
+
+def test_a_bone_outside_a_view_at_the_start_is_warned_of(renderer, case, caplog):
+    model, pivot, views, truth, targets, start = case
+    away = world_from_mesh([0, 0, 0], [400.0, 0.0, 0.0], "rotvec") @ start  # 400 mm aside: out of the images
+    settings = RegistrationSettings(global_algorithm=None, local_max_evals=3, restarts=0, uncertainty=False)
+    with caplog.at_level(logging.WARNING, logger="drrreg.registration"):
+        register(model, views, targets, start, pivot, settings, renderer)
+        assert "projects outside" not in caplog.text
+        register(model, views, targets, away, pivot, settings, renderer)
+    assert "projects outside the" in caplog.text and "initial pose" in caplog.text, caplog.text
 
 
 @pytest.mark.parametrize("kwargs, message", [
