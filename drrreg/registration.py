@@ -788,7 +788,7 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
     unconfirmed = len(attempts) if settings.restart_threshold == "agree" and not agreed else 0
     quality = fit_quality(terms, targets, fitted, transform_points(pose, pivot), on_bound, settings.objective_options,
                           unconfirmed)
-    _warn(quality, errors, attempt, fitted)
+    _warn(quality, errors, attempt, fitted, settings.restart_threshold == "agree")
     return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
                               sum(s["evaluations"] for s in stages), time.perf_counter() - start, stages,
                               np.asarray(history), attempt, attempts,
@@ -878,12 +878,16 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
     return {"flag": flag, "reason": "; ".join(reasons) or "every view fits", "views": views}
 
 
-def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict) -> None:
+def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict, agreeing: bool = False) -> None:
     """Say, through logging, what a result's reader must know (and what to do about it)."""
     if quality["flag"] != "good":
         _log.warning("fit %s: %s", quality["flag"], quality["reason"])
-    if restarts:
-        _log.info("the global search was restarted %d time(s) (restart_threshold)", restarts)
+    if restarts and agreeing:
+        _log.info("%d global searches until two agreed on the pose", restarts + 1)
+    elif restarts:
+        _log.warning("the global search was restarted %d time(s): the first fit's objective was above "
+                     "restart_threshold (each restart costs another search; a start nearer the pose, or a wider "
+                     "first search, saves them)", restarts)
     if len(fluoroscopes) == 1 and errors:
         # Always: a sub-mm standard error still hid depth errors of 3-4 of them (the model's and the
         # target's systematic errors are in no standard error), and in-plane errors are far smaller.
