@@ -316,7 +316,8 @@ def main(argv=None) -> int:
           f"{args.fov:g} mm field, {args.angle:g} deg apart; {args.photons:g} quanta/px, PSF {args.psf:g} px, 8 bits; "
           f"starts +/-{args.range:g} deg/mm, {args.runs} runs per cell, one process on {os.cpu_count()} cores "
           f"(load {os.getloadavg()[0]:.1f}); search: global {args.global_evals} evals at {args.coarse} px, "
-          f"local {args.local_evals}/level, ROI margin {args.margin:g} mm then {args.follow_margin:g} mm, flatten {args.flatten} px, {overrides}")
+          f"local {args.local_evals}/level, ROI margin {args.margin:g} mm then {args.follow_margin:g} mm, "
+          f"flatten {args.flatten} px, {overrides}")
     print(f"{'model':11} {'objective':21} {'success':>8} {'med deg':>8} {'p95 deg':>8} {'med mm':>8} {'p95 mm':>8} "
           f"{'evals':>6} {'s/reg':>6} {'cpu s':>6}")
     for kind, objective in cells:

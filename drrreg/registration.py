@@ -674,12 +674,13 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
         light = BoneModel(mesh=levels_of_detail(model.mesh, [settings.global_faces])[0], volume=model.volume,
                           shell=model.shell, name=model.name)
     views = {f: {n: v.downsampled(f) for n, v in fluoroscopes.items()} for f in levels}
+    pyramid = {f: {n: t.downsampled(f) for n, t in targets.items()} for f in levels}
 
     sid_views = [n for n, f in fluoroscopes.items() if f.projection == "perspective"] if settings.estimate_sid else []
 
-    def problem(level, weights, level_targets=targets, roi_pose=None):
+    def problem(level, weights, level_targets=None, roi_pose=None):
         return Problem(renderer, light if level > 1 else model, views[level],
-                       {n: t.downsampled(level) for n, t in level_targets.items()}, weights, T0, pivot,
+                       pyramid[level] if level_targets is None else level_targets, weights, T0, pivot,
                        settings.objective_options, settings.antialias, sid_views, fixed, list(follow_roi), roi_pose)
 
     search = problem(levels[0], settings.objective)
@@ -697,7 +698,7 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
                 moved[name] = targets[name].with_roi(roi)
             except (GeometryError, ValueError):  # out of the view, or nothing left after exclusions: keep the ROI
                 pass
-        return problem(level, settings.refine_objective, moved, pose)
+        return problem(level, settings.refine_objective, {n: t.downsampled(level) for n, t in moved.items()}, pose)
     extra = len(sid_views)
     upper = np.r_[settings.bounds, [settings.sid_range_mm] * extra]
     lower = -upper

@@ -72,8 +72,8 @@ from .targets import make_target
 
 _log = logging.getLogger(__name__)
 
-__all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "SE_COLUMNS", "FLAGS", "TrackingSettings", "Sequence", "TrackResult",
-           "load_sequence", "predict_pose", "threshold_from_floor", "track", "read_poses", "write_poses",
+__all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "SE_COLUMNS", "FLAGS", "TrackingSettings", "Sequence",
+           "TrackResult", "load_sequence", "predict_pose", "threshold_from_floor", "track", "read_poses", "write_poses",
            "smooth_poses", "write_overlays"]
 
 FLAGS = ("ok", "global_fallback", "poor", "missing_frame")

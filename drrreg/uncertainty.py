@@ -44,8 +44,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MIN_SAMPLES_PER_PARAMETER", "correlation_inflation", "covariance_from_hessian", "covariance_from_residuals", "hessian",
-           "pose_standard_errors"]
+__all__ = ["MIN_SAMPLES_PER_PARAMETER", "correlation_inflation", "covariance_from_hessian", "covariance_from_residuals",
+           "hessian", "pose_standard_errors"]
 
 
 #: The fewest effective (independent) residuals per parameter that `covariance_from_residuals` assumes.
