@@ -273,12 +273,12 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--heel", type=float, default=0.1, help="smooth exposure trend, +/- fraction (default: %(default)s)")
     g = p.add_argument_group("search")
     g.add_argument("--margin", type=float, default=15.0, help="ROI margin around the start's projection, mm")
-    g.add_argument("--follow-margin", type=float, default=0.0,
+    g.add_argument("--follow-margin", type=float, default=15.0,
                    help="re-make the ROI before each refinement stage from the projection at the current estimate, "
                         "dilated by this, mm (0: keep the start's ROI; default: %(default)s)")
     g.add_argument("--flatten", type=float, default=0.0, help="background flattening sigma, px (0: none)")
-    g.add_argument("--coarse", type=int, default=128, help="image side at the global stage, px (default: %(default)s)")
-    g.add_argument("--global-evals", type=int, default=150, help="global search budget (default: %(default)s)")
+    g.add_argument("--coarse", type=int, default=64, help="image side at the global stage, px (default: %(default)s)")
+    g.add_argument("--global-evals", type=int, default=300, help="global search budget (default: %(default)s)")
     g.add_argument("--local-evals", type=int, default=100, help="budget of each local stage (default: %(default)s)")
     g.add_argument("--restarts", type=int, default=1, help="extra global searches where the fit is poor")
     g.add_argument("--restart-threshold", type=json.loads, default={"gradient_correlation": 0.95},

@@ -51,7 +51,7 @@ from .optimize import (
 from .pose import check_rigid, pose_parameters, rigid, transform_points
 from .render.drr import DRRRenderer
 from .targets import RoiSpec, make_target
-from .uncertainty import covariance_from_hessian, covariance_from_residuals, hessian, pose_standard_errors
+from .uncertainty import covariance_from_hessian, covariance_from_residuals, derivatives, pose_standard_errors
 
 _log = logging.getLogger(__name__)
 
@@ -129,9 +129,10 @@ class RegistrationSettings:
     uncertainty : bool
         Compute the pose's covariance and standard errors at the optimum
         (`RegistrationResult.covariance`): one Jacobian for contour distances,
-        a finite-difference Hessian (73 evaluations at full resolution)
-        otherwise, followed by a line search (up to 10 more) along its
-        flattest direction that moves the pose where the objective is lower.
+        finite-difference derivatives (73 evaluations at full resolution)
+        otherwise, then a Newton step (2 more) and a line search along the
+        Hessian's flattest direction (up to 10 more) that move the pose where
+        the objective is lower.
     """
 
     rotation_range_deg: float | tuple = 20.0
@@ -779,7 +780,7 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
             value, terms = final.terms(pose, final.views(x))
         stages.append({"algorithm": "uncertainty", "level": 1, "evaluations": len(values),
                        "seconds": time.perf_counter() - began, "value": float(value),
-                       "status": "moved along the flattest direction" if moved else "covariance"})
+                       "status": "moved by the Newton step and line search" if moved else "covariance"})
         history.extend(values)
     rotation, translation = pose_parameters(pose, settings.convention, pivot)
     fitted = final.views(x)
@@ -940,17 +941,20 @@ def _warn_faceting(model: BoneModel, fluoroscopes: dict, point_world) -> None:
 _HESSIAN_STEP = (0.25, 0.25, 0.5)
 
 
-#: The line search along the flattest direction: samples over +/- this (deg or mm along a unit direction).
+#: The Newton step's longest move (deg and mm in x, Euclidean) trusted, and the line search along the
+#: flattest direction after it: samples over +/- this (deg or mm along a unit direction).
+_NEWTON_REACH = 2.0
 _VALLEY_SPAN, _VALLEY_SAMPLES = 1.5, 9
 
 
 def _covariance(problem: Problem, x, value: float, lower, upper, values: list) -> tuple[np.ndarray, np.ndarray]:
     """The covariance of the search coordinates at the optimum x (see `drrreg.uncertainty`), and x polished.
 
-    Without residuals the objective's Hessian gives the covariance, and its
-    flattest direction a last line search (`_along_flattest`); x is returned
-    unchanged where that finds nothing lower.  The objective's value at every
-    evaluation is appended to `values` (the registration's history).
+    Without residuals the objective's finite-difference derivatives give the
+    covariance, a Newton step from x (`_newton_step`) and then a line search
+    along the Hessian's flattest direction (`_along_flattest`); x is returned
+    unchanged where neither lowers the objective.  The objective's value at
+    every evaluation is appended to `values` (the registration's history).
     """
     if problem.least_squares:
         f, jacobian = problem.residuals(x)
@@ -963,23 +967,56 @@ def _covariance(problem: Problem, x, value: float, lower, upper, values: list) -
         values.append(problem(y))
         return values[-1]
 
+    x = np.asarray(x, dtype=float)
     step = np.r_[[_HESSIAN_STEP[0]] * 3, [_HESSIAN_STEP[1]] * 3, [_HESSIAN_STEP[2]] * (len(x) - 6)]
-    H = hessian(evaluate, np.asarray(x, dtype=float), step)
-    polished, lowest = _along_flattest(evaluate, x, value, H, lower, upper)
-    return covariance_from_hessian(lowest, H, problem.sample_count()), polished
+    value, gradient, H = derivatives(evaluate, x, step)
+    x, value = _newton_step(evaluate, x, value, gradient, H, lower, upper)
+    x, value = _along_flattest(evaluate, x, value, H, lower, upper)
+    return covariance_from_hessian(value, H, problem.sample_count()), x
+
+
+def _newton_step(problem, x, value: float, gradient, hess, lower, upper) -> tuple[np.ndarray, float]:
+    """The lowest of x and two points along its Newton direction, with that point's objective.
+
+    A derivative-free search stops anywhere along a valley whose floor falls
+    little between its last steps: a long bone's axial rotation under
+    gradient correlation is 30-100x flatter than the other directions, and
+    BOBYQA stopped up to 1 deg along it on the realistic-radiograph benchmark
+    while the objective still fell 1e-3 towards the truth, 200x the DRR's
+    sampling noise.  The Hessian's curvatures, made positive (1e-6 of the
+    largest at least) and the step cut to `_NEWTON_REACH`, give the direction;
+    its full step and the vertex of the parabola through x (value and slope)
+    and that step's value are tried, inside the bounds.
+    """
+    w, V = np.linalg.eigh(0.5 * (hess + hess.T))
+    w = np.maximum(np.abs(w), 1e-6 * np.abs(w).max(initial=0.0))
+    if not np.all(np.isfinite(w)) or not np.all(np.isfinite(gradient)) or not w.max() > 0:
+        return x, value
+    direction = -(V / w) @ (V.T @ gradient)
+    direction *= min(1.0, _NEWTON_REACH / max(float(np.linalg.norm(direction)), 1e-300))
+    slope = float(gradient @ direction)
+    if not slope < 0:
+        return x, value
+    best = (value, x)
+    full = np.clip(x + direction, lower, upper)
+    f1 = problem(full)
+    best = min(best, (f1, full), key=lambda c: c[0])
+    curvature = f1 - value - slope  # of f(x + a d) = value + slope a + curvature a^2
+    if curvature > 0 and -slope / (2 * curvature) < 0.9:
+        vertex = np.clip(x - slope / (2 * curvature) * direction, lower, upper)
+        best = min(best, (problem(vertex), vertex), key=lambda c: c[0])
+    return best[1], best[0]
 
 
 def _along_flattest(problem, x, value: float, hess, lower, upper) -> tuple[np.ndarray, float]:
-    """x moved to the vertex of a parabola fitted along the Hessian's flattest direction, where that is lower.
+    """x moved to the lowest of samples along the Hessian's flattest direction and their parabola's vertex.
 
-    A derivative-free search stops anywhere along a valley whose floor changes
-    less than the renders' sampling noise between its last steps: a long
-    bone's axial rotation under gradient correlation is 30-100x flatter than
-    the other directions, and BOBYQA stopped up to 0.8 deg along it on the
+    The valley of a long bone's axial rotation holds shallow minima a few
+    tenths of a degree apart (the trilinear DRR's ripple): BOBYQA and the
+    Newton step stayed in one 0.18 deg and 1.2e-4 above the lowest on the
     realistic-radiograph benchmark.  Samples spread over +/- `_VALLEY_SPAN`
-    average that noise out.  Returns ``(x, value)``, unchanged if nothing is lower.
+    step over them.  Returns ``(x, value)``, unchanged if nothing is lower.
     """
-    x = np.asarray(x, dtype=float)
     direction = np.linalg.eigh(0.5 * (hess + hess.T))[1][:, 0]
     ts = np.array([t for t in np.linspace(-_VALLEY_SPAN, _VALLEY_SPAN, _VALLEY_SAMPLES)
                    if np.all((lower <= x + t * direction) & (x + t * direction <= upper))])

@@ -45,7 +45,7 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["MIN_SAMPLES_PER_PARAMETER", "correlation_inflation", "covariance_from_hessian", "covariance_from_residuals",
-           "hessian", "pose_standard_errors"]
+           "hessian", "derivatives", "pose_standard_errors"]
 
 
 #: The fewest effective (independent) residuals per parameter that `covariance_from_residuals` assumes.
@@ -167,18 +167,29 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 
 def hessian(fun, x, step) -> np.ndarray:
     """Central finite-difference Hessian of ``fun`` at ``x`` with per-coordinate steps."""
+    return derivatives(fun, x, step)[2]
+
+
+def derivatives(fun, x, step) -> tuple[float, np.ndarray, np.ndarray]:
+    """``fun(x)``, its gradient and its Hessian by central finite differences with per-coordinate steps.
+
+    ``1 + 2 p^2`` evaluations for ``p`` coordinates; the gradient costs
+    nothing beyond the Hessian's.
+    """
     x = np.asarray(x, dtype=float)
     h = np.broadcast_to(np.asarray(step, dtype=float), x.shape)
     p = len(x)
     f0 = fun(x)
-    H = np.empty((p, p))
+    g, H = np.empty(p), np.empty((p, p))
     e = np.eye(p) * h
     for i in range(p):
-        H[i, i] = (fun(x + e[i]) - 2 * f0 + fun(x - e[i])) / h[i] ** 2
+        up, down = fun(x + e[i]), fun(x - e[i])
+        g[i] = (up - down) / (2 * h[i])
+        H[i, i] = (up - 2 * f0 + down) / h[i] ** 2
         for j in range(i):
             H[i, j] = H[j, i] = (fun(x + e[i] + e[j]) - fun(x + e[i] - e[j]) - fun(x - e[i] + e[j])
                                  + fun(x - e[i] - e[j])) / (4 * h[i] * h[j])
-    return H
+    return float(f0), g, H
 
 
 def _std(direction, block) -> float:

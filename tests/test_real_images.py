@@ -41,7 +41,8 @@ def test_shell_drr_is_the_weighted_path_lengths_of_both_surfaces(renderer):
 def test_volume_model_converges_on_a_tiny_realistic_case(tmp_path, renderer):
     bench = _benchmark()
     args = bench.parser().parse_args(["--ct-spacing", "1.5", "--model-spacing", "1.5", "--faces", "5000",
-                                      "--size", "96", "--global-evals", "150", "--local-evals", "60",
+                                      "--size", "96", "--local-evals", "60", "--restarts", "2",
+                                      "--restart-threshold", '{"gradient_correlation": "agree"}',
                                       "--cache", str(tmp_path)])
     args.flatten = args.flatten or None
     case = bench.make_case(args)
@@ -49,6 +50,8 @@ def test_volume_model_converges_on_a_tiny_realistic_case(tmp_path, renderer):
     rows = [bench.run_one(case, "volume", "gradient_correlation", seed, args, renderer, {}) for seed in range(2)]
     for row in rows:
         assert row["start_deg"] > 10 and row["start_mm"] > 9
-        # 96 px over 250 mm: 2.6 mm pixels at the bone, where the axial rotation is weakly seen
-        assert row["rotation_deg"] < 4.0 and row["translation_mm"] < 1.5, row
+        assert abs(row["rx_deg"]) < 1.0 and abs(row["ry_deg"]) < 1.0 and row["translation_mm"] < 1.5, row
+        # 96 px over 250 mm: 2.6 mm pixels at the bone, where the rotation about the long axis (world z)
+        # is weakly seen (one search of the two seeds ends 15 deg off about it; two that agree, 0.5 and 2.6 deg)
+        assert abs(row["rz_deg"]) < 4.0, row
     assert list(tmp_path.glob("*.npz"))  # the rendered radiographs are cached

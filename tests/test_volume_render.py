@@ -78,6 +78,27 @@ def test_several_volumes_add_up_each_with_its_pose(volume_renderer, projection):
     np.testing.assert_allclose(image, separate, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_line_integrals_change_continuously_with_the_pose(volume_renderer, projection):
+    # Turns of 0.002 deg of a volume of voxel-sized texture, whose integrals the half-voxel quadrature
+    # misses by up to a few percent: that error must change smoothly with the pose, so every pixel's
+    # second differences stay at float32's rounding (below 1e-4 of the image's maximum).  Equal steps
+    # between the box's faces, their count jumping as a chord crosses a multiple of the step, gave
+    # jumps of 1-2e-3 at every turn.
+    rng = np.random.default_rng(3)
+    shape = (40, 32, 28)
+    mesh_from_voxel = np.diag([*VOXEL_MM, 1.0])
+    mesh_from_voxel[:3, 3] = -mesh_from_voxel[:3, :3] @ (np.array(shape[::-1]) - 1) / 2
+    volume = Volume(rng.uniform(0.01, 0.05, shape).astype(np.float32), mesh_from_voxel)
+    angles = np.arange(40) * 0.002
+    poses = np.stack([world_from_mesh([25.0 + a, -35.0, 50.0 + 0.5 * a], [1.0, 2.0, 3.0]) for a in angles])
+    images = volume_renderer.render(VIEWS[projection], volume, poses).astype(np.float64)
+    inside = images.min(axis=0) > 0.2 * images.max()
+    assert inside.mean() > 0.5
+    second = np.abs(images[2:] - 2 * images[1:-1] + images[:-2])[:, inside]
+    assert second.max() < 2e-4 * images.max()
+
+
 def test_uniform_box_integrates_to_mu_times_chord(volume_renderer):
     # 10 x 8 x 6 voxels: the box spans the centres plus half a voxel, 4.0 x 4.0 x 4.2 mm.
     mu = 0.05

@@ -394,10 +394,13 @@ def volume_line_integrals(volumes, fluoroscope, world_from_mesh=None, step_voxel
 
     Each ray's segment inside a volume's box (voxel centres plus half a voxel,
     `drrreg.volume`'s convention; from the source on for a perspective
-    fluoroscope, the whole line for an orthographic one) is cut into equal
-    steps of at most `step_voxels` times the smallest voxel size and sampled
-    at their midpoints by ``scipy.ndimage.map_coordinates`` (trilinear,
-    ``order=1``, edge values held: ``mode="nearest"``).
+    fluoroscope, the whole line for an orthographic one) is cut into cells
+    of `step_voxels` times the smallest voxel size, centred on whole steps
+    from the ray's point nearest the box's centre (in texture coordinates,
+    the box scaled to the unit cube), the end cells clipped to the box; each
+    is sampled at its midpoint by ``scipy.ndimage.map_coordinates``
+    (trilinear, ``order=1``, edge values held: ``mode="nearest"``).  The cells
+    move with the volume, so the integral is continuous in the pose.
 
     Parameters
     ----------
@@ -454,17 +457,22 @@ def volume_line_integrals(volumes, fluoroscope, world_from_mesh=None, step_voxel
             t0 = np.maximum(t0, 0.0)
         step_mm = step_voxels * np.linalg.norm(M[:3, :3], axis=0).min()
         hit = np.flatnonzero(t1 > t0)
-        steps = np.ceil((t1[hit] - t0[hit]) / step_mm).astype(np.int64)
+        size = np.array(values.shape[::-1], dtype=float)
+        origins_tex, directions_tex = (origins[hit] + 0.5) / size, directions[hit] / size
+        anchor = np.einsum("ni,ni->n", 0.5 - origins_tex, directions_tex) / np.einsum("ni,ni->n", directions_tex,
+                                                                                       directions_tex)
+        first = np.floor((t0[hit] - anchor) / step_mm + 0.5).astype(np.int64)
+        cells = np.floor((t1[hit] - anchor) / step_mm + 0.5).astype(np.int64) - first + 1
         start = 0
         while start < len(hit):  # rays in chunks of at most max_samples samples
-            stop = start + max(1, int(np.searchsorted(np.cumsum(steps[start:]), max_samples)))
-            rays, n = hit[start:stop], steps[start:stop]
-            ray = np.repeat(np.arange(len(rays)), n)
-            k = np.arange(len(ray)) - np.repeat(np.cumsum(n) - n, n)
-            dt = (t1[rays] - t0[rays]) / n
-            t = t0[rays][ray] + (k + 0.5) * dt[ray]
-            points = origins[rays][ray] + t[:, None] * directions[rays][ray]
+            stop = start + max(1, int(np.searchsorted(np.cumsum(cells[start:]), max_samples)))
+            rays, n = np.arange(start, stop), cells[start:stop]
+            ray = np.repeat(rays, n)
+            k = first[ray] + np.arange(len(ray)) - np.repeat(np.cumsum(n) - n, n)
+            a = np.maximum(t0[hit][ray], anchor[ray] + (k - 0.5) * step_mm)
+            b = np.minimum(t1[hit][ray], anchor[ray] + (k + 0.5) * step_mm)
+            points = origins[hit][ray] + (0.5 * (a + b))[:, None] * directions[hit][ray]
             samples = scipy.ndimage.map_coordinates(values, points[:, ::-1].T, order=1, mode="nearest")
-            total[rays] += np.bincount(ray, weights=samples, minlength=len(rays)) * dt
+            total[hit[rays]] += np.bincount(ray - start, weights=samples * (b - a), minlength=len(rays))
             start = stop
     return total.astype(np.float32).reshape(h, w)

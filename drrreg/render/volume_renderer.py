@@ -20,8 +20,9 @@ exactly 0 (rows of bricks of `BRICK_VOXELS` voxels, `occupied_boxes`).  Each
 volume is drawn in two passes: the boxes' faces give every pixel ray's entry
 into and exit from them (``volume_bounds.frag``, min-blended), then the
 volume's box, back faces only, marches each ray once between the two
-(``volume_line_integral.frag``) in the fewest equal steps of at most
-``step_voxels`` times the smallest voxel size, sampled at their midpoints.  So
+(``volume_line_integral.frag``) in cells of ``step_voxels`` times the
+smallest voxel size that move with the volume (as the CPU reference's, so a
+DRR changes continuously with the pose), each sampled at its midpoint.  So
 the air around a cropped bone costs no samples.  Volumes add up (additive
 blending), each with its own pose; poses and views are batched as tiles like
 the mesh renders.
@@ -124,7 +125,7 @@ class VolumeRenderer(DrawingHalf):
         polarity : {"dark", "bright"}
             For ``"intensity"``: see `beer_lambert`.
         step_voxels : float
-            Largest step along a ray, as a fraction of the smallest voxel size.
+            Step along a ray, as a fraction of the smallest voxel size.
 
         Returns
         -------
