@@ -19,11 +19,16 @@ without it the marrow, barely denser than muscle in the radiograph, is a
 solid bone in the model, and the fit is biased by ~0.3 deg about the long
 axis and ~0.15 mm along it); ``mesh``, its marching-cubes surface, decimated,
 of uniform density; ``mesh+shell``, that mesh with a cortical shell
-(`drrreg.model.CorticalShell`).  Neither the other bone nor the ribs nor the
+(`drrreg.model.CorticalShell`) whose thickness, guessed at ``--shell-mm``, is
+estimated from the images (``estimate_shell_thickness``; ``--no-estimate-shell``
+keeps the guess).  Neither the other bone nor the ribs nor the
 soft tissue is modelled: they are clutter.  Each view's target is prepared
 as a user would (log of the raw intensity, optional background flattening,
 contrast normalisation) inside the bone's projection at the *start* pose
-dilated by a margin (15 mm: it must hold the bone wherever the start put it).
+dilated by a margin (15 mm: it must hold the bone wherever the start put it),
+re-made 15 mm around the projection at the current estimate before each
+refinement stage (``--follow-margin``: from the start's ROI the objective's
+minimum lay up to 1 deg off the truth's about the long axis).
 Flattening (``--flatten``) helps ``ncc`` against the soft tissue's trend but
 removes the bone's own low frequencies that the model's DRR keeps, so it is
 off by default.  The axial rotation of the humerus (about its long axis,
@@ -36,8 +41,8 @@ the truth.  The search: a global nlopt search at the coarsest pyramid level,
 then local refinement level by level to full resolution, restarting where
 the final objective is poor (``--restart-threshold '{"gradient_correlation":
 "agree"}' --restarts 2``: until two searches agree on the pose), then the
-Hessian of the standard errors and a line search along its flattest
-direction, as `drrreg.registration.register` does by default.  Per model and
+Hessian of the standard errors, a Newton step and a line search along its
+flattest direction, as `drrreg.registration.register` does by default.  Per model and
 objective it prints the success rate (geodesic rotation error <= 0.5 deg and
 pivot error <= 0.5 mm), median and 95th percentile errors, evaluations and
 wall time per biplane registration, and writes every run to CSV.  Rendered images are cached in a
@@ -56,7 +61,7 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -213,8 +218,10 @@ def run_one(case: Case, kind: str, objective: str, seed: int, args, renderer, ov
     t0, cpu0 = time.perf_counter(), time.process_time()
     targets = targets_at(case, model, start, renderer, args.margin, args.flatten)
     follow = {name: RoiSpec(margin_mm=args.follow_margin) for name in case.views} if args.follow_margin else {}
-    result = register(model, case.views, targets, start, case.pivot_mm, settings_for(objective, args, seed, overrides),
-                      renderer, follow_roi=follow)
+    settings = settings_for(objective, args, seed, overrides)
+    if kind == "mesh+shell" and args.estimate_shell:
+        settings = replace(settings, estimate_shell_thickness=True)
+    result = register(model, case.views, targets, start, case.pivot_mm, settings, renderer, follow_roi=follow)
     seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - cpu0
     start_rotation, start_moved = pose_errors(case, start)
     rotation, moved = pose_errors(case, result.world_from_mesh)
@@ -224,7 +231,8 @@ def run_one(case: Case, kind: str, objective: str, seed: int, args, renderer, ov
             **{f"r{axis}_deg": float(v) for axis, v in zip("xyz", rotation)},
             **{f"t{axis}_mm": float(v) for axis, v in zip("xyz", moved)},
             "success": bool(rotation_deg <= SUCCESS_DEG and translation_mm <= SUCCESS_MM),
-            "objective_value": result.objective, "restarts": result.restarts, "evaluations": result.evaluations,
+            "objective_value": result.objective, "shell_mm": result.shell_thickness_mm,
+            "restarts": result.restarts, "evaluations": result.evaluations,
             "seconds": seconds, "cpu_seconds": cpu_seconds}
 
 
@@ -260,7 +268,11 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument("--faces", type=int, default=20000, help="faces of the model mesh (default: %(default)s)")
     g.add_argument("--background", type=float, default=1.0,
                    help="soft tissue subtracted from the models, in muscle attenuations (default: %(default)s)")
-    g.add_argument("--shell-mm", type=float, default=2.0, help="cortical shell thickness, mm (default: %(default)s)")
+    g.add_argument("--shell-mm", type=float, default=2.0,
+                   help="cortical shell thickness, mm: the guess the search starts from (default: %(default)s)")
+    g.add_argument("--estimate-shell", action=argparse.BooleanOptionalAction, default=True,
+                   help="estimate the shell's thickness from the images after the first fit, then refine the pose "
+                        "with it (default: yes)")
     g.add_argument("--size", type=int, default=256, help="detector side, px (default: %(default)s)")
     g.add_argument("--fov", type=float, default=250.0, help="field of view at the isocentre, mm (default: %(default)s)")
     g.add_argument("--angle", type=float, default=75.0, help="angle between the beams, deg (default: %(default)s)")
@@ -324,6 +336,10 @@ def main(argv=None) -> int:
         s = summary([r for r in rows if r["model"] == kind and r["objective"] == objective])
         print(f"{kind:11} {objective:21} {100 * s['success']:7.0f}% {s['median_deg']:8.3f} {s['p95_deg']:8.3f} "
               f"{s['median_mm']:8.3f} {s['p95_mm']:8.3f} {s['evaluations']:6.0f} {s['seconds']:6.2f} {s['cpu_seconds']:6.2f}")
+    shells = [r["shell_mm"] for r in rows if r["shell_mm"] is not None]
+    if shells:
+        print(f"shell thickness estimated from the images: median {np.median(shells):.2f} mm "
+              f"({min(shells):.2f}-{max(shells):.2f}; the search started from {args.shell_mm:g} mm)")
     write_csv(args.csv, rows)
     return 0
 

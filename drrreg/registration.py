@@ -56,6 +56,7 @@ from .uncertainty import covariance_from_hessian, covariance_from_residuals, der
 _log = logging.getLogger(__name__)
 
 __all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "register_scene", "register_bones",
+           "SHELL_THICKNESSES_MM",
            "pose_from_x", "points_jacobian", "projection_roi", "beam_directions", "fit_quality",
            "pyramid_levels", "settings_from_options", "targets_from_scene"]
 
@@ -126,6 +127,15 @@ class RegistrationSettings:
         The thesis's two-stage fit: after the first registration, search again
         around its result within +/- these ranges (e.g. (30, 30)); the better
         of the two results is kept and both stages are reported.
+    estimate_shell_thickness : bool
+        For a mesh model with a cortical shell (`drrreg.model.CorticalShell`):
+        after the registration, the objective at its pose for each of
+        `SHELL_THICKNESSES_MM` (and the vertex of a parabola through the
+        lowest three) picks the shell's thickness, and the pose is refined
+        again (local stages only, and `uncertainty` there) with it, up to 3
+        times until the thickness moves less than 0.1 mm; the result reports
+        ``shell_thickness_mm`` and the last profile.  A guessed thickness 1 mm off
+        biased a humerus's axial rotation by 1 deg on the realistic-radiograph benchmark.
     uncertainty : bool
         Compute the pose's covariance and standard errors at the optimum
         (`RegistrationResult.covariance`): one Jacobian for contour distances,
@@ -160,6 +170,7 @@ class RegistrationSettings:
     estimate_sid: bool = False
     sid_range_mm: float = 100.0
     second_stage_range: tuple | None = None
+    estimate_shell_thickness: bool = False
     uncertainty: bool = True
 
     def __post_init__(self):
@@ -517,6 +528,12 @@ class RegistrationResult:
     quality : dict
         `fit_quality`: ``flag`` ("good", "poor" or "failed"), ``reason`` and
         per view the fit in plain units.
+    shell_thickness_mm : float or None
+        With ``estimate_shell_thickness``: the cortical shell's thickness the
+        pose was refined with.
+    shell_profile : dict
+        Then: ``thickness_mm`` and ``objective`` lists, the objective for
+        each thickness tried at the pose before the last refit.
     """
 
     world_from_mesh: np.ndarray
@@ -537,6 +554,8 @@ class RegistrationResult:
     covariance: np.ndarray | None = None
     standard_errors: dict = field(default_factory=dict)
     quality: dict = field(default_factory=dict)
+    shell_thickness_mm: float | None = None
+    shell_profile: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
@@ -554,6 +573,8 @@ class RegistrationResult:
             **({"covariance": np.asarray(self.covariance).tolist(), "standard_errors": self.standard_errors}
                if self.covariance is not None else {}),
             "quality": self.quality,
+            **({"shell_thickness_mm": self.shell_thickness_mm, "shell_profile": self.shell_profile}
+               if self.shell_thickness_mm is not None else {}),
             "stages": self.stages,
             "history": np.asarray(self.history).tolist(),
         }
@@ -638,6 +659,10 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
         if tuple(targets[name].image_size_px) != tuple(f.image_size_px):
             raise ValueError(f"view {name!r}: target is {targets[name].image_size_px} px but the fluoroscope "
                              f"images are {f.image_size_px} px (width, height)")
+    if settings.estimate_shell_thickness and model.drr != "shell":
+        raise InputError(f"estimate_shell_thickness needs a mesh model with a cortical shell (BoneModel(mesh=..., "
+                         f"shell=CorticalShell(...)), or \"shell\" in the scene's bone); {model.name!r} renders "
+                         f"{model.drr!r} DRRs")
     if model.drr != "volume" or {obj.OBJECTIVES[n].render_kind for n in settings.refine_objective} != {"path_length"}:
         _warn_faceting(model, fluoroscopes, transform_points(T0, pivot))
     _warn_outside(fluoroscopes, transform_points(T0, pivot))
@@ -647,21 +672,90 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
 
         renderer = Renderer()
     try:
-        first = _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed, follow_roi)
-        if settings.second_stage_range is None:
+        # With the shell's thickness to estimate, the first fit only gives the pose its profile is taken at.
+        first = _register(model, fluoroscopes, targets, T0, pivot,
+                          replace(settings, uncertainty=False) if settings.estimate_shell_thickness else settings,
+                          renderer, progress, x0, fixed, follow_roi)
+        if settings.second_stage_range is not None:
+            deg, mm = settings.second_stage_range
+            wider = replace(settings, rotation_range_deg=deg, translation_range_mm=mm, second_stage_range=None)
+            second = _register(model, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer, progress,
+                               np.zeros(6), fixed, follow_roi)
+            first = _joined(second if second.objective < first.objective else first, first, second)
+        if not settings.estimate_shell_thickness:
             return first
-        deg, mm = settings.second_stage_range
-        wider = replace(settings, rotation_range_deg=deg, translation_range_mm=mm, second_stage_range=None)
-        second = _register(model, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer, progress,
-                           np.zeros(6), fixed, follow_roi)
-        best = second if second.objective < first.objective else first
-        return replace(best, evaluations=first.evaluations + second.evaluations,
-                       seconds=first.seconds + second.seconds,
-                       stages=[{**s, "stage": 1} for s in first.stages] + [{**s, "stage": 2} for s in second.stages],
-                       history=np.r_[first.history, second.history])
+        # The first fit's pose leans towards its guessed thickness: profile and refit until the estimate settles.
+        local = replace(settings, global_algorithm=None, restarts=0, restart_threshold=None, second_stage_range=None,
+                        estimate_shell_thickness=False)
+        shelled = model
+        for round_ in range(_SHELL_ROUNDS):
+            thickness, profile = _shell_profile(renderer, shelled, fluoroscopes, targets, first.world_from_mesh, pivot,
+                                                settings, fixed, follow_roi)
+            if round_ and abs(thickness - shelled.shell.thickness_mm) < _SHELL_SETTLED_MM:
+                break
+            shelled = BoneModel(mesh=model.mesh, shell=replace(model.shell, thickness_mm=thickness), name=model.name)
+            second = _register(shelled, fluoroscopes, targets, first.world_from_mesh, pivot, local, renderer,
+                               progress, np.zeros(6), fixed, follow_roi)
+            first = _joined(second, first, second)
+        return replace(first, shell_thickness_mm=shelled.shell.thickness_mm, shell_profile=profile)
     finally:
         if own_renderer:
             renderer.close()
+
+
+def _joined(kept: RegistrationResult, first: RegistrationResult, second: RegistrationResult) -> RegistrationResult:
+    """`kept` with the evaluations, time, stages and history of two registrations run one after the other."""
+    return replace(kept, evaluations=first.evaluations + second.evaluations, seconds=first.seconds + second.seconds,
+                   stages=[{**s, "stage": s.get("stage", 1)} for s in first.stages]
+                   + [{**s, "stage": max([t.get("stage", 1) for t in first.stages], default=1) + 1}
+                      for s in second.stages],
+                   history=np.r_[first.history, second.history])
+
+
+def _rois_at(renderer, model, fluoroscopes, targets, follow_roi, pose, pivot) -> dict:
+    """The targets, the ROIs of the `follow_roi` views re-made from the bone's projection at `pose`."""
+    moved = dict(targets)
+    for name, spec in follow_roi.items():
+        try:
+            roi = projection_roi(renderer, model, fluoroscopes[name], pose, spec.margin_px, spec.margin_mm, pivot)
+            moved[name] = targets[name].with_roi(roi)
+        except (GeometryError, ValueError):  # out of the view, or nothing left after exclusions: keep the ROI
+            pass
+    return moved
+
+
+#: Cortical thicknesses (mm) `estimate_shell_thickness` tries: metaphyses' ~1 mm to long bones' shafts' 5 mm.
+SHELL_THICKNESSES_MM = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0)
+#: At most this many profiles and refits; the estimate has settled when it moves less than this (mm).
+_SHELL_ROUNDS, _SHELL_SETTLED_MM = 3, 0.1
+
+
+def _shell_profile(renderer, model, fluoroscopes, targets, pose, pivot, settings, fixed, follow_roi):
+    """The shell thickness (mm) whose DRR at `pose` fits best, and the profile: objective per thickness tried.
+
+    Each `SHELL_THICKNESSES_MM` is tried, then the vertex of the parabola
+    through the lowest and its neighbours; following ROIs are re-made at `pose`.
+    """
+    targets = _rois_at(renderer, model, fluoroscopes, targets, follow_roi, pose, pivot)
+
+    def value(thickness):
+        shelled = BoneModel(mesh=model.mesh, shell=replace(model.shell, thickness_mm=thickness), name=model.name)
+        return Problem(renderer, shelled, fluoroscopes, targets, settings.refine_objective, pose, pivot,
+                       settings.objective_options, settings.antialias, fixed=fixed)(np.zeros(6))
+
+    tried = {t: value(t) for t in SHELL_THICKNESSES_MM}
+    grid = list(tried)
+    i = min(range(len(grid)), key=lambda k: tried[grid[k]])
+    if 0 < i < len(grid) - 1:
+        (a, b, c), (fa, fb, fc) = grid[i - 1:i + 2], (tried[t] for t in grid[i - 1:i + 2])
+        denominator = (b - a) * (fb - fc) - (b - c) * (fb - fa)
+        if denominator != 0:
+            vertex = b - 0.5 * ((b - a) ** 2 * (fb - fc) - (b - c) ** 2 * (fb - fa)) / denominator
+            if a < vertex < c:
+                tried[round(float(vertex), 3)] = value(round(float(vertex), 3))
+    best = min(tried, key=tried.get)
+    order = sorted(tried)
+    return float(best), {"thickness_mm": order, "objective": [float(tried[t]) for t in order]}
 
 
 def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed, follow_roi):
@@ -692,13 +786,7 @@ def _register(model, fluoroscopes, targets, T0, pivot, settings, renderer, progr
         if not follow_roi:
             return refine[level]
         pose = pose_from_x(x, T0, pivot)
-        moved = dict(targets)
-        for name, spec in follow_roi.items():
-            try:
-                roi = projection_roi(renderer, model, fluoroscopes[name], pose, spec.margin_px, spec.margin_mm, pivot)
-                moved[name] = targets[name].with_roi(roi)
-            except (GeometryError, ValueError):  # out of the view, or nothing left after exclusions: keep the ROI
-                pass
+        moved = _rois_at(renderer, model, fluoroscopes, targets, follow_roi, pose, pivot)
         return problem(level, settings.refine_objective, {n: t.downsampled(level) for n, t in moved.items()}, pose)
     extra = len(sid_views)
     upper = np.r_[settings.bounds, [settings.sid_range_mm] * extra]

@@ -257,6 +257,10 @@ def load_sequence(path) -> Sequence:
     if settings.estimate_sid or settings.second_stage_range is not None:
         raise SceneError(f"{where}: optimizer: estimate_sid and second_stage_range are not used for tracking; "
                          "calibrate the SID first (drrreg register with estimate_sid) and remove them")
+    if settings.estimate_shell_thickness:
+        raise SceneError(f"{where}: optimizer: estimate_shell_thickness is not used for tracking; estimate it on one "
+                         "frame (drrreg register with estimate_shell_thickness), give it as the bone's "
+                         "shell.thickness_mm and remove it")
     if settings.local_algorithm is None:
         raise SceneError(f"{where}: optimizer.local: tracking needs a local algorithm (e.g. 'LN_BOBYQA')")
     intensity = any(obj.OBJECTIVES[n].needs == "image" for n in {**settings.objective, **settings.refine_objective})

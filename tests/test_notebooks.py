@@ -45,7 +45,8 @@ SHARED = Path(os.environ.get("DRRREG_SHARED", Path(__file__).resolve().parents[1
 WRIST_DATA = SHARED / "data" / "autoscoper_wrist"
 OPENSIM_HUMERUS = SHARED / "data" / "opensim" / "humerus_rv_10k.stl"
 # Per notebook, environment variables of its kernel: smaller runs than the stored outputs'.
-NOTEBOOK_ENV = {"real_wrist_biplane.ipynb": {"DRRREG_SHARED": str(SHARED), "WRIST_STARTS": "3", "WRIST_FACTOR": "8"},
+NOTEBOOK_ENV = {"real_wrist_biplane.ipynb": {"DRRREG_SHARED": str(SHARED), "WRIST_STARTS": "3", "WRIST_FACTOR": "8",
+                                             "WRIST_FINE": "4"},
                 "bring_your_own_mesh.ipynb": {"DRRREG_SHARED": str(SHARED)},  # the OpenSim humerus, else the phantom
                 "perspective_vs_orthographic.ipynb": {"PVO_RUNS": "3"}, "calibrated_in_vivo_fitting.ipynb": {"CVF_RUNS": "2"}}
 # Notebooks that need data outside the repository, and why they skip without it.
@@ -302,10 +303,10 @@ def test_single_plane_depth_is_reported_weak_and_warned_of(byom):
 
 # --- notebooks/real_wrist_biplane.ipynb (needs ../shared) -----------------------------------------
 WRIST = NOTEBOOK_DIR / "real_wrist_biplane.ipynb"
-# The radius's spread (std) over those of the test's 3 starts at 1/8 resolution (220 px, 1.4 mm a pixel at
-# the bone) that reach the lowest objective: measured 0.17 deg and 0.01 mm at most; the full run (20 starts,
-# 440 px) is in the stored notebook.
-RADIUS_DEG, RADIUS_MM = 0.5, 0.1
+# The radius's spread (std) over those of the test's 3 starts (searched at 1/8 resolution, 220 px, refined at
+# 1/4, 440 px: 0.7 mm a pixel at the bone) that reach the lowest objective: measured 0.11-0.14 deg across its
+# long axis, 0.48 deg about it, 0.03 mm at most; the full run (20 starts, 440 px) is in the stored notebook.
+RADIUS_DEG, RADIUS_ROLL_DEG, RADIUS_MM = 0.5, 1.0, 0.1
 
 
 @pytest.fixture(scope="module")
@@ -316,20 +317,21 @@ def wrist():
 def test_real_wrist_registers_radius_and_ulna_repeatably(wrist):
     nb, s = wrist
     _check_platform_and_figures(nb, 2)
-    assert s["starts"] == 3 and s["factor"] == 8       # the test's small run (NOTEBOOK_ENV)
+    assert s["starts"] == 3 and s["factor"] == 8 and s["fine_factor"] == 4  # the test's small run (NOTEBOOK_ENV)
     radius, ulna = s["multistart"]["radius"], s["multistart"]["ulna"]
     # Gradient correlation of the two-bone DRR with the prepared radiograph: GC ~0.3-0.4 per view.
     for bone in (radius, ulna):
         assert bone["objective_registered"] < 1.5, bone
     # From +/-5 deg / 5 mm starts the radius comes back to one optimum, the lowest objective, from most
-    # starts (one of three stopped 0.5% higher, in a minimum about its long axis): translations to a
-    # fraction of a mm at this coarse level (1 px = 1.4 mm at the bone), rotations to a fraction of a degree.
+    # starts (all three here; in the stored run 2 of 20 stop higher, in minima about its long axis):
+    # translations to a fraction of a mm (1 px = 0.7 mm at the bone), rotations to a fraction of a degree.
     assert radius["at_optimum"] >= 2, radius["objective"]
     spread = radius["spread"]
     for key, value in spread.items():
-        assert value < (RADIUS_DEG if "deg" in key else RADIUS_MM), (key, spread)
-    # Reported standard errors (measured at 220 px: 0.40-0.55 deg across the axis, 1.17 deg about it, under
-    # 0.25 mm): the roll about the long axis is the weakest rotation, as the starts' spread says.
+        bound = RADIUS_ROLL_DEG if key == "rotation about own z (deg)" else RADIUS_DEG if "deg" in key else RADIUS_MM
+        assert value < bound, (key, spread)
+    # Reported standard errors (measured at 440 px: 0.25-0.28 deg across the axis, 0.89 deg about it, under
+    # 0.12 mm): the roll about the long axis is the weakest rotation, as the starts' spread says.
     errors = radius["standard_errors"]
     for key, value in errors.items():
         assert 0 < value < (2.0 if "deg" in key else 0.5), (key, errors)

@@ -10,7 +10,7 @@ import trimesh
 
 from drrreg.fluoroscope import orthographic_views
 from drrreg.model import BoneModel, CorticalShell
-from drrreg.pose import world_from_mesh
+from drrreg.pose import geodesic_angle_deg, world_from_mesh
 from drrreg.render import DRRRenderer
 from drrreg.render.reference import raycast
 
@@ -55,3 +55,55 @@ def test_volume_model_converges_on_a_tiny_realistic_case(tmp_path, renderer):
         # is weakly seen (one search of the two seeds ends 15 deg off about it; two that agree, 0.5 and 2.6 deg)
         assert abs(row["rz_deg"]) < 4.0, row
     assert list(tmp_path.glob("*.npz"))  # the rendered radiographs are cached
+
+
+def test_the_shell_thickness_is_estimated_from_the_images(renderer, humerus):
+    from drrreg.fluoroscope import biplane
+    from drrreg.mesh import levels_of_detail
+    from drrreg.preparation import Preparation
+    from drrreg.registration import RegistrationSettings, projection_roi, register
+    from drrreg.targets import RoiSpec, make_target
+
+    mesh = levels_of_detail(humerus, [3000])[0]
+    pivot = np.asarray(mesh.center_mass, dtype=float)
+    views = biplane(1000.0, 700.0, 1.2, (128, 128), 75.0)
+    truth = world_from_mesh([4.0, -6.0, 10.0], [3.0, -2.0, -40.0], "rotvec", pivot)
+    true_bone = BoneModel(mesh=mesh, shell=CorticalShell(3.0, cortex=0.05, marrow=0.01))
+    # Radiographs of the 3 mm shell by the CPU ray caster: transmission of the weighted path lengths, bone dark.
+    images = {}
+    for name, f in views.items():
+        outer = raycast(true_bone.mesh, f, ["path_length"], truth)["path_length"]
+        inner = raycast(true_bone.inner_mesh, f, ["path_length"], truth)["path_length"]
+        images[name] = 200.0 * np.exp(-(0.05 * outer - 0.04 * inner))
+    guess = BoneModel(mesh=mesh, shell=CorticalShell(1.5, cortex=0.05, marrow=0.01))
+    start = world_from_mesh([1.0, -1.0, 1.5], [1.0, 1.0, -1.0], "rotvec", truth[:3, :3] @ pivot + truth[:3, 3]) @ truth
+    preparation = Preparation(polarity="dark", log=True, normalise=True)
+    targets = {n: make_target(f.image_size_px, image=images[n], preparation=preparation,
+                              roi=projection_roi(renderer, guess, f, start, margin_mm=10.0, pivot_mm=pivot))
+               for n, f in views.items()}
+    settings = RegistrationSettings(objective={"gradient_correlation": 1.0}, rotation_range_deg=4.0,
+                                    translation_range_mm=4.0, global_algorithm=None, local_max_evals=150,
+                                    restarts=0, estimate_shell_thickness=True)
+    result = register(guess, views, targets, start, pivot, settings, renderer,
+                      follow_roi={n: RoiSpec(margin_mm=10.0) for n in views})
+    assert result.shell_thickness_mm == pytest.approx(3.0, abs=0.3)
+    profile = dict(zip(result.shell_profile["thickness_mm"], result.shell_profile["objective"]))
+    assert profile[3.0] < profile[1.5] and profile[3.0] < profile[5.0]
+    # the first fit (its pose leaning towards 1.5 mm gave 2.7 mm), then refits with the estimates
+    assert {s["stage"] for s in result.stages} >= {1, 2, 3}
+    assert geodesic_angle_deg(result.world_from_mesh, truth) < 0.5  # 1 px = 0.8 mm at the bone
+    assert result.to_dict()["shell_thickness_mm"] == result.shell_thickness_mm
+
+
+def test_the_shell_thickness_needs_a_shell(renderer, humerus):
+    from drrreg.errors import InputError
+    from drrreg.fluoroscope import biplane
+    from drrreg.registration import RegistrationSettings, register
+    from drrreg.targets import make_target
+
+    views = biplane(1000.0, 700.0, 1.2, (64, 64), 75.0)
+    targets = {n: make_target(f.image_size_px, image=np.ones((64, 64))) for n, f in views.items()}
+    with pytest.raises(InputError, match="estimate_shell_thickness needs a mesh model with a cortical shell"):
+        register(humerus, views, targets, world_from_mesh([0, 0, 0], [0, 0, 0]),
+                 settings=RegistrationSettings(objective={"gradient_correlation": 1.0},
+                                               estimate_shell_thickness=True), renderer=renderer)

@@ -167,6 +167,7 @@ def test_settings_from_scene_sections():
     assert settings_from_scene({}).refine_objective == {"contour_distance": 1.0}
     assert settings_from_scene({}).local_algorithm == "least_squares"  # "auto" for contour distances
     assert settings_from_scene({"objective": {"iou": 1.0}}).local_algorithm == "LN_BOBYQA"
+    assert settings_from_scene({"optimizer": {"estimate_shell_thickness": True}}).estimate_shell_thickness
     with pytest.raises(SceneError, match=r"s\.json: optimizer: unknown key\(s\) \['generations'\]"):
         settings_from_scene({"optimizer": {"generations": 200}}, "s.json")
     with pytest.raises(ValueError, match="s.json: search.rotation_deg: a search range is a half-width"):
@@ -279,3 +280,37 @@ def test_least_squares_refinement_needs_few_evaluations(renderer, case):
     assert lsq.objective <= bobyqa.objective * 1.01  # the same floor (its kinks stop both a little apart)
     rotation, translation = _errors(lsq, truth, pivot)
     assert rotation < 0.05 and translation < 0.02
+
+
+class _Valley:
+    """A stand-in objective with a registration problem's interface: a quadratic valley, one direction 100x flatter
+    than the others and oblique to the axes, and a ripple of two shallow minima along it (as a DRR's)."""
+
+    least_squares = False
+
+    def __init__(self, minimum):
+        self.minimum = np.asarray(minimum, dtype=float)
+        q = np.linalg.qr(np.random.default_rng(0).standard_normal((6, 6)))[0]
+        self.flat = q[:, 0]
+        self.hess = q @ np.diag([0.004, 0.3, 0.4, 0.5, 0.6, 0.8]) @ q.T
+
+    def __call__(self, x):
+        d = np.asarray(x, dtype=float) - self.minimum
+        return float(0.5 * d @ self.hess @ d + 1e-4 * np.cos(2 * np.pi * (d @ self.flat) / 0.4) ** 2)
+
+    def sample_count(self):
+        return 1000.0
+
+
+def test_the_optimum_is_polished_along_a_flat_valley():
+    from drrreg.registration import _covariance
+
+    problem = _Valley(np.zeros(6))
+    # Stopped where a derivative-free search leaves such valleys: 1 along the flat direction, a little across it.
+    x = 1.0 * problem.flat + 0.02 * np.linalg.qr(np.random.default_rng(1).standard_normal((6, 6)))[0][:, 2]
+    values = []
+    covariance, polished = _covariance(problem, x, problem(x), np.full(6, -10.0), np.full(6, 10.0), values)
+    assert np.linalg.norm(polished) < 0.25 < np.linalg.norm(x)
+    assert problem(polished) < problem(x) and len(values) <= 73 + 2 + 10
+    # the covariance's flattest direction is the valley's
+    assert abs(np.linalg.eigh(covariance)[1][:, -1] @ problem.flat) > 0.99

@@ -255,6 +255,8 @@ def test_smoothing_keeps_quadratic_motion_and_reduces_noise():
     (lambda d: d.update(tracking={"downsample": 0}), "downsample must be a whole number >= 1"),
     (lambda d: d.update(frame_type="image"), "needs the intensity objectives"),
     (lambda d: d["bones"][0].update(initial_pose={"world_from_mesh": np.eye(3).tolist()}), "4x4"),
+    (lambda d: d.setdefault("optimizer", {}).update(estimate_shell_thickness=True),
+     "estimate_shell_thickness is not used for tracking"),
 ])
 def test_bad_sequence_files_name_the_key(case, tmp_path, change, fragment):
     doc = json.loads(case["path"].read_text())

@@ -8,6 +8,7 @@ from drrreg.uncertainty import (
     correlation_inflation,
     covariance_from_hessian,
     covariance_from_residuals,
+    derivatives,
     hessian,
     pose_standard_errors,
 )
@@ -44,6 +45,18 @@ def test_hessian_form_equals_residual_form_for_sums_and_means():
         np.testing.assert_allclose(H, 2 * scale * J.T @ J, rtol=1e-6, atol=1e-6 * np.abs(H).max())
         np.testing.assert_allclose(covariance_from_hessian(f(est), H, len(y)), covariance_from_residuals(r, J),
                                    rtol=1e-5, atol=1e-9)
+
+
+def test_derivatives_of_a_cubic_match_its_analytic_gradient_and_hessian():
+    A = np.array([[2.0, 0.5, 0.0], [0.5, 1.0, -0.3], [0.0, -0.3, 4.0]])
+    b = np.array([0.3, -1.0, 2.0])
+    f = lambda x: float(0.5 * x @ A @ x + b @ x + x[0] ** 3)  # noqa: E731
+    x = np.array([0.4, -0.2, 1.5])
+    calls = []
+    value, gradient, H = derivatives(lambda y: calls.append(1) or f(y), x, [1e-3, 2e-3, 1e-3])
+    assert value == f(x) and len(calls) == 1 + 2 * 3 ** 2
+    np.testing.assert_allclose(gradient, A @ x + b + [3 * x[0] ** 2, 0, 0], rtol=1e-6)
+    np.testing.assert_allclose(H, A + np.diag([6 * x[0], 0, 0]), rtol=1e-6, atol=1e-6)
 
 
 def test_unconstrained_direction_is_infinite():

@@ -461,7 +461,7 @@ SETTINGS_KEYS = {
                   "convention": "convention", "objective_options": "objective_options",
                   "refine_objective": "refine_objective", "antialias": "antialias",
                   "estimate_sid": "estimate_sid", "sid_range_mm": "sid_range_mm",
-                  "second_stage_range": "second_stage_range"},
+                  "second_stage_range": "second_stage_range", "estimate_shell_thickness": "estimate_shell_thickness"},
 }
 
 
