@@ -665,7 +665,7 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
                          f"{model.drr!r} DRRs")
     if model.drr != "volume" or {obj.OBJECTIVES[n].render_kind for n in settings.refine_objective} != {"path_length"}:
         _warn_faceting(model, fluoroscopes, transform_points(T0, pivot))
-    _warn_outside(fluoroscopes, transform_points(T0, pivot))
+    _warn_outside(fluoroscopes, model, T0)
     own_renderer = renderer is None
     if own_renderer:
         from .render import Renderer
@@ -988,15 +988,23 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict, agreei
                      "trust the in-plane pose only", along, along / across if across > 0 else math.inf, across)
 
 
-def _warn_outside(fluoroscopes: dict, point_world) -> None:
-    """Warn of the views whose image the bone's pivot does not project into at the initial pose."""
+def _warn_outside(fluoroscopes: dict, model: BoneModel, world_from_mesh) -> None:
+    """Warn of the views whose image no part of the bone projects into at the initial pose.
+
+    A bone whose centre lies outside the image while part of it is in view
+    (a humeral shaft leaving the field) is not warned of.
+    """
+    vertices = np.asarray(model.mesh.vertices, dtype=float)
+    points = transform_points(world_from_mesh, vertices[::max(1, len(vertices) // 2000)])
+    centre = transform_points(world_from_mesh, model.centroid_mm)
     for name, f in fluoroscopes.items():
-        u, v = f.project(np.asarray(point_world, dtype=float)[None])[0]
         w, h = f.image_size_px
-        if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):  # NaN too
-            _log.warning("view %s: the bone's centre projects outside the %dx%d px image at the initial pose "
-                         "(at %.0f, %.0f px): check the initial pose, the mesh's units and the fluoroscope", name,
-                         w, h, u, v)
+        u, v = f.project(points).T
+        if np.any((-0.5 <= u) & (u <= w - 0.5) & (-0.5 <= v) & (v <= h - 0.5)):  # NaN (behind the source): not
+            continue
+        cu, cv = f.project(centre[None])[0]
+        _log.warning("view %s: the bone projects outside the %dx%d px image at the initial pose (its centre at "
+                     "%.0f, %.0f px): check the initial pose, the mesh's units and the fluoroscope", name, w, h, cu, cv)
 
 
 #: A mesh whose facets put its outline this far (px) off a smooth bone's is warned about.
@@ -1100,9 +1108,9 @@ def _along_flattest(problem, x, value: float, hess, lower, upper) -> tuple[np.nd
     """x moved to the lowest of samples along the Hessian's flattest direction and their parabola's vertex.
 
     The valley of a long bone's axial rotation holds shallow minima a few
-    tenths of a degree apart (the trilinear DRR's ripple): BOBYQA and the
-    Newton step stayed in one 0.18 deg and 1.2e-4 above the lowest on the
-    realistic-radiograph benchmark.  Samples spread over +/- `_VALLEY_SPAN`
+    tenths of a degree apart: BOBYQA and the Newton step stayed in one
+    0.18 deg from, and 1.2e-4 above, the lowest on the realistic-radiograph
+    benchmark.  Samples spread over +/- `_VALLEY_SPAN`
     step over them.  Returns ``(x, value)``, unchanged if nothing is lower.
     """
     direction = np.linalg.eigh(0.5 * (hess + hess.T))[1][:, 0]

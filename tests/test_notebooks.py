@@ -247,12 +247,14 @@ def test_calibration_beats_a_wrong_magnification_and_estimation_recovers_the_sid
     for key in ("rotation_deg", "translation_mm"):
         assert wrong[key] > 3 * calibrated[key], (key, mean)
         assert wrong[key] > 2 * estimated[key], (key, mean)
-    # Calibrated geometry, 2 cases at 512 px of 0.6 mm: 0.18 and 0.72 deg, 0.12 and 0.39 mm, mean 0.45 deg and
-    # 0.26 mm on EGL (benchmarks/in_vivo.py, 3 cases at 1024 px of 0.3 mm: within 0.28 deg); the stored outputs'
-    # cases 3 and 4: 1.29 and 0.22 deg. The bounds leave ~40% above the worst case of the 2 for Mesa versions.
+    # Calibrated geometry, 2 cases at 512 px of 0.6 mm: 0.27 and 0.98 deg, 0.12 and 0.36 mm, mean 0.62 deg and
+    # 0.24 mm on EGL (benchmarks/in_vivo.py, 3 cases at 1024 px of 0.3 mm: within 0.28 deg).  The Newton step at
+    # the optimum takes the second case from 0.78 to 0.98 deg with a lower objective (0.336 against 0.337): the
+    # mesh's uniform-density DRR puts the objective's minimum there.  The bounds leave ~40% above the worst case
+    # of the 2 for Mesa versions.
     fits = s["fits"]["calibrated"]
-    assert max(fits["rotation_deg"]) < 1.0 and max(fits["translation_mm"]) < 0.6, fits
-    assert calibrated["rotation_deg"] < 0.6 and calibrated["translation_mm"] < 0.4, calibrated
+    assert max(fits["rotation_deg"]) < 1.4 and max(fits["translation_mm"]) < 0.6, fits
+    assert calibrated["rotation_deg"] < 0.9 and calibrated["translation_mm"] < 0.4, calibrated
     for view, fitted in s["sid_estimated_mm"].items():
         true, nominal = s["sid_true_mm"][view], s["sid_nominal_mm"][view]
         for sid in fitted:

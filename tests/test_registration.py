@@ -128,11 +128,14 @@ def test_a_bone_outside_a_view_at_the_start_is_warned_of(renderer, case, caplog)
     model, pivot, views, truth, targets, start = case
     away = world_from_mesh([0, 0, 0], [400.0, 0.0, 0.0], "rotvec") @ start  # 400 mm aside: out of the images
     settings = RegistrationSettings(global_algorithm=None, local_max_evals=3, restarts=0, uncertainty=False)
+    # 200 mm along the shaft: the centre projects 37 px above the images, half the bone is still in them
+    shaft_out = world_from_mesh([0, 0, 0], [0.0, 0.0, 200.0], "rotvec") @ start
     with caplog.at_level(logging.WARNING, logger="drrreg.registration"):
         register(model, views, targets, start, pivot, settings, renderer)
+        register(model, views, targets, shaft_out, pivot, settings, renderer)
         assert "projects outside" not in caplog.text
         register(model, views, targets, away, pivot, settings, renderer)
-    assert "projects outside the" in caplog.text and "initial pose" in caplog.text, caplog.text
+    assert "the bone projects outside the" in caplog.text and "initial pose" in caplog.text, caplog.text
 
 
 @pytest.mark.parametrize("kwargs, message", [
