@@ -24,6 +24,7 @@ next seed, up to ``restarts`` times, and the best result is kept; with
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -687,13 +688,16 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
         # The first fit's pose leans towards its guessed thickness: profile and refit until the estimate settles.
         local = replace(settings, global_algorithm=None, restarts=0, restart_threshold=None, second_stage_range=None,
                         estimate_shell_thickness=False)
+        # One model (and inner surface) per thickness, for every round's profile and refit.
+        with_shell = functools.cache(lambda t: BoneModel(mesh=model.mesh, shell=replace(model.shell, thickness_mm=t),
+                                                         name=model.name))
         shelled = model
         for round_ in range(_SHELL_ROUNDS):
-            thickness, profile = _shell_profile(renderer, shelled, fluoroscopes, targets, first.world_from_mesh, pivot,
-                                                settings, fixed, follow_roi)
+            thickness, profile = _shell_profile(renderer, shelled, with_shell, fluoroscopes, targets,
+                                                first.world_from_mesh, pivot, settings, fixed, follow_roi)
             if round_ and abs(thickness - shelled.shell.thickness_mm) < _SHELL_SETTLED_MM:
                 break
-            shelled = BoneModel(mesh=model.mesh, shell=replace(model.shell, thickness_mm=thickness), name=model.name)
+            shelled = with_shell(thickness)
             second = _register(shelled, fluoroscopes, targets, first.world_from_mesh, pivot, local, renderer,
                                progress, np.zeros(6), fixed, follow_roi)
             first = _joined(second, first, second)
@@ -730,17 +734,17 @@ SHELL_THICKNESSES_MM = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0)
 _SHELL_ROUNDS, _SHELL_SETTLED_MM = 3, 0.1
 
 
-def _shell_profile(renderer, model, fluoroscopes, targets, pose, pivot, settings, fixed, follow_roi):
+def _shell_profile(renderer, model, with_shell, fluoroscopes, targets, pose, pivot, settings, fixed, follow_roi):
     """The shell thickness (mm) whose DRR at `pose` fits best, and the profile: objective per thickness tried.
 
-    Each `SHELL_THICKNESSES_MM` is tried, then the vertex of the parabola
-    through the lowest and its neighbours; following ROIs are re-made at `pose`.
+    Each `SHELL_THICKNESSES_MM` is tried (`with_shell(thickness)`: the model
+    with that shell), then the vertex of the parabola through the lowest and
+    its neighbours; following ROIs are re-made at `pose` from `model`.
     """
     targets = _rois_at(renderer, model, fluoroscopes, targets, follow_roi, pose, pivot)
 
     def value(thickness):
-        shelled = BoneModel(mesh=model.mesh, shell=replace(model.shell, thickness_mm=thickness), name=model.name)
-        return Problem(renderer, shelled, fluoroscopes, targets, settings.refine_objective, pose, pivot,
+        return Problem(renderer, with_shell(thickness), fluoroscopes, targets, settings.refine_objective, pose, pivot,
                        settings.objective_options, settings.antialias, fixed=fixed)(np.zeros(6))
 
     tried = {t: value(t) for t in SHELL_THICKNESSES_MM}
