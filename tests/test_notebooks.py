@@ -340,6 +340,22 @@ def test_real_wrist_registers_radius_and_ulna_repeatably(wrist):
     assert errors["rotation about own z (deg)"] == max(v for k, v in errors.items() if "own" in k), errors
 
 
+def test_real_wrist_distinct_minima_are_scored_as_the_registration_scored_them(wrist):
+    _, s = wrist
+    for name, minima in s["minima"].items():
+        starts = s["multistart"][name]
+        assert sum(m["starts"] for m in minima) == s["starts"], minima
+        assert minima[0]["offset_own_deg_mm"] == [0.0] * 6, minima
+        # Re-scored at the registration's scale, in its ROIs, each minimum's objective is the lowest of its
+        # starts': the table's poses and targets are the registration's own.
+        at_scale = [m["objectives"][f"gradient_correlation {1760 // s['fine_factor']} px"] for m in minima]
+        assert at_scale[0] == pytest.approx(min(starts["objective"]), rel=1e-6), (at_scale, starts["objective"])
+        assert at_scale == sorted(at_scale), at_scale
+        for m in minima[1:]:
+            rotation, translation = m["offset_own_deg_mm"][:3], m["offset_own_deg_mm"][3:]
+            assert math.hypot(*rotation) > 1.0 or math.hypot(*translation) > 1.0, minima
+
+
 def test_real_wrist_radius_turns_about_the_forearm_axis(wrist):
     _, s = wrist
     # Both volumes are crops of one CT: the radius-in-ulna rotation is forearm rotation, about an
