@@ -137,6 +137,8 @@ class RegistrationSettings:
         times until the thickness moves less than 0.1 mm; the result reports
         ``shell_thickness_mm`` and the last profile.  A guessed thickness 1 mm off
         biased a humerus's axial rotation by 1 deg on the realistic-radiograph benchmark.
+        A numeric `restart_threshold` is then judged on the fit with the estimated
+        thickness (the restarts search with it), not on the guessed one's.
     uncertainty : bool
         Compute the pose's covariance and standard errors at the optimum
         (`RegistrationResult.covariance`): one Jacobian for contour distances,
@@ -673,9 +675,12 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
 
         renderer = Renderer()
     try:
-        # With the shell's thickness to estimate, the first fit only gives the pose its profile is taken at.
+        # With the shell's thickness to estimate, the first fit only gives the pose its profile is taken at, and
+        # a restart threshold is judged on the fit with the estimated shell: the guessed one's objective is higher.
+        restart_later = settings.estimate_shell_thickness and settings.restart_threshold not in (None, "agree")
         first = _register(model, fluoroscopes, targets, T0, pivot,
-                          replace(settings, uncertainty=False) if settings.estimate_shell_thickness else settings,
+                          replace(settings, uncertainty=False, restarts=0 if restart_later else settings.restarts)
+                          if settings.estimate_shell_thickness else settings,
                           renderer, progress, x0, fixed, follow_roi)
         if settings.second_stage_range is not None:
             deg, mm = settings.second_stage_range
@@ -701,15 +706,29 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
             second = _register(shelled, fluoroscopes, targets, first.world_from_mesh, pivot, local, renderer,
                                progress, np.zeros(6), fixed, follow_roi)
             first = _joined(second, first, second)
+        for restart in range(settings.restarts if restart_later else 0):
+            if first.objective <= settings.restart_threshold:
+                break
+            again = _register(shelled, fluoroscopes, targets, T0, pivot,
+                              replace(settings, restarts=0, estimate_shell_thickness=False,
+                                      seed=settings.seed + 1 + restart), renderer, progress, x0, fixed, follow_roi)
+            first = _joined(again if again.objective < first.objective else first, first, again, restarted=True)
+        _warn_restarts(first.restarts if restart_later else 0)
         return replace(first, shell_thickness_mm=shelled.shell.thickness_mm, shell_profile=profile)
     finally:
         if own_renderer:
             renderer.close()
 
 
-def _joined(kept: RegistrationResult, first: RegistrationResult, second: RegistrationResult) -> RegistrationResult:
-    """`kept` with the evaluations, time, stages and history of two registrations run one after the other."""
+def _joined(kept: RegistrationResult, first: RegistrationResult, second: RegistrationResult,
+            restarted: bool = False) -> RegistrationResult:
+    """`kept` with the evaluations, time, stages and history of two registrations run one after the other.
+
+    The attempts are the first's (searches from the user's initial pose), and the second's too when it
+    `restarted` the search from there."""
     return replace(kept, evaluations=first.evaluations + second.evaluations, seconds=first.seconds + second.seconds,
+                   restarts=first.restarts + (1 + second.restarts if restarted else 0),
+                   attempts=first.attempts + (second.attempts if restarted else []),
                    stages=[{**s, "stage": s.get("stage", 1)} for s in first.stages]
                    + [{**s, "stage": max([t.get("stage", 1) for t in first.stages], default=1) + 1}
                       for s in second.stages],
@@ -976,12 +995,7 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict, agreei
     """Say, through logging, what a result's reader must know (and what to do about it)."""
     if quality["flag"] != "good":
         _log.warning("fit %s: %s", quality["flag"], quality["reason"])
-    if restarts and agreeing:
-        _log.info("%d global searches until two agreed on the pose", restarts + 1)
-    elif restarts:
-        _log.warning("the global search was restarted %d time(s): the first fit's objective was above "
-                     "restart_threshold (each restart costs another search; a start nearer the pose, or a wider "
-                     "first search, saves them)", restarts)
+    _warn_restarts(restarts, agreeing)
     if len(fluoroscopes) == 1 and errors:
         # Always: a sub-mm standard error still hid depth errors of 3-4 of them (the model's and the
         # target's systematic errors are in no standard error), and in-plane errors are far smaller.
@@ -990,6 +1004,15 @@ def _warn(quality: dict, errors: dict, restarts: int, fluoroscopes: dict, agreei
         _log.warning("single plane: the depth along the beam is weakly determined (standard error %.3g mm, %.0fx "
                      "the %.2g mm across it; errors of the model or the target add to it); add a second view or "
                      "trust the in-plane pose only", along, along / across if across > 0 else math.inf, across)
+
+
+def _warn_restarts(restarts: int, agreeing: bool = False) -> None:
+    if restarts and agreeing:
+        _log.info("%d global searches until two agreed on the pose", restarts + 1)
+    elif restarts:
+        _log.warning("the global search was restarted %d time(s): the first fit's objective was above "
+                     "restart_threshold (each restart costs another search; a start nearer the pose, or a wider "
+                     "first search, saves them)", restarts)
 
 
 def _warn_outside(fluoroscopes: dict, model: BoneModel, world_from_mesh) -> None:

@@ -57,7 +57,10 @@ def test_volume_model_converges_on_a_tiny_realistic_case(tmp_path, renderer):
     assert list(tmp_path.glob("*.npz"))  # the rendered radiographs are cached
 
 
-def test_the_shell_thickness_is_estimated_from_the_images(renderer, humerus):
+# A restart threshold is judged on the fit with the estimated shell (objective ~0.002 here), not on the first
+# fit's with the guessed one (0.35): 0.1 restarts nothing, 0 (always) restarts once, with the estimated shell.
+@pytest.mark.parametrize("restart_threshold, restarts", [(0.1, 0), (0.0, 1)])
+def test_the_shell_thickness_is_estimated_from_the_images(renderer, humerus, restart_threshold, restarts):
     from drrreg.fluoroscope import biplane
     from drrreg.mesh import levels_of_detail
     from drrreg.preparation import Preparation
@@ -83,14 +86,17 @@ def test_the_shell_thickness_is_estimated_from_the_images(renderer, humerus):
                for n, f in views.items()}
     settings = RegistrationSettings(objective={"gradient_correlation": 1.0}, rotation_range_deg=4.0,
                                     translation_range_mm=4.0, global_algorithm=None, local_max_evals=150,
-                                    restarts=0, estimate_shell_thickness=True)
+                                    restarts=1, restart_threshold=restart_threshold, estimate_shell_thickness=True)
     result = register(guess, views, targets, start, pivot, settings, renderer,
                       follow_roi={n: RoiSpec(margin_mm=10.0) for n in views})
+    assert result.restarts == restarts and len(result.attempts) == 1 + restarts, result.attempts
+    assert result.attempts[0]["objective"] > 0.1 > result.objective, (result.attempts, result.objective)
+    assert all(a["objective"] < 0.01 for a in result.attempts[1:]), result.attempts
     assert result.shell_thickness_mm == pytest.approx(3.0, abs=0.3)
     profile = dict(zip(result.shell_profile["thickness_mm"], result.shell_profile["objective"]))
     assert profile[3.0] < profile[1.5] and profile[3.0] < profile[5.0]
-    # the first fit (its pose leaning towards 1.5 mm gave 2.7 mm), then refits with the estimates
-    assert {s["stage"] for s in result.stages} >= {1, 2, 3}
+    # the first fit (its pose leaning towards 1.5 mm gave 2.7 mm), then refits with the estimates (and the restart)
+    assert {s["stage"] for s in result.stages} >= set(range(1, 4 + restarts))
     assert geodesic_angle_deg(result.world_from_mesh, truth) < 0.5  # 1 px = 0.8 mm at the bone
     assert result.to_dict()["shell_thickness_mm"] == result.shell_thickness_mm
 
