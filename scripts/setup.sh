@@ -27,4 +27,4 @@ python=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$python" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null
 .venv/bin/python -m pip install -q -e ".[test]"
-.venv/bin/python -m drrreg.render.context --check
+.venv/bin/python -m drrreg.render --check

@@ -24,7 +24,7 @@ def platform_works(name: str) -> bool:
 def test_render_tests_pass_on_the_other_platform():
     # PyOpenGL binds one platform per process: run the GL tests again in a fresh one.
     if not platform_works(OTHER):
-        pytest.skip(f"no {OTHER} GL context on this machine (python -m drrreg.render.context --check says why)")
+        pytest.skip(f"no {OTHER} GL context on this machine (python -m drrreg.render --check says why)")
     env = {**os.environ, "DRRREG_TEST_PLATFORM": OTHER, "PYOPENGL_PLATFORM": OTHER}
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                            str(HERE / "test_render.py"), str(HERE / "test_volume_render.py")], capture_output=True, text=True, env=env, cwd=HERE.parent)
@@ -43,6 +43,18 @@ def test_another_platform_after_binding_is_refused(renderer):
     assert select_platform(renderer.platform) == renderer.platform
 
 
+@pytest.mark.slow
+def test_the_platform_check_reports_each_platform_cleanly():
+    # What setup runs: one line per platform, each from its own process, and no warning around them.
+    proc = subprocess.run([sys.executable, "-m", "drrreg.render", "--check"], capture_output=True, text=True)
+    lines = proc.stdout.strip().splitlines()
+    assert [line.split(":")[0] for line in lines] == ["egl", "osmesa"], proc.stdout
+    works = [platform_works(name) for name in ("egl", "osmesa")]
+    assert proc.returncode == (0 if any(works) else 1), (proc.stdout, works)
+    assert all(("Core Profile" in line) == ok for line, ok in zip(lines, works)), (lines, works)
+    assert "Warning" not in proc.stderr, proc.stderr
+
+
 def _run_child(code: str, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
 
@@ -50,7 +62,7 @@ def _run_child(code: str, env: dict) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 def test_automatic_choice_prefers_egl_and_needs_no_variable():
     if not platform_works("egl"):
-        pytest.skip("no EGL context on this machine (python -m drrreg.render.context --check says why)")
+        pytest.skip("no EGL context on this machine (python -m drrreg.render --check says why)")
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
     proc = _run_child("from drrreg.render import Renderer; print(Renderer().platform)", env)
     assert proc.returncode == 0, proc.stderr

@@ -4,7 +4,7 @@ Modules, each over the ones before it:
 
 `context`
     Offscreen EGL / OSMesa contexts and the choice of platform
-    (``python -m drrreg.render.context --check`` reports what works here).
+    (``python -m drrreg.render --check`` reports what works here).
 `resources`
     `GLResources`, the resource half: one context, its program cache, mesh
     and volume uploads cached by content hash, framebuffers, recovery from a
@@ -32,8 +32,7 @@ Shaders are package data in ``drrreg/render/shaders/``.
 import importlib
 
 # Where each public name lives.  Loaded on first use (as scikit-image does), so
-# ``python -m drrreg.render.context`` runs that module fresh and importing the
-# CPU reference loads no GL code.
+# importing the CPU reference loads no GL code.
 _SUBMODULE = {
     "Renderer": "mesh_renderer", "KINDS": "mesh_renderer",
     "VolumeRenderer": "volume_renderer", "VOLUME_KINDS": "volume_renderer",

@@ -7,7 +7,7 @@ open a display, else OSMesa) and sets the variable before anything imports
 PyOpenGL; asking for another platform later in the same process is an error
 that says so.
 
-Run ``python -m drrreg.render.context --check`` to see what this machine supports.
+Run ``python -m drrreg.render --check`` to see what this machine supports.
 """
 
 from __future__ import annotations
@@ -211,35 +211,3 @@ def create_context(platform: str | None = None) -> Context:
     if (major, minor) < (3, 3):
         raise GLUnavailableError(f"OpenGL {major}.{minor} found, drrreg needs 3.3 or newer. {_INSTALL_HINT}")
     return context
-
-
-def _check(argv=None) -> int:
-    import argparse
-    import subprocess
-
-    parser = argparse.ArgumentParser(prog="python -m drrreg.render.context", description="Report the headless GL platforms that work.")
-    parser.add_argument("--check", action="store_true", help="try every platform, each in a fresh process")
-    parser.add_argument("--platform", choices=PLATFORMS, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    if args.platform:  # child process: one platform
-        try:
-            create_context(args.platform)
-        except GLUnavailableError as exc:
-            print(f"{args.platform}: {exc}")
-            return 1
-        from OpenGL import GL
-
-        print(f"{args.platform}: {GL.glGetString(GL.GL_VERSION).decode()} on {GL.glGetString(GL.GL_RENDERER).decode()}")
-        return 0
-    failed = 0
-    for name in PLATFORMS:
-        env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
-        proc = subprocess.run([sys.executable, "-m", "drrreg.render.context", "--platform", name], capture_output=True, text=True, env=env)
-        lines = (proc.stdout or proc.stderr).strip().splitlines()
-        print(lines[-1] if lines else f"{name}: failed")
-        failed += proc.returncode != 0
-    return 1 if failed == len(PLATFORMS) else 0
-
-
-if __name__ == "__main__":
-    sys.exit(_check())

@@ -276,7 +276,7 @@ class GLResources:
                 raise GLUnavailableError(
                     f"the {self.platform} GL context died twice running (first {_describe(lost)}, then "
                     f"{_describe(again)}); this Renderer is closed. Check the GL driver "
-                    "(`python -m drrreg.render.context --check`) and that the machine has free (GPU) memory") from lost
+                    "(`python -m drrreg.render --check`) and that the machine has free (GPU) memory") from lost
             _log.warning("drrreg: the GL context (%s) was lost (%s); recreated it, re-uploaded %s and "
                          "rendered again: results are unaffected", self.platform, _describe(lost), uploads)
             return result
