@@ -713,7 +713,8 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
                               replace(settings, restarts=0, estimate_shell_thickness=False,
                                       seed=settings.seed + 1 + restart), renderer, progress, x0, fixed, follow_roi)
             first = _joined(again if again.objective < first.objective else first, first, again, restarted=True)
-        _warn_restarts(first.restarts if restart_later else 0)
+        if restart_later:
+            _warn_restarts(first.restarts)
         return replace(first, shell_thickness_mm=shelled.shell.thickness_mm, shell_profile=profile)
     finally:
         if own_renderer:

@@ -325,7 +325,7 @@ def test_real_wrist_registers_radius_and_ulna_repeatably(wrist):
     for bone in (radius, ulna):
         assert bone["objective_registered"] < 1.5, bone
     # From +/-5 deg / 5 mm starts the radius comes back to one optimum, the lowest objective, from most
-    # starts (all three here; in the stored run 2 of 20 stop higher, in minima about its long axis):
+    # starts (all three here, and all 20 in the stored run, which searches until two searches agree):
     # translations to a fraction of a mm (1 px = 0.7 mm at the bone), rotations to a fraction of a degree.
     assert radius["at_optimum"] >= 2, radius["objective"]
     spread = radius["spread"]
@@ -340,16 +340,16 @@ def test_real_wrist_registers_radius_and_ulna_repeatably(wrist):
     assert errors["rotation about own z (deg)"] == max(v for k, v in errors.items() if "own" in k), errors
 
 
-def test_real_wrist_distinct_minima_are_scored_as_the_registration_scored_them(wrist):
+def test_real_wrist_distinct_minima_are_scored_as_the_searches_scored_them(wrist):
     _, s = wrist
     for name, minima in s["minima"].items():
-        starts = s["multistart"][name]
-        assert sum(m["starts"] for m in minima) == s["starts"], minima
+        searches = s["multistart"][name]["search_objective"]
+        assert len(searches) >= s["starts"] and sum(m["searches"] for m in minima) == len(searches), minima
         assert minima[0]["offset_own_deg_mm"] == [0.0] * 6, minima
-        # Re-scored at the registration's scale, in its ROIs, each minimum's objective is the lowest of its
-        # starts': the table's poses and targets are the registration's own.
-        at_scale = [m["objectives"][f"gradient_correlation {1760 // s['fine_factor']} px"] for m in minima]
-        assert at_scale[0] == pytest.approx(min(starts["objective"]), rel=1e-6), (at_scale, starts["objective"])
+        # Re-scored at the search's last scale, in its ROIs, each minimum's objective is the lowest of its
+        # searches': the table's poses and targets are the searches' own.
+        at_scale = [m["objectives"][f"gradient_correlation {1760 // s['factor']} px"] for m in minima]
+        assert at_scale[0] == pytest.approx(min(searches), rel=1e-6), (at_scale, searches)
         assert at_scale == sorted(at_scale), at_scale
         for m in minima[1:]:
             rotation, translation = m["offset_own_deg_mm"][:3], m["offset_own_deg_mm"][3:]

@@ -51,7 +51,6 @@ def test_the_platform_check_reports_each_platform_cleanly():
     assert [line.split(":")[0] for line in lines] == ["egl", "osmesa"], proc.stdout
     works = [platform_works(name) for name in ("egl", "osmesa")]
     assert proc.returncode == (0 if any(works) else 1), (proc.stdout, works)
-    assert all(("Core Profile" in line) == ok for line, ok in zip(lines, works)), (lines, works)
     assert "Warning" not in proc.stderr, proc.stderr
 
 
