@@ -727,12 +727,12 @@ def _joined(kept: RegistrationResult, first: RegistrationResult, second: Registr
 
     The attempts are the first's (searches from the user's initial pose), and the second's too when it
     `restarted` the search from there."""
+    last = max([s.get("stage", 1) for s in first.stages], default=1)
     return replace(kept, evaluations=first.evaluations + second.evaluations, seconds=first.seconds + second.seconds,
                    restarts=first.restarts + (1 + second.restarts if restarted else 0),
                    attempts=first.attempts + (second.attempts if restarted else []),
                    stages=[{**s, "stage": s.get("stage", 1)} for s in first.stages]
-                   + [{**s, "stage": max([t.get("stage", 1) for t in first.stages], default=1) + 1}
-                      for s in second.stages],
+                   + [{**s, "stage": last + 1} for s in second.stages],
                    history=np.r_[first.history, second.history])
 
 

@@ -99,6 +99,22 @@ def test_line_integrals_change_continuously_with_the_pose(volume_renderer, proje
     assert second.max() < 2e-4 * images.max()
 
 
+def test_cpu_reference_is_the_same_in_chunks():
+    # The reference marches its rays in chunks of at most max_samples samples: any chunking gives one image,
+    # a chunk smaller than one ray's cells included (it then holds that ray alone).
+    rng = np.random.default_rng(5)
+    shape = (20, 16, 14)
+    mesh_from_voxel = np.diag([*VOXEL_MM, 1.0])
+    mesh_from_voxel[:3, 3] = -mesh_from_voxel[:3, :3] @ (np.array(shape[::-1]) - 1) / 2
+    volume = Volume(rng.uniform(0.01, 0.05, shape).astype(np.float32), mesh_from_voxel)
+    fluoro = OrthographicFluoroscope(0.2, (48, 40))
+    pose = world_from_mesh([20.0, -30.0, 40.0], [0.5, -0.3, 0.0])
+    whole = volume_line_integrals(volume, fluoro, pose)
+    assert (whole > 0).mean() > 0.2
+    for max_samples in (997, 5):
+        np.testing.assert_array_equal(volume_line_integrals(volume, fluoro, pose, max_samples=max_samples), whole)
+
+
 def test_uniform_box_integrates_to_mu_times_chord(volume_renderer):
     # 10 x 8 x 6 voxels: the box spans the centres plus half a voxel, 4.0 x 4.0 x 4.2 mm.
     mu = 0.05

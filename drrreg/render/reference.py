@@ -457,21 +457,23 @@ def volume_line_integrals(volumes, fluoroscope, world_from_mesh=None, step_voxel
             t0 = np.maximum(t0, 0.0)
         step_mm = step_voxels * np.linalg.norm(M[:3, :3], axis=0).min()
         hit = np.flatnonzero(t1 > t0)
+        o, d, lo, hi = origins[hit], directions[hit], t0[hit], t1[hit]
         size = np.array(values.shape[::-1], dtype=float)
-        origins_tex, directions_tex = (origins[hit] + 0.5) / size, directions[hit] / size
-        anchor = np.einsum("ni,ni->n", 0.5 - origins_tex, directions_tex) / np.einsum("ni,ni->n", directions_tex,
-                                                                                       directions_tex)
-        first = np.floor((t0[hit] - anchor) / step_mm + 0.5).astype(np.int64)
-        cells = np.floor((t1[hit] - anchor) / step_mm + 0.5).astype(np.int64) - first + 1
+        o_tex, d_tex = (o + 0.5) / size, d / size
+        anchor = np.einsum("ni,ni->n", 0.5 - o_tex, d_tex) / np.einsum("ni,ni->n", d_tex, d_tex)
+        first = np.floor((lo - anchor) / step_mm + 0.5).astype(np.int64)
+        cells = np.floor((hi - anchor) / step_mm + 0.5).astype(np.int64) - first + 1
+        ends = np.cumsum(cells)
         start = 0
         while start < len(hit):  # rays in chunks of at most max_samples samples
-            stop = start + max(1, int(np.searchsorted(np.cumsum(cells[start:]), max_samples)))
+            done = ends[start - 1] if start else 0
+            stop = start + max(1, int(np.searchsorted(ends[start:] - done, max_samples)))
             rays, n = np.arange(start, stop), cells[start:stop]
             ray = np.repeat(rays, n)
             k = first[ray] + np.arange(len(ray)) - np.repeat(np.cumsum(n) - n, n)
-            a = np.maximum(t0[hit][ray], anchor[ray] + (k - 0.5) * step_mm)
-            b = np.minimum(t1[hit][ray], anchor[ray] + (k + 0.5) * step_mm)
-            points = origins[hit][ray] + (0.5 * (a + b))[:, None] * directions[hit][ray]
+            a = np.maximum(lo[ray], anchor[ray] + (k - 0.5) * step_mm)
+            b = np.minimum(hi[ray], anchor[ray] + (k + 0.5) * step_mm)
+            points = o[ray] + (0.5 * (a + b))[:, None] * d[ray]
             samples = scipy.ndimage.map_coordinates(values, points[:, ::-1].T, order=1, mode="nearest")
             total[hit[rays]] += np.bincount(ray - start, weights=samples * (b - a), minlength=len(rays))
             start = stop
