@@ -3,7 +3,7 @@
 The stages, each a module that knows only those below it: `pose` ->
 `fluoroscope` -> `mesh`, `volume` -> `model` -> `render` (GL context, renderers, CPU reference), `contour` ->
 `features`, `preparation`, `similarity` -> `targets` -> `objectives` -> `optimize` -> `registration`
--> `track`, `study`, `batch` -> `evaluate` (scoring their outputs against known poses) -> `cli`; every
+-> `scene_registration` -> `track`, `study`, `batch` -> `evaluate` (scoring their outputs against known poses) -> `cli`; every
 file format in `drrreg.io`.
 
 >>> import drrreg
@@ -14,7 +14,8 @@ file format in `drrreg.io`.
 `drrreg.registration.register`).
 """
 
-from .registration import RegistrationResult, RegistrationSettings, register, register_scene
+from .registration import RegistrationResult, RegistrationSettings, register
+from .scene_registration import register_scene
 
 __all__ = ["register", "register_scene", "RegistrationSettings", "RegistrationResult"]
 __version__ = "0.1.0"

@@ -50,7 +50,7 @@ from .errors import InputError
 from .io.files import lock_folder, write_json
 from .io.manifest import Job, read_manifest
 from .io.scene import load_scene
-from .registration import register_scene
+from .scene_registration import register_scene
 from .track import FLAGS, load_sequence, track
 
 __all__ = ["run_jobs", "run_job", "run_batch"]

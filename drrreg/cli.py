@@ -32,7 +32,7 @@ from .model import BoneModel
 from .overlay import residual_image, write_overlay
 from .phantoms import phantom_path
 from .pose import geodesic_angle_deg, transform_points, world_from_mesh
-from .registration import register_bones, targets_from_scene
+from .scene_registration import register_bones, targets_from_scene
 from .render import PLATFORMS, DRRRenderer, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
 from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases

@@ -306,13 +306,13 @@ class _Valley:
 
 
 def test_the_optimum_is_polished_along_a_flat_valley():
-    from drrreg.registration import _covariance
+    from drrreg.registration.polish import covariance_and_polish
 
     problem = _Valley(np.zeros(6))
     # Stopped where a derivative-free search leaves such valleys: 1 along the flat direction, a little across it.
     x = 1.0 * problem.flat + 0.02 * np.linalg.qr(np.random.default_rng(1).standard_normal((6, 6)))[0][:, 2]
     values = []
-    covariance, polished = _covariance(problem, x, problem(x), np.full(6, -10.0), np.full(6, 10.0), values)
+    covariance, polished = covariance_and_polish(problem, x, problem(x), np.full(6, -10.0), np.full(6, 10.0), values)
     assert np.linalg.norm(polished) < 0.25 < np.linalg.norm(x)
     assert problem(polished) < problem(x) and len(values) <= 73 + 2 + 10
     # the covariance's flattest direction is the valley's

@@ -106,7 +106,8 @@ def test_register_a_volume_bone_with_the_other_in_the_drr(case, tmp_path):
 
 @pytest.mark.slow
 def test_a_following_roi_moves_with_the_bone_and_registers(case, tmp_path):
-    from drrreg.registration import Problem, register_bones, targets_from_scene
+    from drrreg.registration import Problem
+    from drrreg.scene_registration import register_bones, targets_from_scene
     from drrreg.render import Renderer
 
     folder, _, _, truth, _, start, pivot = case
@@ -133,7 +134,8 @@ def test_a_following_roi_moves_with_the_bone_and_registers(case, tmp_path):
 
 @pytest.mark.slow
 def test_uncertainty_comes_with_a_line_search_that_never_raises_the_objective(case):
-    from drrreg.registration import RegistrationSettings, register, targets_from_scene
+    from drrreg.registration import RegistrationSettings, register
+    from drrreg.scene_registration import targets_from_scene
     from drrreg.render import Renderer
 
     folder, _, _, truth, other, start, pivot = case
