@@ -7,11 +7,14 @@ what was given, so the caller's message says what to fix.
 
 from __future__ import annotations
 
+import difflib
+
 import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIZE_PX", "all_finite", "check_image_size", "finite", "positive",
+__all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIZE_PX", "all_finite", "check_image_size", "check_keys", "finite",
+           "positive",
            "finite_pair", "finite_vector", "positive_pair", "image_size_px", "downsampling_factor", "unit_vector"]
 
 #: Largest image side, px, a fluoroscope or image may have (far beyond any detector).
@@ -40,6 +43,35 @@ def check_image_size(width: int, height: int, where) -> None:
         raise InputError(f"{where}: the image is {width}x{height} px ({width * height} pixels), more than drrreg "
                          f"reads (at most {MAX_IMAGE_PIXELS} pixels, e.g. 8192x8192, and {MAX_IMAGE_SIZE_PX} px a "
                          "side); downsample or crop it first")
+
+
+def check_keys(spec, known, where: str, error: type = InputError) -> dict:
+    """Refuse an object with keys outside `known`, suggesting the closest known key for each.
+
+    A misspelt key of a file (``principle_point_px``) would otherwise be
+    ignored and its default used in silence.  `where` (the file and the key
+    path) starts the message; `error` is the exception raised (an
+    `InputError` type).  Returns `spec`.
+
+    Examples
+    --------
+    >>> check_keys({"rotation": 5}, {"rotation_deg", "translation_mm"}, "s.json: search")
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: s.json: search: unknown key(s) ['rotation'] (did you mean 'rotation_deg'?); known: \
+rotation_deg, translation_mm
+    """
+    known = sorted(known)
+    if not isinstance(spec, dict):
+        raise error(f"{where}: must be an object with keys among {', '.join(known)}")
+    unknown = sorted(set(spec) - set(known), key=str)
+    if unknown:
+        hints = {k: difflib.get_close_matches(str(k), known, 1) for k in unknown}
+        hints = {k: h[0] for k, h in hints.items() if h}
+        said = "" if not hints else (f" (did you mean {next(iter(hints.values()))!r}?)" if len(unknown) == 1 else
+                                     f" (did you mean {', '.join(f'{h!r} for {k!r}' for k, h in hints.items())}?)")
+        raise error(f"{where}: unknown key(s) {unknown}{said}; known: {', '.join(known)}")
+    return spec
 
 
 def all_finite(value) -> bool:

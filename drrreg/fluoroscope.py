@@ -42,7 +42,7 @@ from functools import cached_property
 import numpy as np
 import scipy.linalg
 
-from .checks import downsampling_factor, finite_pair, positive_pair
+from .checks import check_keys, downsampling_factor, finite_pair, positive_pair
 from .errors import GeometryError, InputError
 from .pose import check_rigid, invert_rigid, rigid, transform_points
 
@@ -582,6 +582,15 @@ def _check_numbers(d: dict, where: str) -> None:
             raise ValueError(f"{where}.{key}: must be finite (no NaN, infinity or number beyond float range)")
 
 
+#: Keys of each form of `fluoroscope_from_dict`.
+_DICT_KEYS = {
+    "perspective": {"projection", "source_to_image_mm", "pixel_spacing_mm", "image_size_px", "principal_point_px",
+                    "world_from_source", "skew_px"},
+    "projection_matrix": {"projection_matrix", "image_size_px", "pixel_spacing_mm"},
+    "orthographic": {"projection", "pixel_spacing_mm", "image_size_px", "world_from_detector", "principal_point_px"},
+}
+
+
 def fluoroscope_from_dict(d: dict, where: str = "fluoroscope") -> Fluoroscope:
     """Build a fluoroscope from its scene-file dictionary.
 
@@ -595,18 +604,21 @@ def fluoroscope_from_dict(d: dict, where: str = "fluoroscope") -> Fluoroscope:
 
     The pose (``world_from_source``, ``world_from_detector``) is required: a
     file that leaves it out would otherwise put the source at the world
-    origin unnoticed.  Errors name `where` and the offending key.
+    origin unnoticed.  Unknown keys are refused (a misspelt optional key would
+    leave its default in silence).  Errors name `where` and the offending key.
     """
     if not isinstance(d, dict):
         raise ValueError(f"{where}: must be an object, got {type(d).__name__}")
     _check_numbers(d, where)
+    kind = "projection_matrix" if "projection_matrix" in d else d.get("projection", "perspective")
+    if isinstance(kind, str) and kind in _DICT_KEYS:
+        check_keys(d, _DICT_KEYS[kind], where)
     try:
-        if "projection_matrix" in d:
+        if kind == "projection_matrix":
             spacing = d.get("pixel_spacing_mm", 1.0)
             spacing = spacing[0] if isinstance(spacing, (list, tuple)) else spacing
             return PerspectiveFluoroscope.from_projection_matrix(
                 _get(d, "projection_matrix", where), _get(d, "image_size_px", where), spacing)
-        kind = d.get("projection", "perspective")
         if kind == "perspective":
             return PerspectiveFluoroscope(
                 _get(d, "source_to_image_mm", where), _get(d, "pixel_spacing_mm", where),

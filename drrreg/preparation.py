@@ -34,11 +34,13 @@ Examples
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
+from .checks import check_keys
 from .errors import InputError
 
 __all__ = ["POLARITIES", "Preparation", "prepare_image"]
@@ -77,12 +79,7 @@ class Preparation:
     @classmethod
     def from_dict(cls, d, where: str = "preparation") -> "Preparation":
         """From a scene file's ``"preparation"`` object; unknown keys are refused."""
-        if not isinstance(d, dict):
-            raise InputError(f"{where} must be an object with keys polarity, log, flatten_px, normalise")
-        known = {"polarity", "log", "flatten_px", "normalise"}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise InputError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
+        check_keys(d, {f.name for f in dataclasses.fields(cls)}, where)
         for key in ("log", "normalise"):
             if key in d and not isinstance(d[key], bool):
                 raise InputError(f"{where}.{key} must be true or false, got {d[key]!r}")

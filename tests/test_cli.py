@@ -234,8 +234,8 @@ def test_a_mesh_in_metres_read_as_mm_is_flagged_failed_naming_units(demo_scene, 
     ({"optimizer": {"seed": -1}}, "seed must be a whole number"),
     ({"optimizer": {"restarts": -1}}, "restarts must be a whole number"),
     ({"objective": {"iou": -1}}, "weight of 'iou' must be a finite number of at least 0"),
-    ({"serach": {"rotation_deg": 5}}, "'serach' (did you mean 'search'?)"),
-    ({"optimiser": {"seed": 1}}, "'optimiser' (did you mean 'optimizer'?)"),
+    ({"serach": {"rotation_deg": 5}}, "['serach'] (did you mean 'search'?)"),
+    ({"optimiser": {"seed": 1}}, "['optimiser'] (did you mean 'optimizer'?)"),
 ])
 def test_bad_settings_are_refused_before_any_work(demo_scene, tmp_path, capsys, change, fragment):
     """Values that used to crash with a traceback or be ignored in silence: exit 2, naming file and key."""

@@ -22,8 +22,9 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
                                              #   the views of a single-plane, biplane or N-view rig
       ],
       "initial_pose": {"world_from_mesh": 4x4}
-         # or {"rotation_deg": [a, b, g], "translation_mm": [x, y, z],
-         #     "convention": "thesis", "pivot": "centroid" | [x, y, z]}
+         # or {"rotation_deg": [a, b, g], "translation_mm": [x, y, z], "convention": "thesis",
+         #     "pivot": "centroid" | "origin" | [x, y, z]}: drrreg.pose.world_from_mesh, rotating
+         #     about the pivot (mesh frame, mm; default: search.pivot, itself the centroid by default)
       "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration: the
          # fields of drrreg.registration.RegistrationSettings, e.g. "optimizer": {"restarts": 2,
          # "restart_threshold": "agree"} searches again until two searches agree on the pose
@@ -31,7 +32,9 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
       "notes": [...], "autoscoper": {...}      # optional, ignored (what `drrreg import-autoscoper` records)
     }
 
-Unknown top-level keys are refused (a misspelt section would otherwise be ignored).
+Unknown keys are refused at every level, naming the closest known key
+(`drrreg.checks.check_keys`): a misspelt key would otherwise leave its
+default in silence.
 
 Several bones, or a CT volume as a bone, replace ``mesh`` and
 ``initial_pose`` by a ``bones`` list::
@@ -63,7 +66,7 @@ Every error is a `SceneError` naming the file and the key to fix.
 
 from __future__ import annotations
 
-import difflib
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -71,7 +74,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import all_finite
+from ..checks import all_finite, check_keys
 from ..errors import InputError
 from ..fluoroscope import fluoroscope_from_dict
 from ..mesh import load_mesh
@@ -224,10 +227,32 @@ def _pivot(spec, model: BoneModel, where: str) -> np.ndarray:
     return arr
 
 
-def parse_initial_pose(spec, pivot, where: str) -> np.ndarray:
-    """``world_from_mesh`` of an ``initial_pose`` object (a 4x4, or 6-DOF about `pivot`)."""
-    if not isinstance(spec, dict):
-        raise SceneError(f"{where}: must be an object with 'world_from_mesh' or 'rotation_deg' + 'translation_mm'")
+#: Keys of an ``initial_pose`` given as 6-DOF parameters (the other form is ``world_from_mesh`` alone).
+POSE_PARAMETER_KEYS = ("rotation_deg", "translation_mm", "convention", "pivot")
+
+
+def parse_initial_pose(spec, pivot, where: str, model: BoneModel) -> np.ndarray:
+    """``world_from_mesh`` of an ``initial_pose`` object (a 4x4, or 6-DOF about a pivot).
+
+    Parameters
+    ----------
+    spec : dict
+        ``{"world_from_mesh": 4x4}`` or ``{"rotation_deg", "translation_mm",
+        "convention", "pivot"}`` (`drrreg.pose.world_from_mesh`).
+    pivot : (3,) array_like
+        Mesh-frame point (mm) the rotation is about where `spec` names no ``"pivot"``.
+    where : str
+        The file and key, for errors.
+    model : BoneModel
+        The bone, whose centroid ``"pivot": "centroid"`` names.
+    """
+    check_keys(spec, {"world_from_mesh", *POSE_PARAMETER_KEYS}, where, SceneError)
+    parameters = [k for k in POSE_PARAMETER_KEYS if k in spec]
+    if "world_from_mesh" in spec and parameters:
+        raise SceneError(f"{where}: give 'world_from_mesh' (4x4) or 6-DOF parameters {parameters}, not both: "
+                         "one would be ignored")
+    if "pivot" in spec:
+        pivot = _pivot(spec["pivot"], model, f"{where}.pivot")
     try:
         if "world_from_mesh" in spec:
             return check_rigid(spec["world_from_mesh"], "world_from_mesh")
@@ -267,16 +292,13 @@ def parse_views(specs, base: Path, where: str, extra_keys=()) -> dict[str, View]
             raise SceneError(f"{at}.name: must be a non-empty string, got {name!r}")
         if name in views:
             raise SceneError(f"{at}: duplicate view name {name!r}")
+        check_keys(spec, VIEW_KEYS | set(extra_keys), at, SceneError)
         if "fluoroscope" not in spec:
             raise SceneError(f"{at}: missing key 'fluoroscope'")
         try:
             fluoro = _fluoroscope(spec["fluoroscope"], base, f"{at}.fluoroscope")
         except ValueError as exc:
             raise SceneError(f"{at}.{exc}" if not str(exc).startswith(at) else str(exc)) from None
-        known = VIEW_KEYS | set(extra_keys)
-        unknown = sorted(set(spec) - known)
-        if unknown:
-            raise SceneError(f"{at}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
         paths = {key: resolve_path(base, spec[key], f"{at}.{key}") for key in TARGET_KEYS + ("exclude",)
                  if spec.get(key) is not None}
         if sum(key in paths for key in TARGET_KEYS) > 1:
@@ -300,9 +322,7 @@ VIEW_KEYS = {"name", "fluoroscope", "roi", "exclude", "preparation", *TARGET_KEY
 
 
 def _roi_spec(spec: dict, where: str) -> RoiSpec:
-    unknown = sorted(set(spec) - {"margin_px", "margin_mm", "follow"})
-    if unknown:
-        raise SceneError(f"{where}: unknown key(s) {unknown}; known: margin_px, margin_mm, follow")
+    check_keys(spec, {"margin_px", "margin_mm", "follow"}, where, SceneError)
     if ("margin_px" in spec) == ("margin_mm" in spec):
         raise SceneError(f"{where}: give one of 'margin_px' or 'margin_mm' (the dilation of the bone's projection)")
     key = "margin_px" if "margin_px" in spec else "margin_mm"
@@ -334,6 +354,7 @@ def load_scene(path, mesh_scale=None) -> Scene:
     doc = _read_document(path)
     base = path.parent
     where = str(path)
+    check_keys(doc, SCENE_KEYS | SETTINGS_SECTIONS, where, SceneError)
     views = parse_views(doc.get("views"), base, where)
     search = doc.get("search") or {}
     pivot = search.get("pivot") if isinstance(search, dict) else None
@@ -359,12 +380,6 @@ def load_scene(path, mesh_scale=None) -> Scene:
     if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
         raise SceneError(f"{where}: passes must be a whole number of at least 1, got {passes!r}")
     settings = {k: v for k, v in doc.items() if k not in SCENE_KEYS}
-    unknown = sorted(set(settings) - SETTINGS_SECTIONS)
-    if unknown:
-        hints = {k: difflib.get_close_matches(k, SCENE_KEYS | SETTINGS_SECTIONS, 1) for k in unknown}
-        said = ", ".join(f"{k!r}" + (f" (did you mean {h[0]!r}?)" if h else "") for k, h in hints.items())
-        raise SceneError(f"{where}: unknown top-level key(s) {said}; known: "
-                         f"{', '.join(sorted(SCENE_KEYS | SETTINGS_SECTIONS))}")
     registration_options(settings, where)  # the sections' keys and forms, before any work
     return Scene(path, bones, views, settings, passes)
 
@@ -381,9 +396,7 @@ def parse_bone(spec, base: Path, where: str, pivot_spec=None, mesh_scale=None, i
     """One entry of a scene's (or sequence's) ``bones`` list (`where` names it in errors)."""
     if not isinstance(spec, dict):
         raise SceneError(f"{where}: must be an object with 'mesh' and/or 'volume' and 'initial_pose'")
-    unknown = sorted(set(spec) - BONE_KEYS)
-    if unknown:
-        raise SceneError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(BONE_KEYS))}")
+    check_keys(spec, BONE_KEYS, where, SceneError)
     name = str(spec.get("name", "bone" if index == 0 else f"bone{index}"))
     mesh = mesh_path = volume = None
     if spec.get("mesh") is not None:
@@ -405,6 +418,8 @@ def parse_bone(spec, base: Path, where: str, pivot_spec=None, mesh_scale=None, i
     if mesh is None and volume is None:
         raise SceneError(f"{where}: give the bone a 'mesh' or a 'volume' (or both)")
     shell = spec.get("shell")
+    if isinstance(shell, dict):
+        check_keys(shell, {f.name for f in dataclasses.fields(CorticalShell)}, f"{where}: shell", SceneError)
     try:
         shell = CorticalShell() if shell is True else (
             CorticalShell(**shell) if isinstance(shell, dict) else None if shell in (None, False) else shell)
@@ -419,7 +434,7 @@ def parse_bone(spec, base: Path, where: str, pivot_spec=None, mesh_scale=None, i
     pivot = _pivot(pivot_spec, model, f"{where}: search.pivot")
     if "initial_pose" not in spec:
         raise SceneError(f"{where}: missing key 'initial_pose'")
-    initial = parse_initial_pose(spec["initial_pose"], pivot, f"{where}: initial_pose")
+    initial = parse_initial_pose(spec["initial_pose"], pivot, f"{where}: initial_pose", model)
     return SceneBone(name, model, initial, pivot, register, mesh_path)
 
 
@@ -550,9 +565,7 @@ def registration_options(settings: dict, where: str = "scene") -> dict:
                                  "give at least one positive weight, e.g. {\"distance\": 1}")
             kwargs["objective"] = spec
             continue
-        unknown = sorted(set(spec) - set(keys))
-        if unknown:
-            raise SceneError(f"{where}: {section}: unknown key(s) {unknown}; known: {', '.join(keys)}")
+        check_keys(spec, keys, f"{where}: {section}", SceneError)
         kwargs.update({keys[k]: v for k, v in spec.items() if keys[k] is not None})
     search = settings.get("search") or {}
     for key, unit in (("rotation_deg", "deg"), ("translation_mm", "mm")):

@@ -5,8 +5,8 @@ A sequence file (JSON)::
     {
       "bones": [                                  # one entry per bone: its own mesh and pose
         {"name": "humerus", "mesh": "humerus.stl", "mesh_scale": 1.0,
-         "initial_pose": {"world_from_mesh": 4x4}}      # of the first frame; or rotation_deg +
-      ],                                                # translation_mm (+ convention), about the centroid
+         "initial_pose": {"world_from_mesh": 4x4}}      # of the first frame; or rotation_deg + translation_mm
+      ],                                                # (+ convention, pivot: the centroid by default)
       "views": [
         {"name": "A", "fluoroscope": {...},       # as in scene files (drrreg.io.scene)
          "frames": "A/mask_*.png",                # glob (sorted; frame number = last number in the
@@ -24,7 +24,8 @@ A sequence file (JSON)::
       "truth": {...}                              # optional: synthetic sequences' true poses (drrreg.evaluate.read_truth)
     }
 
-Paths are relative to the sequence file.  A frame number missing from one
+Paths are relative to the sequence file; unknown keys are refused at every
+level, naming the closest known key.  A frame number missing from one
 view's files, or a file that cannot be read, makes a ``missing_frame`` row
 of the track.  `read_sequence` checks the file's
 keys and values, loads the meshes and lists the frame files (read while
@@ -43,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import check_keys
 from .files import read_text
 from .images import TARGET_KINDS
 from .scene import SceneError, parse_bone, parse_views, registration_options, resolve_path, search_half_width
@@ -165,18 +167,10 @@ def _frame_files(spec, base: Path, where: str) -> dict[int, Path]:
     raise SceneError(f"{where}: give a glob pattern such as 'A/mask_*.png' or a list of file paths")
 
 
-def _check_keys(spec, known: set, where: str) -> None:
-    if not isinstance(spec, dict):
-        raise SceneError(f"{where}: must be an object")
-    unknown = sorted(set(spec) - known)
-    if unknown:
-        raise SceneError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
-
-
 def _bone(spec, index: int, base: Path, where: str):
     """A "bones" entry (`drrreg.io.scene.parse_bone`: mesh and / or volume, shell, the first frame's pose)."""
     at = f"{where}: bones[{index}]"
-    _check_keys(spec, _BONE_KEYS, at)
+    check_keys(spec, _BONE_KEYS, at, SceneError)
     name = spec.get("name", f"bone{index}")
     if not isinstance(name, str) or not name or "," in name:
         raise SceneError(f"{at}.name: must be a non-empty string without commas")
@@ -197,7 +191,7 @@ def read_sequence(path) -> SequenceFile:
     path = Path(path).expanduser().resolve()
     doc = _read_json(path)
     base, where = path.parent, str(path)
-    _check_keys(doc, _SEQUENCE_KEYS, where)
+    check_keys(doc, _SEQUENCE_KEYS, where, SceneError)
     specs = doc.get("bones")
     if not isinstance(specs, list) or not specs:
         raise SceneError(f"{where}: 'bones' must be a non-empty list of {{'name', 'mesh', 'initial_pose'}} objects")
@@ -209,7 +203,7 @@ def read_sequence(path) -> SequenceFile:
     if not isinstance(view_specs, list) or not view_specs:
         raise SceneError(f"{where}: 'views' must be a non-empty list of views")
     for i, spec in enumerate(view_specs):
-        _check_keys(spec, _VIEW_KEYS, f"{where}: views[{i}]")
+        check_keys(spec, _VIEW_KEYS, f"{where}: views[{i}]", SceneError)
         if "frames" not in spec:
             raise SceneError(f"{where}: views[{i}]: missing key 'frames' (glob pattern or list of frame files)")
     views = parse_views(view_specs, base, where, extra_keys=("frames",))
@@ -233,7 +227,7 @@ def read_sequence(path) -> SequenceFile:
     if polarity not in ("dark", "bright"):
         raise SceneError(f"{where}: polarity must be 'dark' or 'bright', got {polarity!r}")
     tracking = {} if doc.get("tracking") is None else doc["tracking"]
-    _check_keys(tracking, set(TRACKING_KEYS), f"{where}: tracking")
+    check_keys(tracking, TRACKING_KEYS, f"{where}: tracking", SceneError)
     for key, unit in (("rotation_deg", "deg"), ("translation_mm", "mm")):
         if key in tracking:
             search_half_width(tracking[key], f"{where}: tracking.{key}", unit, "each frame's predicted pose",

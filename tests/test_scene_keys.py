@@ -1,0 +1,165 @@
+"""Scene and sequence files: every key checked, at every level, and the keys that read files or images.
+
+A misspelt key (``principle_point_px``) is refused with the closest known key
+instead of leaving its default in silence; ``initial_pose.pivot`` is the
+centre of the initial pose's rotation, and an initial pose given twice is
+refused.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from drrreg.fluoroscope import biplane
+from drrreg.io.scene import SceneError, load_scene, scene_dict
+from drrreg.io.sequence import read_sequence
+from drrreg.pose import transform_points, world_from_mesh
+
+CENTRE_MM = np.array([20.0, 0.0, 0.0])  # the ball's centroid: away from the mesh origin, so pivots differ
+
+
+@pytest.fixture
+def folder(tmp_path):
+    trimesh.creation.icosphere(2, radius=30.0).apply_translation(CENTRE_MM).export(tmp_path / "ball.stl")
+    for name in ("a_mask.png", "b.png", "A_0.png"):
+        (tmp_path / name).write_bytes(b"")  # never read: loading checks that the files exist
+    return tmp_path
+
+
+def scene_doc():
+    views = biplane(1000, 700, 2.0, (64, 64))
+    doc = scene_dict("ball.stl", views, world_from_mesh([5, -10, 20], [1, 2, 3]),
+                     {"A": {"mask": "a_mask.png"}, "B": {"image": "b.png", "preparation": {"log": True}}},
+                     optimizer={"max_evals": 100})
+    return doc
+
+
+def sequence_doc():
+    views = biplane(1000, 700, 2.0, (64, 64))
+    return {"bones": [{"name": "ball", "mesh": "ball.stl", "initial_pose": {"world_from_mesh": np.eye(4).tolist()}}],
+            "views": [{"name": n, "fluoroscope": f.to_dict(), "frames": "A_*.png"} for n, f in views.items()],
+            "tracking": {"rotation_deg": 5}}
+
+
+def write(folder, doc, name="scene.json"):
+    path = folder / name
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def load_error(load, path) -> str:
+    with pytest.raises(SceneError) as info:
+        load(path)
+    return str(info.value)
+
+
+def _put(doc, keys, value):
+    node = doc
+    for key in keys[:-1]:
+        node = node[key]
+    node[keys[-1]] = value
+
+
+def _as_bones(doc):
+    doc["bones"] = [{"name": "ball", "mesh": doc.pop("mesh"), "initial_pose": doc.pop("initial_pose")}]
+
+
+@pytest.mark.parametrize("keys, value, where, wrong, right", [
+    (("views", 0, "fluoroscope", "principle_point_px"), [31.5, 31.5], "views[0].fluoroscope", "principle_point_px",
+     "principal_point_px"),
+    (("views", 1, "fluoroscope", "source_to_imag_mm"), 1000, "views[1].fluoroscope", "source_to_imag_mm",
+     "source_to_image_mm"),
+    (("views", 0, "exlude"), "a_mask.png", "views[0]", "exlude", "exclude"),
+    (("views", 0, "roi"), {"margn_px": 5}, "views[0].roi", "margn_px", "margin_px"),
+    (("views", 1, "preparation", "flaten_px"), 20, "views[1].preparation", "flaten_px", "flatten_px"),
+    (("initial_pose", "world_from_mehs"), np.eye(4).tolist(), "initial_pose", "world_from_mehs", "world_from_mesh"),
+    (("optimizer", "restart"), 2, "optimizer", "restart", "restarts"),
+    (("serach",), {"rotation_deg": 5}, "", "serach", "search"),
+])
+def test_a_misspelt_scene_key_is_refused_with_the_closest_known_one(folder, keys, value, where, wrong, right):
+    doc = scene_doc()
+    _put(doc, keys, value)
+    path = write(folder, doc)
+    message = load_error(load_scene, path)
+    assert f"{path}{': ' + where if where else ''}: unknown key(s) [{wrong!r}] (did you mean {right!r}?); known: " \
+        in message, message
+
+
+@pytest.mark.parametrize("keys, value, where, wrong, right", [
+    (("bones", 0, "registr"), False, "bones[0]", "registr", "register"),
+    (("bones", 0, "shell"), {"thicknes_mm": 2}, "bones[0]: shell", "thicknes_mm", "thickness_mm"),
+    (("bones", 0, "initial_pose", "rotation"), [1, 2, 3], "bones[0]: initial_pose", "rotation", "rotation_deg"),
+])
+def test_a_misspelt_bone_key_is_refused_with_the_closest_known_one(folder, keys, value, where, wrong, right):
+    doc = scene_doc()
+    _as_bones(doc)
+    _put(doc, keys, value)
+    path = write(folder, doc)
+    assert f"{path}: {where}: unknown key(s) [{wrong!r}] (did you mean {right!r}?)" in load_error(load_scene, path)
+
+
+@pytest.mark.parametrize("keys, value, where, right", [
+    (("views", 0, "fluoroscope", "principle_point_px"), [31.5, 31.5], "views[0].fluoroscope", "principal_point_px"),
+    (("views", 1, "frame"), "A_*.png", "views[1]", "frames"),
+    (("bones", 0, "mesh_scal"), 1.0, "bones[0]", "mesh_scale"),
+    (("tracking", "rotation"), 5, "tracking", "rotation_deg"),
+    (("trakcing",), {}, "", "tracking"),
+])
+def test_a_misspelt_sequence_key_is_refused_with_the_closest_known_one(folder, keys, value, where, right):
+    doc = sequence_doc()
+    _put(doc, keys, value)
+    path = write(folder, doc, "sequence.json")
+    message = load_error(read_sequence, path)
+    assert f"{path}{': ' + where if where else ''}: unknown key(s) [{keys[-1]!r}] (did you mean {right!r}?)" \
+        in message, message
+
+
+def test_the_keys_as_written_load(folder):
+    """The documents above load unchanged: the refusals come from the misspelt keys."""
+    assert set(load_scene(write(folder, scene_doc())).views) == {"A", "B"}
+    assert read_sequence(write(folder, sequence_doc(), "sequence.json")).frames == [0]
+
+
+@pytest.mark.parametrize("pivot, pivot_mm", [([10.0, 5.0, -3.0], [10.0, 5.0, -3.0]), ("centroid", CENTRE_MM),
+                                             ("origin", [0.0, 0.0, 0.0])])
+def test_the_initial_pose_rotates_about_its_pivot(folder, pivot, pivot_mm):
+    doc = scene_doc()
+    rotation_deg, translation_mm = [10.0, -20.0, 90.0], [1.0, 2.0, 3.0]
+    doc["initial_pose"] = {"rotation_deg": rotation_deg, "translation_mm": translation_mm, "pivot": pivot}
+    doc["search"] = {"pivot": [0.0, 40.0, 0.0]}  # the search's pivot, not the pose's
+    scene = load_scene(write(folder, doc))
+    expected = world_from_mesh(rotation_deg, translation_mm, "thesis", pivot_mm)
+    np.testing.assert_allclose(scene.initial_world_from_mesh, expected, atol=1e-4)
+    # the pivot only moves by the translation
+    np.testing.assert_allclose(transform_points(scene.initial_world_from_mesh, pivot_mm),
+                               np.asarray(pivot_mm) + translation_mm, atol=1e-4)
+    np.testing.assert_allclose(scene.pivot_mm, [0.0, 40.0, 0.0])
+
+
+def test_without_a_pivot_the_initial_pose_rotates_about_the_search_pivot(folder):
+    doc = scene_doc()
+    doc["initial_pose"] = {"rotation_deg": [0, 0, 90], "translation_mm": [0, 0, 0]}
+    doc["search"] = {"pivot": "origin"}
+    np.testing.assert_allclose(load_scene(write(folder, doc)).initial_world_from_mesh,
+                               world_from_mesh([0, 0, 90], [0, 0, 0], "thesis", [0, 0, 0]), atol=1e-12)
+
+
+@pytest.mark.parametrize("extra", [{"rotation_deg": [0, 0, 5]}, {"translation_mm": [1, 0, 0]}, {"pivot": "origin"},
+                                   {"convention": "xyz"}])
+def test_an_initial_pose_given_as_a_matrix_and_as_parameters_is_refused(folder, extra):
+    doc = scene_doc()
+    doc["initial_pose"].update(extra)
+    path = write(folder, doc)
+    message = load_error(load_scene, path)
+    assert f"{path}: initial_pose: give 'world_from_mesh' (4x4) or 6-DOF parameters {list(extra)}, not both" \
+        in message, message
+
+
+def test_a_bad_pivot_names_its_key(folder):
+    doc = scene_doc()
+    doc["initial_pose"] = {"rotation_deg": [0, 0, 5], "translation_mm": [0, 0, 0], "pivot": [1, 2]}
+    path = write(folder, doc)
+    assert f"{path}: initial_pose.pivot: pivot must be 'centroid', 'origin' or three numbers" \
+        in load_error(load_scene, path)
