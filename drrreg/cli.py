@@ -8,6 +8,7 @@ in one line ``drrreg: error: ...`` on stderr and exit status 2 (set
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -23,7 +24,7 @@ from .features import outline_contours
 from .fluoroscope import biplane
 from .io import cameras
 from .io.autoscoper import autoscoper_scene, read_tra, write_tra
-from .io.files import check_writable, write_atomic, write_folder, write_json
+from .io.files import check_name, check_outputs, check_writable, write_atomic, write_folder, write_json
 from .io.images import check_mask_path, read_image, read_mask, write_mask, write_outline_csv
 from .io.scene import load_scene
 from .io.volumes import read_volume
@@ -113,7 +114,7 @@ def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path)
                 image = image.astype(np.float32)
             if label != "silhouette" and not np.any(image):
                 logger.warning("view %r shows nothing of the bones (outside the field of view?)", name)
-            images[f"{name}_{label}"] = (name, label, image)
+            images[_render_stem(name, label)] = (name, label, image)
     out.mkdir(parents=True, exist_ok=True)
     check_writable(out / "renders.json")
     written = {}
@@ -125,6 +126,11 @@ def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path)
                          "png_scale": _write_png(out / f"{stem}.png", image, label)}
     write_json(out / "renders.json", written)
     return written
+
+
+def _render_stem(view: str, kind: str) -> str:
+    """The name of a view's render of a kind, without its .png / .npy suffix."""
+    return f"{view}_{kind}"
 
 
 def _whole(least: int):
@@ -200,8 +206,28 @@ def _render_poses(args, scene) -> int:
     return 0
 
 
+def _scene_inputs(scene) -> list:
+    """The files a scene reads: its own, its views' targets, ROIs and exclusions, its bones' meshes."""
+    targets = [p for v in scene.views.values() for p in (v.image, v.mask, v.contour, v.roi, v.exclude)
+               if isinstance(p, Path)]  # a roi may be a margin instead
+    return [scene.path, *targets, *(b.mesh_path for b in scene.bones)]
+
+
+def _check_names(path, views, bones=()) -> None:
+    """Refuse view and bone names of a scene or sequence file that cannot be part of output file names."""
+    for key, names in (("views", views), ("bones", bones)):
+        for name in names:
+            check_name(name, f"{path}: {key}[{json.dumps(name)}]")
+
+
 def cmd_render(args) -> int:
     scene = load_scene(args.scene, _scale(args.mesh_scale))
+    _check_names(scene.path, scene.views, [b.name for b in scene.bones])
+    out = Path(args.out)
+    written = [] if args.poses is not None else [out / "renders.json", *(  # --poses: a new folder
+        out / f"{_render_stem(view, kind)}{ext}" for view in scene.views for kind in args.kind
+        for ext in (".png", ".npy"))]
+    check_outputs({"--out": written}, [*_scene_inputs(scene), args.poses], {"--out": out})
     if args.poses is not None:
         return _render_poses(args, scene)
     with _renderer(args.platform) as renderer:
@@ -251,8 +277,16 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
     return results
 
 
+def _overlay_paths(scene, out: Path) -> dict:
+    """(bone, view) -> the overlay picture of each registered bone in each view, in the folder `out`."""
+    bones = [b.name for b in scene.bones if b.register]
+    return {(bone, view): out / f"{view if len(bones) == 1 else f'{view}_{bone}'}_overlay.png"
+            for bone in bones for view in scene.views}
+
+
 def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
     drr = DRRRenderer(renderer)
+    paths = _overlay_paths(scene, out)
     poses = {b.name: results[b.name].world_from_mesh if b.name in results else b.initial_world_from_mesh
              for b in scene.bones}
     for bone in (b for b in scene.bones if b.name in results):
@@ -269,10 +303,9 @@ def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
                 rendered = drr.render([view.fluoroscope], [b.model for b in scene.bones],
                                       [poses[b.name] for b in scene.bones])[0]
                 residual = residual_image(target.image, rendered, target.roi)
-            stem = name if len(results) == 1 else f"{name}_{bone.name}"
             quality = result.quality or {}
             # over a radiograph alone (no target outline), the model's outline only: a filled projection hides the bone
-            write_overlay(out / f"{stem}_overlay.png", target.mask, coverage >= 0.5 if target.has_silhouette else None,
+            write_overlay(paths[bone.name, name], target.mask, coverage >= 0.5 if target.has_silhouette else None,
                           image, list(target.contours), outline_contours(coverage),
                           title=f"view {name} ({bone.name}): fit {quality.get('flag', 'not assessed')}",
                           fit=quality.get("views", {}).get(name), residual=residual,
@@ -304,6 +337,11 @@ def _standard_errors_text(result) -> str:
 
 def cmd_register(args) -> int:
     scene = load_scene(args.scene, _scale(args.mesh_scale))
+    overlays = []
+    if args.overlay is not None:
+        _check_names(scene.path, scene.views, [b.name for b in scene.bones if b.register])
+        overlays = list(_overlay_paths(scene, Path(args.overlay)).values())
+    check_outputs({"--out": args.out, "--overlay": overlays}, _scene_inputs(scene), {"--overlay": args.overlay})
     with _renderer(args.platform) as renderer:
         results = _register_and_report(scene, renderer, Path(args.out), args.overlay, args.quiet,
                                        seed=args.seed, global_max_evals=args.max_evals)
@@ -321,6 +359,7 @@ def cmd_register(args) -> int:
 
 def cmd_demo(args) -> int:
     out = Path(args.out)
+    check_outputs({}, (), {"--out": out})  # its inputs are drrreg's own
     mesh_path = phantom_path("humerus")
     mesh = load_mesh(mesh_path)
     pivot = mesh_centroid(mesh)
@@ -363,6 +402,9 @@ def cmd_rig(args) -> int:
     names = args.names or [chr(ord("A") + i) if i < 26 else f"view{i}" for i in range(count)]
     if len(set(names)) < len(names) or not all(names):
         raise UsageError(f"--names must be distinct, non-empty view names, got {' '.join(names)}")
+    for name in names:  # scenes made from the rig name their output files after the views
+        check_name(name, f"--names {name}")
+    check_outputs({"--out": args.out})
     sid, sod = checks.positive(args.sid, "--sid"), checks.positive(args.sod, "--sod")
     if sod >= sid:
         raise UsageError(f"--sod {sod:g} must be less than --sid {sid:g}: the isocentre lies between the source "
@@ -392,6 +434,7 @@ def cmd_rig(args) -> int:
 
 def cmd_calibrate(args) -> int:
     out = Path(args.out)
+    check_outputs({"--out": out}, [args.file])
     sizes = [tuple(s) for s in args.image_size or []]
     unit = cameras.LENGTH_UNITS_MM[args.length_unit]
     if args.format == "dlt":
@@ -418,6 +461,7 @@ def cmd_calibrate(args) -> int:
         reader = cameras.read_vtkcam if args.format == "vtkcam" else cameras.read_autoscoper_camera
         fluoros = [reader(args.file, spacing, unit)]
     names = [f"{out.stem}_{i}{out.suffix}" for i in range(len(fluoros))] if len(fluoros) > 1 else [out.name]
+    check_outputs({"--out": [out.with_name(name) for name in names]}, [args.file])  # one file per camera
     sid_unit = "mm" if args.pixel_spacing else "px"
     for name, fluoro in zip(names, fluoros):
         report = {"source": str(args.file), "format": args.format, "length_unit": args.length_unit,
@@ -436,6 +480,7 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_import_autoscoper(args) -> int:
+    check_outputs({"--out": args.out}, [args.trial, *(spec.partition("=")[2] for spec in args.initial_tra or ())])
     scene = autoscoper_scene(args.trial, args.frame, args.pixel_spacing, cameras.LENGTH_UNITS_MM[args.length_unit])
     poses = {}
     for spec in args.initial_tra or ():
@@ -463,6 +508,7 @@ def cmd_import_autoscoper(args) -> int:
 
 
 def cmd_export_tra(args) -> int:
+    check_outputs({"--out": args.out}, [args.poses])
     rows = read_poses(args.poses)
     bones = sorted({r["bone"] for r in rows})
     if args.bone is None and len(bones) > 1:
@@ -483,13 +529,12 @@ def cmd_export_tra(args) -> int:
 def cmd_segment(args) -> int:
     if (args.roi is None) == (args.roi_box is None):
         raise UsageError("give the region of interest as --roi MASK.png or --roi-box U0 V0 U1 V1")
-    check_writable(args.out)  # every output, before any work
+    # every output, before any work
+    check_outputs({"--out": args.out, "--mask": args.mask, "--overlay": args.overlay}, [args.image, args.roi])
     if args.mask:
         check_mask_path(args.mask)
-    if args.overlay:
-        if Path(args.overlay).suffix.lower() != ".png":
-            raise UsageError(f"--overlay {args.overlay}: the overlay is a PNG picture; give a .png path")
-        check_writable(args.overlay)
+    if args.overlay and Path(args.overlay).suffix.lower() != ".png":
+        raise UsageError(f"--overlay {args.overlay}: the overlay is a PNG picture; give a .png path")
     image = read_image(args.image)
     h, w = image.shape
     roi = read_mask(args.roi) if args.roi is not None else roi_from_box((w, h), args.roi_box)
@@ -507,6 +552,7 @@ def cmd_segment(args) -> int:
 
 
 def cmd_study(args) -> int:
+    check_outputs({}, [args.mesh], {"--out": args.out})
     cases = thesis_cases(args.poses, args.ranges, args.objectives, args.planes, args.projection)
     settings = StudySettings() if args.size is None else StudySettings(image_size_px=args.size)
     result = run_study(args.out, cases, args.runs, args.mesh, settings, args.jobs, args.platform,
@@ -525,6 +571,13 @@ def cmd_track(args) -> int:
         raise UsageError(f"--smooth must be an odd number of frames >= 3, got {args.smooth}")
     sequence = load_sequence(args.sequence)
     out = Path(args.out)
+    smoothed = out.with_name(f"{out.stem}_smoothed{out.suffix}") if args.smooth else None
+    if args.overlay:
+        _check_names(sequence.path, sequence.fluoroscopes)
+    frames = [f for b in sequence.bones for files in b.frames.values() for f in files.values()]
+    # --out is read too: tracking resumes it
+    check_outputs({"--out": out, "--smooth": smoothed}, [sequence.path, *(b.mesh_path for b in sequence.bones),
+                                                         *frames], {"--overlay": args.overlay})
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -556,7 +609,6 @@ def cmd_track(args) -> int:
     if result.advice:
         print(result.advice)
     if args.smooth:
-        smoothed = out.with_name(f"{out.stem}_smoothed{out.suffix}")
         write_poses(smoothed, smooth_poses(result.rows, {b.name: b.pivot_mm for b in sequence.bones}, args.smooth))
         print(f"smoothed over {args.smooth} frames -> {smoothed}")
     if sheet is not None:
@@ -565,6 +617,7 @@ def cmd_track(args) -> int:
 
 
 def cmd_batch(args) -> int:
+    check_outputs({}, [args.manifest], {"--out": args.out})
     summary = run_batch(args.manifest, args.out, args.scheduler, args.jobs, args.platform,
                         progress=None if args.quiet else lambda e: print(f"{e['status']}: {e['path']}",
                                                                        file=sys.stderr))
@@ -575,8 +628,9 @@ def cmd_batch(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    out = check_writable(args.out)
-    figure = check_writable(args.figure or out.with_suffix(".png"))
+    out = Path(args.out)
+    figure = Path(args.figure or out.with_suffix(".png"))
+    check_outputs({"--out": out, "--figure": figure}, [args.results, args.truth, args.scene])
     result = evaluate(args.results, args.truth, args.landmark_mm, args.scene)
     if not result.rows:
         raise UsageError(f"{args.results}: no pose to score ({len(result.missing)} without a pose)")
@@ -609,7 +663,8 @@ def cmd_mesh(args) -> int:
     elif args.threshold <= -1000:
         raise UsageError(f"--threshold {args.threshold:g} HU is at or below air (-1000 HU): give a bone threshold "
                          "such as 200")
-    out = check_writable(args.out)
+    out = Path(args.out)
+    check_outputs({"--out": out}, [args.volume])
     if from_mesh:
         mesh = load_mesh(args.volume)
         before = (len(mesh.faces), facet_deviation_mm(mesh), mesh.volume)

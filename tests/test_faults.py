@@ -25,7 +25,12 @@ Covered here:
 - ``calibrate dlt`` of a poor fit (RMS, principal point outside the image) warns with the figures.
 
 - ``register`` into a folder that is a file: refused before the registration;
-  ``--seed`` / ``--max-evals`` checked under their option names.
+  ``--seed`` / ``--max-evals`` checked under their option names;
+- every subcommand refuses an output that is one of its inputs (the same path, a
+  symbolic or a hard link; the files a scene or sequence names; an input inside
+  an output folder that would be overwritten), a read-only output, a dangling
+  output link, a FIFO output, before any work;
+- view and bone names that would put files outside the output folder (``../../evil``).
 
 Elsewhere: symbolic links, FIFOs, folders, read-only folders, unique temporary
 files and two writers (tests/test_io_files.py); string / negative seeds and
@@ -42,6 +47,7 @@ in a folder in use (tests/test_study.py); a GL context that dies twice
 import json
 import logging
 import os
+import stat
 import struct
 import subprocess
 import sys
@@ -516,3 +522,192 @@ def test_register_overrides_are_checked_under_their_option_names(ball_scene, tmp
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and f"argument {option}: must be a whole number" in err, err
     assert "global_max_evals" not in err and not (tmp_path / "r.json").exists()
+
+
+# --- outputs that are inputs, read-only, dangling links, FIFOs: refused before any work ---------------------------
+@pytest.fixture
+def inputs(tmp_path, ball_scene, ball_sequence):
+    """One input file of each kind a command reads (the checks come first: most need not be valid)."""
+    files = {"scene": write_json(tmp_path / "scene.json", ball_scene),
+             "sequence": write_json(tmp_path / "sequence.json", ball_sequence),
+             "manifest": write_json(tmp_path / "manifest.json", ["scene.json"]),
+             "result": write_json(tmp_path / "result.json", {"scene": "scene.json"}),
+             "mesh": tmp_path / "ball.stl", "mask": tmp_path / "a_mask.png"}
+    for name, text in (("camera", "cam.txt"), ("trial", "trial.cfg"), ("poses", "poses.csv")):
+        files[name] = tmp_path / text
+        files[name].write_text(f"{name}\n")
+    files["image"] = tmp_path / "frame.png"
+    cv2.imwrite(str(files["image"]), np.full((16, 16), 90, np.uint8))
+    return files
+
+
+#: Per subcommand: the input an output is made equal to, and the command line writing `out`.
+SAME_FILE = {
+    "render": ("scene", lambda p, out: ["render", p["scene"], "--out", out]),
+    "register": ("scene", lambda p, out: ["register", p["scene"], "--out", out, "--quiet"]),
+    "calibrate": ("camera", lambda p, out: ["calibrate", "mayacam", p["camera"], "--out", out]),
+    "import-autoscoper": ("trial", lambda p, out: ["import-autoscoper", p["trial"], "--out", out]),
+    "export-tra": ("poses", lambda p, out: ["export-tra", p["poses"], "--out", out]),
+    "segment": ("image", lambda p, out: ["segment", p["image"], "--roi-box", "0", "0", "9", "9", "--out", out]),
+    "study": ("mesh", lambda p, out: ["study", "thesis", "--mesh", p["mesh"], "--out", out, "--quiet"]),
+    "track": ("sequence", lambda p, out: ["track", p["sequence"], "--out", out, "--quiet"]),
+    "batch": ("manifest", lambda p, out: ["batch", p["manifest"], "--out", out, "--quiet"]),
+    "evaluate": ("result", lambda p, out: ["evaluate", p["result"], p["scene"], "--out", out]),
+    "mesh": ("mesh", lambda p, out: ["mesh", p["mesh"], "--subdivide", "1", "--out", out]),
+}
+#: Subcommands that read no file of the user's.
+NO_INPUT = {"rig", "demo"}
+
+
+def subcommands() -> dict:
+    from drrreg.cli import build_parser
+
+    (action,) = [a for a in build_parser()._actions if a.choices and a.dest == "command"]
+    return action.choices
+
+
+def test_every_subcommand_is_in_the_same_file_scan():
+    commands = subcommands()
+    assert set(commands) == set(SAME_FILE) | NO_INPUT, "add the new subcommand to SAME_FILE (or NO_INPUT)"
+    for name in NO_INPUT:  # no positional argument: no input file
+        assert not [a for a in commands[name]._actions if not a.option_strings], name
+
+
+@pytest.mark.parametrize("link", ["same", "symlink", "hardlink"])
+@pytest.mark.parametrize("command", sorted(SAME_FILE))
+def test_no_subcommand_writes_an_output_onto_its_input(inputs, tmp_path, capsys, command, link):
+    key, argv = SAME_FILE[command]
+    source = inputs[key]
+    out = source if link == "same" else tmp_path / f"alias_{source.name}"
+    if link == "symlink":
+        out.symlink_to(source)
+    elif link == "hardlink":
+        os.link(source, out)
+    before = source.read_bytes()
+    listing = sorted(p.name for p in tmp_path.rglob("*"))
+    fails(argv(inputs, out), capsys, f"{out}: is the input", source.name)
+    assert source.read_bytes() == before and sorted(p.name for p in tmp_path.rglob("*")) == listing
+    assert out.is_symlink() == (link == "symlink")
+
+
+@pytest.mark.parametrize("argv, key", [
+    (lambda p: ["register", p["scene"], "--out", p["mask"], "--quiet"], "mask"),  # a target image of the scene
+    (lambda p: ["register", p["scene"], "--out", p["scene"].parent / "r.json", "--overlay", p["mask"]], "mask"),
+    (lambda p: ["track", p["sequence"], "--out", p["sequence"].parent / "A" / "m_0.png"], None),  # a frame file
+    (lambda p: ["track", p["sequence"], "--out", p["mesh"]], "mesh"),
+    (lambda p: ["evaluate", p["result"], p["scene"], "--out", p["scene"].parent / "e.csv", "--figure", p["scene"]],
+     "scene"),
+    (lambda p: ["evaluate", p["result"], "--out", p["scene"].parent / "e.csv", "--figure", p["result"]], "result"),
+    (lambda p: ["segment", p["image"], *SEGMENT, "--out", p["image"].parent / "o.csv", "--mask", p["image"]],
+     "image"),
+    (lambda p: ["segment", p["image"], *SEGMENT, "--out", p["image"].parent / "o.csv", "--overlay", p["image"]],
+     "image"),
+    (lambda p: ["import-autoscoper", p["trial"], "--initial-tra", f"bone={p['poses']}", "--out", p["poses"]],
+     "poses"),
+])
+def test_outputs_onto_the_files_a_command_reads_are_refused(inputs, tmp_path, capsys, argv, key):
+    args = argv(inputs)
+    victim = inputs[key] if key else tmp_path / "A" / "m_0.png"
+    before = victim.read_bytes()
+    fails(args, capsys, f"{victim}: is the input", "choose another output path")
+    assert victim.read_bytes() == before and not leftovers(tmp_path)
+    assert not (tmp_path / "r.json").exists() and not (tmp_path / "o.csv").exists()
+
+
+def test_an_input_inside_an_output_folder_is_refused_where_it_would_be_overwritten(ball_scene, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("A_silhouette.png", "A_overlay.png"):  # view A's mask, named as a render or an overlay of view A
+        (out / name).write_bytes(b"the user's mask")
+    views = [{**ball_scene["views"][0], "mask": "out/A_silhouette.png"}, ball_scene["views"][1]]
+    scene = write_json(tmp_path / "scene.json", {**ball_scene, "views": views})
+    fails(["render", scene, "--out", out], capsys, f"--out {out / 'A_silhouette.png'}: is the input")
+    views[0]["mask"] = "out/A_overlay.png"
+    scene = write_json(tmp_path / "scene.json", {**ball_scene, "views": views})
+    fails(["register", scene, "--out", tmp_path / "r.json", "--overlay", out, "--quiet"], capsys,
+          f"--overlay {out / 'A_overlay.png'}: is the input")
+    assert all((out / name).read_bytes() == b"the user's mask" for name in ("A_silhouette.png", "A_overlay.png"))
+    assert sorted(p.name for p in out.iterdir()) == ["A_overlay.png", "A_silhouette.png"]
+    assert not (tmp_path / "r.json").exists()
+
+
+RIG = ["rig", "--sid", "1000", "--sod", "700", "--pixel-spacing", "0.5", "--image-size", "64", "64"]
+
+
+@pytest.mark.parametrize("argv", [
+    lambda p, out: [*RIG, "--out", out],
+    lambda p, out: ["export-tra", p["poses"], "--out", out],
+    lambda p, out: ["import-autoscoper", p["trial"], "--out", out],
+    lambda p, out: ["calibrate", "mayacam", p["camera"], "--out", out],
+    lambda p, out: ["evaluate", p["result"], "--out", p["scene"].parent / "e.csv", "--figure", out],
+], ids=["rig", "export-tra", "import-autoscoper", "calibrate", "evaluate"])
+def test_a_read_only_output_is_kept(inputs, tmp_path, capsys, argv):
+    out = tmp_path / "kept.out"
+    out.write_text("the user's\n")
+    out.chmod(0o444)
+    fails(argv(inputs, out), capsys, f"{out}: the file exists and is read-only")
+    assert out.read_text() == "the user's\n" and out.stat().st_mode & 0o777 == 0o444 and not leftovers(tmp_path)
+
+
+@pytest.mark.parametrize("argv, option", [
+    (lambda p, out: [*RIG, "--out", out], "--out"),
+    (lambda p, out: ["render", p["scene"], "--out", out], "--out"),
+    (lambda p, out: ["register", p["scene"], "--out", p["scene"].parent / "r.json", "--overlay", out], "--overlay"),
+], ids=["rig", "render", "register --overlay"])
+def test_a_dangling_output_link_is_refused_and_nothing_is_created_where_it_points(inputs, tmp_path, capsys, argv,
+                                                                                  option):
+    out = tmp_path / "link"
+    out.symlink_to(tmp_path / "elsewhere" / "deeper" / "target")
+    fails(argv(inputs, out), capsys, out, "a symbolic link to", "which does not exist")
+    assert not (tmp_path / "elsewhere").exists() and not (tmp_path / "r.json").exists() and out.is_symlink()
+
+
+@pytest.mark.parametrize("argv", [
+    lambda p, out: ["register", p["scene"], "--out", p["scene"].parent / "r.json", "--overlay", out, "--quiet"],
+    lambda p, out: ["track", p["sequence"], "--out", p["scene"].parent / "r.csv", "--overlay", out, "--quiet"],
+    lambda p, out: ["export-tra", p["poses"], "--out", out],
+], ids=["register --overlay", "track --overlay", "export-tra"])
+def test_a_fifo_output_is_refused_before_any_work(inputs, tmp_path, capsys, argv):
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    # the scene's empty mask would fail the registration: the FIFO is named first
+    fails(argv(inputs, fifo), capsys, fifo, "FIFO", absent=["a_mask.png"])
+    assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
+    assert not (tmp_path / "r.json").exists() and not (tmp_path / "r.csv").exists()
+
+
+# --- names that become file names --------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["../../evil", "a/b", "a\\b", ".hidden", "x\0y", ".."])
+def test_a_view_name_that_would_leave_the_output_folder_is_refused(ball_scene, tmp_path, capsys, name):
+    ball_scene["views"][0]["name"] = name
+    work = tmp_path / "one" / "two"
+    work.mkdir(parents=True)
+    (work / "a_mask.png").write_bytes(b"")
+    trimesh.creation.icosphere(2, radius=30.0).export(work / "ball.stl")
+    scene = write_json(work / "scene.json", ball_scene)
+    listing = sorted(tmp_path.rglob("*"))
+    key = f"{scene}: views[{json.dumps(name)}]: the name becomes part of output file names"
+    fails(["render", scene, "--out", work / "renders"], capsys, key, "path separators")
+    fails(["register", scene, "--out", work / "r.json", "--overlay", work / "overlays", "--quiet"], capsys, key)
+    assert sorted(tmp_path.rglob("*")) == listing
+
+
+def test_a_bone_name_that_becomes_a_file_name_is_refused(ball_scene, tmp_path, capsys):
+    bone = {"name": "../b", "mesh": ball_scene.pop("mesh"), "initial_pose": ball_scene.pop("initial_pose")}
+    scene = write_json(tmp_path / "scene.json", {**ball_scene, "bones": [bone]})
+    fails(["render", scene, "--out", tmp_path / "renders"], capsys, f'{scene}: bones["../b"]: the name becomes')
+    assert not (tmp_path / "renders").exists()
+
+
+def test_a_sequence_view_name_is_refused_where_overlays_are_named_after_it(ball_sequence, tmp_path, capsys):
+    ball_sequence["views"][0]["name"] = "../evil"
+    sequence = write_json(tmp_path / "sequence.json", ball_sequence)
+    fails(["track", sequence, "--out", tmp_path / "p.csv", "--overlay", tmp_path / "review", "--quiet"], capsys,
+          f'{sequence}: views["../evil"]: the name becomes part of output file names')
+    assert not (tmp_path / "p.csv").exists() and not (tmp_path / "review").exists()
+
+
+def test_rig_refuses_view_names_that_would_leave_a_folder(tmp_path, capsys):
+    fails([*RIG, "--names", "A", "../x", "--out", tmp_path / "rig.json"], capsys,
+          "--names ../x: the name becomes part of output file names")
+    assert not (tmp_path / "rig.json").exists()

@@ -12,7 +12,11 @@ One implementation serves every writer in drrreg:
 - `write_folder` gives a temporary folder that replaces an output folder
   when it is complete (all or nothing for outputs of many files).
 - `check_writable` refuses, before any work starts, an output whose folder
-  cannot be written or whose path is not a regular file.
+  cannot be written, that is read-only, or whose path is not a regular file
+  or is a dangling link; `check_outputs` applies it to a command's outputs
+  and refuses an output that is one of its inputs (every CLI command's
+  policy); `check_name` refuses a view or bone name that would put a file
+  outside its folder.
 - `read_text` reads a text input as UTF-8 and names the file when it is not.
 - `lock_folder` and `lock_file` keep a second run from writing the same
   output while one does (``fcntl`` locks: they end with the process, however
@@ -21,7 +25,8 @@ One implementation serves every writer in drrreg:
 Missing folders on the way to an output are created.
 
 Symbolic links are followed deliberately: writing through a link replaces the
-file it points to and keeps the link.  Anything else that is not a regular
+file it points to and keeps the link; a link to nothing is refused (writing
+would create what it names, wherever that is).  Anything else that is not a regular
 file (a folder, a FIFO, a device) is refused with `drrreg.errors.OutputError`.
 """
 
@@ -40,8 +45,8 @@ import numpy as np
 
 from ..errors import InputError, OutputError
 
-__all__ = ["append_text", "check_writable", "json_default", "lock_file", "lock_folder", "read_text", "write_atomic",
-           "write_folder", "write_json", "write_text"]
+__all__ = ["append_text", "check_name", "check_outputs", "check_writable", "json_default", "lock_file", "lock_folder",
+           "read_text", "write_atomic", "write_folder", "write_json", "write_text"]
 
 
 def _regular_target(path) -> Path:
@@ -51,6 +56,9 @@ def _regular_target(path) -> Path:
     try:
         mode = target.stat().st_mode
     except FileNotFoundError:
+        if path.is_symlink():  # writing would create the file (and folders) the link names, wherever that is
+            raise OutputError(f"{path}: a symbolic link to {os.readlink(path)}, which does not exist; remove the "
+                              "link or give the path of the file to write") from None
         return target
     except NotADirectoryError:
         raise OutputError(f"{path}: a part of the path on the way to it is a file, not a folder; "
@@ -72,9 +80,102 @@ def check_writable(path) -> Path:
         folder = folder.parent
     if not os.access(folder, os.W_OK | os.X_OK):
         raise OutputError(f"{path}: folder {folder} is not writable; choose another output path")
-    if target.exists() and not os.access(target, os.W_OK):
-        raise OutputError(f"{path}: the file exists and is read-only; choose another output path")
+    # no write permission bit is read-only even for root, whom os.access lets write anything
+    if target.exists() and (not os.access(target, os.W_OK) or not target.stat().st_mode & 0o222):
+        raise OutputError(f"{path}: the file exists and is read-only; choose another output path (or make it "
+                          "writable to replace it)")
     return target
+
+
+def check_outputs(files: dict, inputs=(), folders: dict | None = None) -> None:
+    """Refuse, before any work, outputs that would destroy an input or cannot be written.
+
+    Every command checks its outputs with this one policy: an output file must
+    not be one of the command's inputs (compared as files: through symbolic and
+    hard links), must be a regular file or new, writable (`check_writable`),
+    and not a dangling link; an output folder must be a folder or new, and not
+    an input file.
+
+    Parameters
+    ----------
+    files : dict[str, path or list of paths or None]
+        The output files by the option that names them, e.g. ``{"--out": "r.json"}``;
+        for an output folder, the files the command writes into it.  None is skipped.
+    inputs : iterable of path or None
+        Every file the command reads, those a scene or sequence names included; a
+        folder (a DICOM series) stands for the files in it.  None is skipped.
+    folders : dict[str, path or None], optional
+        The output folders by their option.
+
+    Raises
+    ------
+    drrreg.errors.OutputError
+        Naming the option, the path and what to do.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> scene = pathlib.Path(tempfile.mkdtemp()) / "scene.json"
+    >>> _ = scene.write_text("{}")
+    >>> check_outputs({"--out": scene}, [scene])  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.OutputError: --out ...scene.json: is the input ...scene.json; ...
+    """
+    existing = []
+    for path in (Path(p) for p in inputs if p is not None):
+        if path.is_dir():
+            existing.extend(p for p in path.iterdir() if p.is_file())
+        elif path.exists():
+            existing.append(path)
+
+    def input_at(path: Path):
+        if path.exists():
+            return next((p for p in existing if os.path.samefile(p, path)), None)
+        return None
+
+    for option, path in (folders or {}).items():
+        if path is None:
+            continue
+        path = Path(path)
+        same = input_at(path)
+        if same is not None:
+            raise OutputError(f"{option} {path}: is the input {same}, not a folder; choose another output path "
+                              "(a folder to write into)")
+        if path.is_symlink() and not path.exists():
+            raise OutputError(f"{option} {path}: a symbolic link to {os.readlink(path)}, which does not exist; "
+                              "remove the link or give the path of the folder to write")
+        if path.exists() and not path.is_dir():
+            raise OutputError(f"{option} {path}: exists and is not a folder (a file, FIFO or device); give a "
+                              "folder for the outputs")
+        check_writable(path / "_")
+    for option, paths in files.items():
+        for path in [paths] if isinstance(paths, (str, os.PathLike)) else paths or ():
+            same = input_at(Path(path))
+            if same is not None:
+                raise OutputError(f"{option} {path}: is the input {same}; writing it would destroy the input: "
+                                  "choose another output path")
+            check_writable(path)
+
+
+def check_name(name: str, where: str) -> str:
+    """Refuse a name (of a view, a bone) that becomes part of output file names but would leave their folder.
+
+    Path separators, ``..``, NUL and a leading dot are refused (a name
+    ``../../evil`` would write two folders above the output folder, a leading
+    dot hide the file).  Returns `name`.
+
+    Examples
+    --------
+    >>> check_name("../../evil", 'scene.json: views["../../evil"]')  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    drrreg.errors.InputError: scene.json: views["../../evil"]: the name becomes part of output file names: ...
+    """
+    if any(bad in name for bad in ("/", "\\", "..", "\0")) or name.startswith("."):
+        raise InputError(f"{where}: the name becomes part of output file names: give it without path separators "
+                         "(/ or \\), '..', NUL or a leading dot (e.g. letters, digits, '_' and '-')")
+    return name
 
 
 @contextlib.contextmanager
