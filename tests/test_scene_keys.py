@@ -3,7 +3,8 @@
 A misspelt key (``principle_point_px``) is refused with the closest known key
 instead of leaving its default in silence; ``initial_pose.pivot`` is the
 centre of the initial pose's rotation, and an initial pose given twice is
-refused.
+refused.  A view's fluoroscope may be a camera file (drrreg calibrate's
+JSON, MayaCam 1 / 2, VTKCam, XMALab DLT) relative to the scene file.
 """
 
 import json
@@ -13,6 +14,7 @@ import pytest
 import trimesh
 
 from drrreg.fluoroscope import biplane
+from drrreg.io.cameras import write_fluoroscope, write_mayacam, write_xmalab_dlt
 from drrreg.io.scene import SceneError, load_scene, scene_dict
 from drrreg.io.sequence import read_sequence
 from drrreg.pose import transform_points, world_from_mesh
@@ -163,3 +165,95 @@ def test_a_bad_pivot_names_its_key(folder):
     path = write(folder, doc)
     assert f"{path}: initial_pose.pivot: pivot must be 'centroid', 'origin' or three numbers" \
         in load_error(load_scene, path)
+
+
+# --- a view's fluoroscope from a camera file -----------------------------------------------------------------
+
+
+def _with_camera(folder, spec, view=0):
+    doc = scene_doc()
+    doc["views"][view]["fluoroscope"] = spec
+    return write(folder, doc)
+
+
+def _same_projection(f, g):
+    """Whether two fluoroscopes project alike: image size and pixel positions of points near the isocentre."""
+    points = np.random.default_rng(0).uniform(-50, 50, (20, 3))
+    assert tuple(f.image_size_px) == tuple(g.image_size_px)
+    np.testing.assert_allclose(f.project(points), g.project(points), atol=1e-6)
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_view_reads_its_fluoroscope_from_a_mayacam_file_relative_to_the_scene(folder, version):
+    true = biplane(1000, 700, 2.0, (64, 64))["B"]
+    (folder / "calibration").mkdir()
+    write_mayacam(folder / "calibration" / "cam01.txt", true, version=version)
+    path = _with_camera(folder, {"camera_file": "calibration/cam01.txt", "format": "mayacam", "pixel_spacing_mm": 2.0},
+                        view=1)
+    fluoro = load_scene(path).views["B"].fluoroscope
+    _same_projection(fluoro, true)
+    assert fluoro.source_to_image_mm == pytest.approx(1000)  # SID in mm from the pixel spacing
+
+
+def test_a_camera_file_without_a_pixel_spacing_gives_sid_in_pixels_and_the_same_projection(folder):
+    true = biplane(1000, 700, 2.0, (64, 64))["A"]
+    write_mayacam(folder / "cam.txt", true)
+    fluoro = load_scene(_with_camera(folder, {"camera_file": "cam.txt", "format": "mayacam"})).views["A"].fluoroscope
+    _same_projection(fluoro, true)
+    assert fluoro.source_to_image_mm == pytest.approx(500)  # 1000 mm / 2 mm a pixel
+
+
+def test_a_view_reads_its_fluoroscope_from_drrreg_calibrates_json_and_xmalab_dlt(folder):
+    views = biplane(1000, 700, 2.0, (64, 64))
+    write_fluoroscope(folder / "a.json", views["A"], {"rms_reprojection_px": 0.1})
+    write_xmalab_dlt(folder / "dlt.csv", [views["A"], views["B"]])
+    doc = scene_doc()
+    doc["views"][0]["fluoroscope"] = {"camera_file": "a.json", "format": "drrreg"}
+    doc["views"][1]["fluoroscope"] = {"camera_file": "dlt.csv", "format": "xmalab", "image_size_px": [64, 64],
+                                      "camera": 1, "pixel_spacing_mm": 2.0}
+    scene = load_scene(write(folder, doc))
+    _same_projection(scene.views["A"].fluoroscope, views["A"])
+    _same_projection(scene.views["B"].fluoroscope, views["B"])
+    assert scene.views["B"].fluoroscope.source_to_image_mm == pytest.approx(1000)
+
+
+def test_a_view_reads_its_fluoroscope_from_a_vtkcam_file_in_its_length_unit(folder):
+    (folder / "cam.yaml").write_text("version: 1.0\nfocal-point: [0.0, 0.0, 0.0]\ncamera-position: [0.0, -70.0, 0.0]\n"
+                                     "view-up: [0.0, 0.0, 1.0]\nview-angle: 30.0\nimage-width: 64\nimage-height: 64\n")
+    path = _with_camera(folder, {"camera_file": "cam.yaml", "format": "vtkcam", "length_unit": "cm"})
+    fluoro = load_scene(path).views["A"].fluoroscope
+    np.testing.assert_allclose(fluoro.source_position_mm, [0, -700, 0], atol=1e-9)
+    np.testing.assert_allclose(fluoro.project([[0.0, 0.0, 0.0]]), [[32.0, 31.0]], atol=1e-9)  # Autoscoper's centre
+
+
+@pytest.mark.parametrize("spec, fragment", [
+    ({"camera_file": "calibration/missing.txt", "format": "mayacam"},
+     "views[0].fluoroscope.camera_file: file not found: "),
+    ({"camera_file": "cam.txt", "format": "maya"},
+     "views[0].fluoroscope.format: give the camera file's format, one of drrreg, mayacam, vtkcam, xmalab, got 'maya'"),
+    ({"camera_file": "cam.txt"}, "views[0].fluoroscope.format: give the camera file's format"),
+    ({"camera_file": "cam.txt", "format": "mayacam", "pixel_spacing": 0.2},
+     "views[0].fluoroscope: unknown key(s) ['pixel_spacing'] (did you mean 'pixel_spacing_mm'?)"),
+    ({"camera_file": "cam.txt", "format": "mayacam", "pixel_spacing_mm": 0},
+     "views[0].fluoroscope.pixel_spacing_mm must be > 0"),
+    ({"camera_file": "cam.txt", "format": "mayacam", "length_unit": "inch"},
+     "views[0].fluoroscope.length_unit: the camera file's length unit must be one of mm, cm, m, got 'inch'"),
+    ({"camera_file": "bad.txt", "format": "mayacam"}, "views[0].fluoroscope.camera_file: "),
+    ({"camera_file": "cam.txt", "format": "drrreg"}, "views[0].fluoroscope.camera_file: "),
+    ({"camera_file": "dlt.csv", "format": "xmalab"},
+     "views[0].fluoroscope: XMALab DLT coefficients need 'image_size_px' [width, height]"),
+    ({"camera_file": "dlt.csv", "format": "xmalab", "image_size_px": [64, 64]},
+     "views[0].fluoroscope.camera: "),
+    ({"camera_file": "dlt.csv", "format": "xmalab", "image_size_px": [64, 64], "camera": 2},
+     "has 2 cameras (columns): give the view's, 0 to 1, got 2"),
+])
+def test_a_bad_camera_file_names_the_view_and_key(folder, spec, fragment):
+    views = biplane(1000, 700, 2.0, (64, 64))
+    write_mayacam(folder / "cam.txt", views["A"])
+    (folder / "bad.txt").write_text("image size\n64,64\n")
+    write_xmalab_dlt(folder / "dlt.csv", [views["A"], views["B"]])
+    path = _with_camera(folder, spec)
+    message = load_error(load_scene, path)
+    assert message.startswith(f"{path}: ") and fragment in message, message
+    if spec["camera_file"] in ("bad.txt", "cam.txt") and fragment.endswith("camera_file: "):
+        assert str(folder / spec["camera_file"]) in message  # the camera file's own error names it too

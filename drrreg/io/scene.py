@@ -60,7 +60,19 @@ to its fields; `registration_options` reads them).
 
 The fluoroscope forms are those of `drrreg.fluoroscope.fluoroscope_from_dict`,
 plus ``{"dicom": "a.dcm"}``: the geometry of a DICOM image's tags
-(`drrreg.io.dicom.read_dicom_geometry`: the header alone).
+(`drrreg.io.dicom.read_dicom_geometry`: the header alone), and a camera file
+(`drrreg.io.cameras`; the path relative to the scene file)::
+
+    {"camera_file": "calibration/cam01.txt", "format": "mayacam", "pixel_spacing_mm": 0.2}
+
+with ``format`` (`CAMERA_FORMATS`) one of "drrreg" (the JSON ``drrreg
+calibrate`` writes), "mayacam" (Autoscoper MayaCam 1 or 2), "vtkcam" or
+"xmalab" (DLT coefficients; with ``image_size_px`` [w, h], ``camera``: the
+file's column, from 0, where it has several, and ``origin`` as ``drrreg
+calibrate --origin``).  The options are those of ``drrreg calibrate``:
+``pixel_spacing_mm`` (along u) gives SID in mm (without it SID is in pixels;
+the projection is the same) and ``length_unit`` ("mm", "cm" or "m") is that
+of the file's world.
 Every error is a `SceneError` naming the file and the key to fix.
 """
 
@@ -74,7 +86,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import all_finite, check_keys
+from ..checks import all_finite, check_keys, image_size_px, positive
 from ..errors import InputError
 from ..fluoroscope import fluoroscope_from_dict
 from ..mesh import load_mesh
@@ -82,6 +94,7 @@ from ..model import BoneModel, CorticalShell
 from ..pose import check_rigid, world_from_mesh
 from ..preparation import Preparation
 from ..targets import RoiSpec
+from .cameras import DLT_ORIGINS, LENGTH_UNITS_MM, read_mayacam, read_vtkcam, read_xmalab_dlt
 from .dicom import read_dicom_geometry
 from .files import read_text
 from .volumes import volume_from_dict
@@ -264,8 +277,60 @@ def parse_initial_pose(spec, pivot, where: str, model: BoneModel) -> np.ndarray:
     raise SceneError(f"{where}: give 'world_from_mesh' (4x4) or 'rotation_deg' and 'translation_mm'")
 
 
+#: Formats of a fluoroscope's ``camera_file`` -> the keys each takes besides ``camera_file`` and ``format``
+#: (those of ``drrreg calibrate``'s options).  "drrreg" is the JSON ``drrreg calibrate`` writes.
+CAMERA_FORMATS = {"drrreg": (), "mayacam": ("pixel_spacing_mm", "length_unit"),
+                  "vtkcam": ("pixel_spacing_mm", "length_unit"),
+                  "xmalab": ("image_size_px", "camera", "pixel_spacing_mm", "length_unit", "origin")}
+
+
+def _camera_file(spec: dict, base: Path, where: str):
+    """The fluoroscope of ``{"camera_file": path, "format": ..., ...}`` (see `CAMERA_FORMATS`)."""
+    fmt = spec.get("format")
+    if not isinstance(fmt, str) or fmt not in CAMERA_FORMATS:
+        raise SceneError(f"{where}.format: give the camera file's format, one of {', '.join(CAMERA_FORMATS)}, "
+                         f"got {fmt!r}")
+    check_keys(spec, {"camera_file", "format", *CAMERA_FORMATS[fmt]}, where, SceneError)
+    path = resolve_path(base, spec["camera_file"], f"{where}.camera_file")
+    # without a pixel spacing, SID is in pixels (as drrreg calibrate without --pixel-spacing): the projection is the same
+    spacing = positive(spec.get("pixel_spacing_mm", 1.0), f"{where}.pixel_spacing_mm")
+    unit = spec.get("length_unit", "mm")
+    if not isinstance(unit, str) or unit not in LENGTH_UNITS_MM:
+        raise SceneError(f"{where}.length_unit: the camera file's length unit must be one of "
+                         f"{', '.join(LENGTH_UNITS_MM)}, got {unit!r}")
+    try:
+        if fmt == "drrreg":
+            doc = json.loads(read_text(path, "camera file"))
+            if not isinstance(doc, dict) or "fluoroscope" not in doc:
+                raise SceneError(f"{path}: not a file of drrreg calibrate (an object with a 'fluoroscope')")
+            return fluoroscope_from_dict(doc["fluoroscope"], f"{path}: fluoroscope")
+        if fmt != "xmalab":
+            return (read_mayacam if fmt == "mayacam" else read_vtkcam)(path, spacing, LENGTH_UNITS_MM[unit])
+        if "image_size_px" not in spec:
+            raise SceneError(f"{where}: XMALab DLT coefficients need 'image_size_px' [width, height]")
+        size = image_size_px(spec["image_size_px"], f"{where}.image_size_px")
+        origin = spec.get("origin", DLT_ORIGINS[0])
+        if origin not in DLT_ORIGINS:
+            raise SceneError(f"{where}.origin: the DLT's image origin must be one of {', '.join(DLT_ORIGINS)}, "
+                             f"got {origin!r}")
+        cameras = read_xmalab_dlt(path, size, spacing, origin, LENGTH_UNITS_MM[unit])
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise SceneError(f"{where}.camera_file: {path}: not valid JSON: {exc}") from None
+    except (OSError, ValueError) as exc:
+        msg = str(exc)
+        raise SceneError(msg if msg.startswith(where) else f"{where}.camera_file: {msg}") from None
+    camera = spec.get("camera", 0 if len(cameras) == 1 else None)
+    if isinstance(camera, bool) or not isinstance(camera, int) or not 0 <= camera < len(cameras):
+        raise SceneError(f"{where}.camera: {path} has {len(cameras)} cameras (columns): give the view's, 0 to "
+                         f"{len(cameras) - 1}" + (f", got {camera!r}" if "camera" in spec else ""))
+    return cameras[camera]
+
+
 def _fluoroscope(spec, base: Path, where: str):
+    if isinstance(spec, dict) and "camera_file" in spec:
+        return _camera_file(spec, base, where)
     if isinstance(spec, dict) and "dicom" in spec:
+        check_keys(spec, {"dicom"}, where, SceneError)
         path = resolve_path(base, spec["dicom"], f"{where}.dicom")
         dicom = read_dicom_geometry(path)
         if dicom.fluoroscope is None:
