@@ -28,6 +28,8 @@ Angles are degrees at the interface and radians inside.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -41,11 +43,18 @@ __all__ = [
     "world_from_mesh",
     "pose_parameters",
     "rigid",
+    "nearest_rotation",
     "check_rigid",
     "invert_rigid",
     "transform_points",
     "geodesic_angle_deg",
 ]
+
+logger = logging.getLogger(__name__)
+
+#: Largest max |R^T R - I| of a pose's rotation that `check_rigid` corrects as rounding: rotations written with 6
+#: decimals are orthonormal to about 1e-6, a scaling by 1.001 is 2e-3 away.
+RIGID_TOLERANCE = 1e-4
 
 #: Named conventions; any valid scipy Euler sequence is accepted as well.
 CONVENTIONS = ("thesis", "rotvec", "xyz", "XYZ", "zyx", "ZYX", "zxy", "ZXY", "yzx", "YZX")
@@ -117,15 +126,55 @@ def rigid(R, t) -> np.ndarray:
     return T
 
 
-def check_rigid(T, name: str = "matrix", atol: float = 1e-6) -> np.ndarray:
-    """Validate a 4x4 rigid transform and return it as float64.
+def nearest_rotation(R, where: str = "rotation", tolerance: float = RIGID_TOLERANCE) -> np.ndarray:
+    """The rotation nearest to `R` (SVD: ``U V^T``), for rotations printed with few digits.
+
+    A rotation printed with 5-6 significant digits is orthonormal to about
+    1e-5; it is replaced by the nearest rotation and the size of the
+    correction is logged (info).  A rotation orthonormal to 1e-12 is returned
+    as it is.
+
+    Raises
+    ------
+    drrreg.errors.InputError
+        If `R` is further than `tolerance` from a rotation (max ``|R^T R - I|``:
+        a scaling or a shear), or a reflection.
+
+    Examples
+    --------
+    >>> R = np.round(Rotation.from_euler("z", 30, degrees=True).as_matrix(), 5)
+    >>> bool(np.abs(nearest_rotation(R).T @ nearest_rotation(R) - np.eye(3)).max() < 1e-12)
+    True
+    """
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise InputError(f"{where} must be a 3x3 matrix of finite numbers, got {np.asarray(R).tolist()}")
+    error = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if error > tolerance or det < 0:
+        raise InputError(f"{where} is not a rotation: max |R^T R - I| = {error:.2e}, det = {det:.6f}: not rigid (a "
+                         f"scaling, shear or reflection; up to {tolerance:g} is corrected as rounding); check its rows")
+    if error <= 1e-12:  # orthonormal to rounding of float64: kept bit for bit
+        return R
+    U, _, Vt = np.linalg.svd(R)
+    nearest = U @ Vt
+    logger.info("%s: re-orthonormalised (max |R^T R - I| = %.2e, largest element change %.2e)",
+                where, error, float(np.abs(nearest - R).max()))
+    return nearest
+
+
+def check_rigid(T, name: str = "matrix", atol: float = RIGID_TOLERANCE) -> np.ndarray:
+    """Validate a 4x4 rigid transform and return it as float64, its rotation re-orthonormalised.
+
+    A rotation printed with few decimals (orthonormal to `atol`) is replaced by
+    the nearest rotation (`nearest_rotation`, which logs the correction).
 
     Raises
     ------
     ValueError
         If the shape is not (4, 4), values are not finite, the last row is not
-        ``[0, 0, 0, 1]`` or the rotation part is not orthonormal with
-        determinant +1 (a reflection or a scaling).
+        ``[0, 0, 0, 1]`` or the rotation part is further than `atol` from a
+        rotation (a reflection, a scaling or a shear).
     """
     try:
         T = np.asarray(T, dtype=float)
@@ -137,13 +186,8 @@ def check_rigid(T, name: str = "matrix", atol: float = 1e-6) -> np.ndarray:
         raise ValueError(f"{name} contains NaN or infinite values")
     if not np.allclose(T[3], [0, 0, 0, 1], atol=atol):
         raise ValueError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}")
-    R = T[:3, :3]
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > atol or np.linalg.det(R) < 0:
-        raise ValueError(
-            f"{name} is not rigid: its 3x3 part must be a rotation (orthonormal, det +1); "
-            f"max |R^T R - I| = {err:.2e}, det = {np.linalg.det(R):.6f}"
-        )
+    T = T.copy()
+    T[:3, :3] = nearest_rotation(T[:3, :3], name, atol)
     return T
 
 

@@ -425,7 +425,7 @@ def test_rounded_rotation_is_re_orthonormalised(truth, tmp_path, caplog):
     path = tmp_path / "rounded.txt"
     path.write_text("image size\n1024,1024\n\ncamera matrix\n" + csv_rows(K) + "\nrotation\n" + csv_rows(rounded)
                     + "\ntranslation\n" + csv_rows(t[:, None]))
-    with caplog.at_level("INFO", logger="drrreg.io.cameras"):
+    with caplog.at_level("INFO", logger="drrreg.pose"):
         f = read_mayacam(path, pixel_spacing_mm=SPACING)
     assert "re-orthonormalised" in caplog.text and str(path) in caplog.text
     R_read = f.source_from_world[:3, :3]

@@ -71,7 +71,7 @@ from drrreg.io.images import read_image, read_mask, read_outline_csv
 from drrreg.io.scene import load_scene, scene_dict
 from drrreg.io.volumes import MAX_VOLUME_VOXELS, read_volume
 from drrreg.mesh import load_mesh
-from drrreg.pose import world_from_mesh
+from drrreg.pose import geodesic_angle_deg, world_from_mesh
 
 ROOT = Path(__file__).resolve().parents[1]
 LATIN1 = "Gelenkfl\xe4che".encode("latin-1")  # a name saved by an editor in Latin-1
@@ -548,6 +548,8 @@ SAME_FILE = {
     "calibrate": ("camera", lambda p, out: ["calibrate", "mayacam", p["camera"], "--out", out]),
     "import-autoscoper": ("trial", lambda p, out: ["import-autoscoper", p["trial"], "--out", out]),
     "export-tra": ("poses", lambda p, out: ["export-tra", p["poses"], "--out", out]),
+    "init": ("scene", lambda p, out: ["init", p["scene"], "--landmarks-2d", p["poses"], "--landmarks-3d", p["poses"],
+                                      "--out", out]),
     "segment": ("image", lambda p, out: ["segment", p["image"], "--roi-box", "0", "0", "9", "9", "--out", out]),
     "study": ("mesh", lambda p, out: ["study", "thesis", "--mesh", p["mesh"], "--out", out, "--quiet"]),
     "track": ("sequence", lambda p, out: ["track", p["sequence"], "--out", out, "--quiet"]),
@@ -711,3 +713,34 @@ def test_rig_refuses_view_names_that_would_leave_a_folder(tmp_path, capsys):
     fails([*RIG, "--names", "A", "../x", "--out", tmp_path / "rig.json"], capsys,
           "--names ../x: the name becomes part of output file names")
     assert not (tmp_path / "rig.json").exists()
+
+
+# --- poses printed with 6 decimals -----------------------------------------------------------------------------------
+def six_decimals(T) -> list:
+    return np.round(np.asarray(T, dtype=float), 6).tolist()
+
+
+def test_poses_written_with_six_decimals_are_read_as_rigid_and_clearly_non_rigid_ones_refused(
+        ball_scene, tmp_path, capsys, caplog):
+    truth = world_from_mesh([111.0, -39.0, 63.0], [12.345678, -3.5, 40.0])  # rounds to 1.3e-6 off orthonormal
+    found = world_from_mesh([111.2, -39.0, 63.0], [12.345678, -3.5, 40.0])
+    rounded = np.array(six_decimals(truth))[:3, :3]
+    assert np.abs(rounded.T @ rounded - np.eye(3)).max() > 1e-6  # what the old 1e-6 tolerance refused
+    for view in ball_scene["views"]:
+        view["fluoroscope"]["world_from_source"] = six_decimals(view["fluoroscope"]["world_from_source"])
+    scene = write_json(tmp_path / "scene.json", {**ball_scene, "initial_pose": {"world_from_mesh": six_decimals(truth)},
+                                                 "truth": {"world_from_mesh": six_decimals(truth)}})
+    result = write_json(tmp_path / "result.json", {"scene": str(scene), "world_from_mesh": six_decimals(found)})
+    out = tmp_path / "errors.csv"
+    with caplog.at_level(logging.INFO, logger="drrreg.pose"):
+        assert main(["evaluate", str(result), str(scene), "--out", str(out)]) == 0
+    assert "truth.world_from_mesh: re-orthonormalised (max |R^T R - I| = 1.27e-06" in caplog.text, caplog.text
+    geodesic = float(out.read_text().splitlines()[1].split(",")[7])
+    assert geodesic == pytest.approx(geodesic_angle_deg(found, truth), abs=1e-4)
+    load_scene(scene)  # the initial pose and the views' world_from_source: accepted
+
+    for name, bad in (("scale", np.diag([1.01, 1.01, 1.01, 1.0]) @ found),
+                      ("shear", np.array([[1, 0.01, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]) @ found)):
+        write_json(result, {"scene": str(scene), "world_from_mesh": six_decimals(bad)})
+        fails(["evaluate", result, scene, "--out", out], capsys, f"{result}: world_from_mesh is not a rotation",
+              "not rigid")

@@ -150,12 +150,27 @@ def test_check_rigid_accepts_and_returns_float():
     np.testing.assert_array_equal(out, T)
 
 
+def test_check_rigid_re_orthonormalises_a_pose_printed_with_six_decimals(caplog):
+    T = world_from_mesh([111.0, -39.0, 63.0], [12.345678, -3.5, 40.0])
+    printed = np.round(T, 6)
+    assert np.abs(printed[:3, :3].T @ printed[:3, :3] - np.eye(3)).max() > 1e-6
+    with caplog.at_level("INFO", logger="drrreg.pose"):
+        out = check_rigid(printed, "my_pose")
+    R = out[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0) and geodesic_angle_deg(out, T) < 1e-4
+    np.testing.assert_array_equal(out[:3, 3], printed[:3, 3])
+    assert "my_pose: re-orthonormalised (max |R^T R - I| = 1.27e-06" in caplog.text
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [
         (np.diag([1.0, 1.0, -1.0, 1.0]), "not rigid"),  # reflection
         (np.diag([2.0, 2.0, 2.0, 1.0]), "not rigid"),  # uniform scaling
         (np.diag([1.0, 1.0, 1.001, 1.0]), "not rigid"),  # anisotropic scaling
+        (np.diag([1.01, 1.01, 1.01, 1.0]), "not rigid"),  # uniform scaling by 1%
+        (np.array([[1, 0.01, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]), "not rigid"),  # shear
         (np.eye(3), "4x4"),
         (np.eye(4)[:3], "4x4"),
         (np.zeros((4, 4, 1)), "4x4"),

@@ -400,7 +400,7 @@ def read_tra(path, volume_from_mesh=None, rows: bool = True, length_unit_mm: flo
             m = m.copy()
             m[:3, 3] *= length_unit_mm
             try:
-                m = check_rigid(m, f"{p}: line {lineno}: volume {v} matrix", atol=1e-5)
+                m = check_rigid(m, f"{p}: line {lineno}: volume {v} matrix")
             except ValueError as exc:
                 raise InputError(f"{exc} (written column by column? try rows=False)") from None
             poses.append(m if volume_to_mesh is None else m @ volume_to_mesh)

@@ -108,7 +108,7 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
 from ..fluoroscope import PerspectiveFluoroscope
-from ..pose import invert_rigid, rigid
+from ..pose import invert_rigid, nearest_rotation, rigid
 from .files import read_text, write_json, write_text
 
 logger = logging.getLogger(__name__)
@@ -378,37 +378,6 @@ ROTATION_TOLERANCE = 1e-3
 VTKCAM_SUFFIXES = (".yaml", ".yml", ".json")
 
 
-def nearest_rotation(R, where: str = "rotation") -> np.ndarray:
-    """The rotation nearest to `R` (SVD: ``U V^T``), for rotations printed with few digits.
-
-    A rotation printed with 5-6 significant digits is orthonormal to about
-    1e-5; it is replaced by the nearest rotation and the size of the
-    correction is logged.  A matrix further than `ROTATION_TOLERANCE` from a
-    rotation (max ``|R^T R - I|``), or a reflection, is refused.
-
-    Examples
-    --------
-    >>> R = np.round(Rotation.from_euler("z", 30, degrees=True).as_matrix(), 5)
-    >>> bool(np.abs(nearest_rotation(R).T @ nearest_rotation(R) - np.eye(3)).max() < 1e-12)
-    True
-    """
-    R = np.asarray(R, dtype=float)
-    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
-        raise InputError(f"{where} must be a 3x3 matrix of finite numbers, got {np.asarray(R).tolist()}")
-    error = float(np.abs(R.T @ R - np.eye(3)).max())
-    det = float(np.linalg.det(R))
-    if error > ROTATION_TOLERANCE or det < 0:
-        raise InputError(f"{where} is not a rotation: max |R^T R - I| = {error:.2e} (at most {ROTATION_TOLERANCE:g} "
-                         f"is corrected as rounding), det = {det:.6f}; check the file's rows")
-    U, _, Vt = np.linalg.svd(R)
-    nearest = U @ Vt
-    correction = float(np.abs(nearest - R).max())
-    if correction > 1e-9:
-        logger.info("%s: re-orthonormalised (max |R^T R - I| = %.2e, largest element change %.2e)",
-                    where, error, correction)
-    return nearest
-
-
 def read_mayacam(path, pixel_spacing_mm: float = 1.0, length_unit_mm: float = 1.0) -> PerspectiveFluoroscope:
     """A fluoroscope from an Autoscoper MayaCam file, version 1 or 2 (told apart as Autoscoper does).
 
@@ -526,7 +495,7 @@ def _mayacam2(p: Path, s: dict, spacing: float, unit: float) -> PerspectiveFluor
     if not np.allclose(K[1:, :2], [[0.0, K[1, 1]], [0.0, 0.0]]) or K[2, 2] != 1.0:
         raise InputError(f"{p}: MayaCam 2 'camera matrix' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
                          f"got {K.tolist()}")
-    R = nearest_rotation(np.array(s["rotation"]), f"{p}: MayaCam 2 'rotation'")
+    R = nearest_rotation(np.array(s["rotation"]), f"{p}: MayaCam 2 'rotation'", ROTATION_TOLERANCE)
     source_from_world = rigid(R, unit * t)
     return fluoroscope_from_camera_matrix(K, invert_rigid(source_from_world), tuple(s["image size"][0]), spacing)
 
