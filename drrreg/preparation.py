@@ -21,7 +21,8 @@ compares it with ``+DRR``:
 
 Invalid pixels (``exclude``: collimator, burnt-in text, markers, other bones)
 are set to the valid mean after preparation and reported in the returned
-mask, which the objectives use as weights.
+mask, which the objectives use as weights.  `DarkExclusion` makes such a mask
+from the raw image itself: a collimator's dark border, below a grey level.
 
 Examples
 --------
@@ -40,10 +41,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .checks import check_keys
+from .checks import MAX_IMAGE_SIZE_PX, check_keys
 from .errors import InputError
 
-__all__ = ["POLARITIES", "Preparation", "prepare_image"]
+__all__ = ["POLARITIES", "DarkExclusion", "Preparation", "prepare_image"]
 
 POLARITIES = ("dark", "bright")
 
@@ -87,6 +88,48 @@ class Preparation:
             return cls(**d)
         except InputError as exc:
             raise InputError(f"{where}: {str(exc).removeprefix('preparation: ')}") from None
+
+
+@dataclass(frozen=True)
+class DarkExclusion:
+    """The pixels of a raw image below a grey level, and a margin around them: a collimator's dark border.
+
+    The scene file's ``"exclude": {"below": 8, "margin_px": 24}`` (an
+    exclusion mask made from the view's image instead of a mask file).
+
+    Attributes
+    ----------
+    below : float
+        Grey level of the raw image, in its units (0..255 for 8 bits):
+        darker pixels are excluded.
+    margin_px : int
+        The excluded region grown by this many pixels (city-block distance),
+        from the image's edge too: the collimator's edge is a blurred ramp
+        brighter than `below`, and an edge the objectives would follow.
+
+    Examples
+    --------
+    >>> raw = np.full((8, 8), 100.0); raw[:, :2] = 3.0           # a dark border on the left
+    >>> DarkExclusion(below=8, margin_px=1).mask(raw)[4].astype(int)
+    array([1, 1, 1, 0, 0, 0, 0, 1])
+    """
+
+    below: float
+    margin_px: int = 0
+
+    def __post_init__(self):
+        if isinstance(self.below, bool) or not isinstance(self.below, (int, float)) or not np.isfinite(self.below):
+            raise InputError(f"below must be a finite grey level of the raw image, got {self.below!r}")
+        if isinstance(self.margin_px, bool) or not isinstance(self.margin_px, int) or not 0 <= self.margin_px <= MAX_IMAGE_SIZE_PX:
+            raise InputError(f"margin_px must be a whole number of pixels from 0 to {MAX_IMAGE_SIZE_PX}, "
+                             f"got {self.margin_px!r}")
+
+    def mask(self, image) -> np.ndarray:
+        """The excluded pixels of the raw `image` (True = excluded), shaped as the image."""
+        kept = np.asarray(image) >= self.below
+        if self.margin_px:  # erosion's border value 0: the image's edge counts as excluded
+            kept = ndimage.binary_erosion(kept, iterations=self.margin_px)
+        return ~kept
 
 
 def _smooth(values: np.ndarray, valid: np.ndarray, sigma_px: float) -> np.ndarray:

@@ -45,7 +45,7 @@ SCENE_PATHS = [
     ("views", 0, "fluoroscope", "world_from_source"), ("views", 0, "fluoroscope", "world_from_source", 1),
     ("views", 1, "fluoroscope", "world_from_source", 2, 3), ("initial_pose",), ("initial_pose", "world_from_mesh"),
     ("initial_pose", "world_from_mesh", 0), ("initial_pose", "world_from_mesh", 3, 3), ("initial_pose", "pivot"),
-    ("views", 0, "fluoroscope", "camera_file"), ("search",),
+    ("views", 0, "fluoroscope", "camera_file"), ("views", 0, "exclude"), ("search",),
     ("search", "rotation_deg"), ("search", "translation_mm"), ("search", "pivot"), ("objective",),
     ("objective", "distance"), ("optimizer",), ("optimizer", "max_evals"), ("optimizer", "local_max_evals"),
     ("optimizer", "coarse_size_px"), ("optimizer", "global"),

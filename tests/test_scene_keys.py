@@ -4,21 +4,31 @@ A misspelt key (``principle_point_px``) is refused with the closest known key
 instead of leaving its default in silence; ``initial_pose.pivot`` is the
 centre of the initial pose's rotation, and an initial pose given twice is
 refused.  A view's fluoroscope may be a camera file (drrreg calibrate's
-JSON, MayaCam 1 / 2, VTKCam, XMALab DLT) relative to the scene file.
+JSON, MayaCam 1 / 2, VTKCam, XMALab DLT) relative to the scene file, and
+its exclusions the image's pixels below a grey level (a collimator's border).
 """
 
 import json
+import os
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
 
 from drrreg.fluoroscope import biplane
 from drrreg.io.cameras import write_fluoroscope, write_mayacam, write_xmalab_dlt
+from drrreg.io.images import read_image, read_view_targets
 from drrreg.io.scene import SceneError, load_scene, scene_dict
 from drrreg.io.sequence import read_sequence
 from drrreg.pose import transform_points, world_from_mesh
+from drrreg.preparation import DarkExclusion
+from drrreg.targets import make_target
 
+# the repository's ../shared, or where $DRRREG_SHARED points (a worktree elsewhere)
+SHARED = Path(os.environ.get("DRRREG_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+WRIST = SHARED / "data" / "autoscoper_wrist"
 CENTRE_MM = np.array([20.0, 0.0, 0.0])  # the ball's centroid: away from the mesh origin, so pivots differ
 
 
@@ -257,3 +267,62 @@ def test_a_bad_camera_file_names_the_view_and_key(folder, spec, fragment):
     assert message.startswith(f"{path}: ") and fragment in message, message
     if spec["camera_file"] in ("bad.txt", "cam.txt") and fragment.endswith("camera_file: "):
         assert str(folder / spec["camera_file"]) in message  # the camera file's own error names it too
+
+
+# --- a collimator's border excluded by grey level ------------------------------------------------------------
+
+
+def _dark_border_image(path, border_px=5):
+    image = np.full((64, 64), 100, np.uint8)
+    image[:border_px], image[-border_px:], image[:, :border_px], image[:, -border_px:] = 0, 0, 0, 0
+    cv2.imwrite(str(path), image)
+    return image
+
+
+def test_an_image_views_dark_border_is_excluded_with_its_margin(folder):
+    image = _dark_border_image(folder / "b.png")
+    doc = scene_doc()
+    doc["views"][1]["exclude"] = {"below": 8, "margin_px": 2}
+    view = load_scene(write(folder, doc)).views["B"]
+    data = read_view_targets(view)
+    kept = np.zeros((64, 64), bool)
+    kept[7:57, 7:57] = True  # the 5 px border and 2 px more
+    np.testing.assert_array_equal(data["exclude"], ~kept)
+    target = make_target((64, 64), **data)
+    assert not target.roi[~kept].any() and target.roi[20:44, 20:44].all()
+    assert image[kept].min() == 100  # what is left is the radiograph's inside
+
+
+@pytest.mark.parametrize("exclude, fragment", [
+    ({"below": 8, "margin": 2}, "views[1].exclude: unknown key(s) ['margin'] (did you mean 'margin_px'?)"),
+    ({"margin_px": 2}, "views[1].exclude: give 'below': the grey level of the raw image"),
+    ({"below": "8"}, "views[1].exclude.below must be a finite grey level of the raw image, got '8'"),
+    ({"below": 8, "margin_px": 2.5}, "views[1].exclude.margin_px must be a whole number of pixels from 0 to 16384"),
+    ({"below": 8, "margin_px": -1}, "views[1].exclude.margin_px must be a whole number of pixels"),
+])
+def test_a_bad_grey_level_exclusion_names_its_key(folder, exclude, fragment):
+    doc = scene_doc()
+    doc["views"][1]["exclude"] = exclude
+    path = write(folder, doc)
+    assert f"{path}: {fragment}" in load_error(load_scene, path)
+
+
+def test_a_grey_level_exclusion_needs_an_image_target(folder):
+    doc = scene_doc()
+    doc["views"][0]["exclude"] = {"below": 8}  # view A's target is a mask
+    path = write(folder, doc)
+    assert f"{path}: views[0].exclude: pixels below a grey level are excluded from an 'image' target" \
+        in load_error(load_scene, path)
+
+
+@pytest.mark.skipif(not WRIST.is_dir(), reason="needs ../shared/data/autoscoper_wrist")
+def test_the_wrist_radiographs_collimator_is_excluded_by_grey_level():
+    """cam01's round field: the corners and the rim are excluded, the field's inside is kept."""
+    image = read_image(WRIST / "radiographs" / "cam01" / "xr_rad_uln_cam01_UND.0002.tif")
+    excluded = DarkExclusion(below=8, margin_px=24).mask(image)
+    h, w = image.shape
+    assert excluded[[0, 0, -1, -1], [0, -1, 0, -1]].all()
+    v, u = np.mgrid[:h, :w]
+    inside = (u - w / 2) ** 2 + (v - h / 2) ** 2 < (0.4 * w) ** 2
+    assert not excluded[inside].any()
+    assert 0.15 < excluded.mean() < 0.35  # the border, not the bones (the dark ones in a raw radiograph)

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..checks import MAX_IMAGE_PIXELS, MAX_IMAGE_SIZE_PX, check_image_size
 from ..errors import InputError, OutputError
+from ..preparation import DarkExclusion
 from .dicom import read_dicom_fluoroscopy
 from .files import check_writable, read_text, write_atomic
 
@@ -370,8 +371,8 @@ def read_view_targets(view) -> dict:
     ----------
     view : drrreg.io.scene.View
         Its ``mask``, ``contour`` or ``image`` path (the first given, in that
-        order), its optional ``roi`` mask file, ``exclude`` mask file and
-        ``preparation``.
+        order), its optional ``roi`` mask file, ``exclude`` mask file (or
+        `drrreg.preparation.DarkExclusion` of the image) and ``preparation``.
 
     Returns
     -------
@@ -391,8 +392,9 @@ def read_view_targets(view) -> dict:
     # a ROI made from the bone's projection (a `drrreg.io.scene.RoiSpec`) is the registration's to make
     roi = _sized(read_mask(view.roi), size, "roi", view.roi) if isinstance(view.roi, (str, os.PathLike)) else None
     extra = {}
-    if getattr(view, "exclude", None) is not None:
-        extra["exclude"] = _sized(read_mask(view.exclude), size, "exclude", view.exclude)
+    exclude = getattr(view, "exclude", None)
+    if isinstance(exclude, (str, os.PathLike)):
+        extra["exclude"] = _sized(read_mask(exclude), size, "exclude", exclude)
     if getattr(view, "preparation", None) is not None:
         extra["preparation"] = view.preparation
     for kind in ("mask", "contour", "image"):
@@ -401,6 +403,10 @@ def read_view_targets(view) -> dict:
             data = read_target_file(kind, path)
             if kind != "contour":
                 _sized(next(iter(data.values())), size, kind, path)
+            if isinstance(exclude, DarkExclusion):
+                if kind != "image":
+                    raise InputError(f"exclude: pixels below a grey level are excluded from an image, not a {kind}")
+                extra["exclude"] = exclude.mask(data["image"])
             return {"roi": roi, **data, **extra}
     raise InputError("no target: give 'image', 'mask' or 'contour'")
 

@@ -14,7 +14,10 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
                                              #   the bone's projection at the initial pose, dilated
                                              #   ("follow": re-made at the estimate of each stage)
          "preparation": {"log": true},       # optional, image targets: see drrreg.preparation
-         "exclude": "a_collimator.png",      # optional mask of pixels no model explains
+         "exclude": "a_collimator.png",      # optional mask of pixels no model explains, or, of an
+                                             #   image, {"below": 8, "margin_px": 24}: its pixels darker
+                                             #   than 8 and 24 px around them (a collimator's border;
+                                             #   drrreg.preparation.DarkExclusion)
          "fluoroscope": {"projection": "perspective", "source_to_image_mm": 1000.0,
                          "pixel_spacing_mm": [0.3, 0.3], "image_size_px": [512, 512],
                          "principal_point_px": [255.5, 255.5], "world_from_source": 4x4}}
@@ -92,7 +95,7 @@ from ..fluoroscope import fluoroscope_from_dict
 from ..mesh import load_mesh
 from ..model import BoneModel, CorticalShell
 from ..pose import check_rigid, world_from_mesh
-from ..preparation import Preparation
+from ..preparation import DarkExclusion, Preparation
 from ..targets import RoiSpec
 from .cameras import DLT_ORIGINS, LENGTH_UNITS_MM, read_mayacam, read_vtkcam, read_xmalab_dlt
 from .dicom import read_dicom_geometry
@@ -119,7 +122,7 @@ class View:
     mask: Path | None = None
     contour: Path | None = None
     roi: Path | RoiSpec | None = None
-    exclude: Path | None = None
+    exclude: Path | DarkExclusion | None = None
     preparation: Preparation | None = None
 
 
@@ -365,7 +368,7 @@ def parse_views(specs, base: Path, where: str, extra_keys=()) -> dict[str, View]
         except ValueError as exc:
             raise SceneError(f"{at}.{exc}" if not str(exc).startswith(at) else str(exc)) from None
         paths = {key: resolve_path(base, spec[key], f"{at}.{key}") for key in TARGET_KEYS + ("exclude",)
-                 if spec.get(key) is not None}
+                 if spec.get(key) is not None and not (key == "exclude" and isinstance(spec[key], dict))}
         if sum(key in paths for key in TARGET_KEYS) > 1:
             raise SceneError(f"{at}: give one of 'image', 'mask' or 'contour', not several")
         roi = spec.get("roi")
@@ -379,11 +382,26 @@ def parse_views(specs, base: Path, where: str, extra_keys=()) -> dict[str, View]
                 preparation = Preparation.from_dict(spec["preparation"], f"{at}.preparation")
             except InputError as exc:
                 raise SceneError(str(exc)) from None
+        if isinstance(spec.get("exclude"), dict):
+            paths["exclude"] = _dark_exclusion(spec["exclude"], "image" in paths, f"{at}.exclude")
         views[name] = View(name, fluoro, roi=roi, preparation=preparation, **paths)
     return views
 
 
 VIEW_KEYS = {"name", "fluoroscope", "roi", "exclude", "preparation", *TARGET_KEYS}
+
+
+def _dark_exclusion(spec: dict, has_image: bool, where: str) -> DarkExclusion:
+    check_keys(spec, {f.name for f in dataclasses.fields(DarkExclusion)}, where, SceneError)
+    if not has_image:
+        raise SceneError(f"{where}: pixels below a grey level are excluded from an 'image' target; give the view "
+                         "an image, or an exclusion mask file")
+    if "below" not in spec:
+        raise SceneError(f"{where}: give 'below': the grey level of the raw image below which pixels are excluded")
+    try:
+        return DarkExclusion(**spec)
+    except InputError as exc:
+        raise SceneError(f"{where}.{exc}") from None
 
 
 def _roi_spec(spec: dict, where: str) -> RoiSpec:
@@ -530,10 +548,12 @@ def scene_dict(mesh_path, fluoroscopes: dict, world_from_mesh, targets: dict | N
 #: Keys of a scene's (or sequence's) registration sections -> `drrreg.registration.RegistrationSettings`
 #: fields (None: read elsewhere).  The "objective" section is the weights dict itself.
 SETTINGS_KEYS = {
-    "search": {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm", "pivot": None},
+    "search": {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm", "pivot": None,
+               "axial_starts": "axial_starts"},
     "objective": None,
     "optimizer": {"global": "global_algorithm", "local": "local_algorithm", "max_evals": "global_max_evals",
                   "local_max_evals": "local_max_evals", "coarse_size_px": "coarse_size_px",
+                  "finest_size_px": "finest_size_px", "hypotheses": "hypotheses",
                   "global_faces": "global_faces", "seed": "seed", "restarts": "restarts",
                   "restart_threshold": "restart_threshold", "time_limit_s": "max_seconds",
                   "xtol_deg": "xtol_deg", "xtol_mm": "xtol_mm", "ftol_rel": "ftol_rel", "ftol_abs": "ftol_abs",
