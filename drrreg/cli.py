@@ -26,9 +26,11 @@ from .io import cameras
 from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_name, check_outputs, check_writable, write_atomic, write_folder, write_json
 from .io.images import check_mask_path, read_image, read_mask, write_mask, write_outline_csv
-from .io.scene import load_scene
+from .io.landmarks import read_landmarks_2d, read_landmarks_3d
+from .io.scene import _read_document, load_scene, parse_views
 from .io.volumes import read_volume
 from .mesh import SUPPORTED_EXTENSIONS, facet_deviation_mm, load_mesh, mesh_centroid, smooth_subdivide
+from .landmarks import fit_landmarks
 from .model import BoneModel
 from .overlay import residual_image, write_overlay
 from .phantoms import phantom_path
@@ -206,11 +208,15 @@ def _render_poses(args, scene) -> int:
     return 0
 
 
+def _view_inputs(views: dict) -> list:
+    """The files a scene's views read: their targets, ROIs and exclusions."""
+    return [p for v in views.values() for p in (v.image, v.mask, v.contour, v.roi, v.exclude)
+            if isinstance(p, Path)]  # a roi may be a margin instead
+
+
 def _scene_inputs(scene) -> list:
-    """The files a scene reads: its own, its views' targets, ROIs and exclusions, its bones' meshes."""
-    targets = [p for v in scene.views.values() for p in (v.image, v.mask, v.contour, v.roi, v.exclude)
-               if isinstance(p, Path)]  # a roi may be a margin instead
-    return [scene.path, *targets, *(b.mesh_path for b in scene.bones)]
+    """The files a scene reads: its own, its views' (`_view_inputs`), its bones' meshes."""
+    return [scene.path, *_view_inputs(scene.views), *(b.mesh_path for b in scene.bones)]
 
 
 def _check_names(path, views, bones=()) -> None:
@@ -354,6 +360,56 @@ def cmd_register(args) -> int:
               f"{'' if not result.restarts else f' ({result.restarts} restart(s))'}; fit {result.quality['flag']}"
               f" ({result.quality['reason']}){_standard_errors_text(result)}")
     print(f"-> {args.out}")
+    return 0
+
+
+def _bone_entry(doc: dict, bone, where) -> dict:
+    """The object of a scene document that holds `bone`'s ``initial_pose``: its entry of ``bones``, or the
+    document itself for a scene of one ``mesh``."""
+    if "bones" not in doc:
+        if bone not in (None, "bone"):
+            raise UsageError(f"--bone {bone}: {where} has one bone, 'bone' (its 'mesh'); leave --bone out")
+        return doc
+    bones = doc["bones"]
+    if not isinstance(bones, list) or not bones or not all(isinstance(b, dict) for b in bones):
+        raise UsageError(f"{where}: 'bones' must be a non-empty list of bone objects")
+    names = [str(b.get("name", "bone" if i == 0 else f"bone{i}")) for i, b in enumerate(bones)]  # as parse_bone
+    if bone is None:
+        if len(bones) > 1:
+            raise UsageError(f"{where} has several bones ({', '.join(names)}): choose one with --bone")
+        return bones[0]
+    if bone not in names:
+        raise UsageError(f"--bone {bone}: not a bone of {where} (its bones: {', '.join(names)})")
+    return bones[names.index(bone)]
+
+
+def cmd_init(args) -> int:
+    # The scene's document, not load_scene: its bones may have no initial pose yet, and the copy keeps
+    # every key as written.
+    scene = Path(args.scene).expanduser().resolve()
+    out = Path(args.out)
+    if out.expanduser().resolve().parent != scene.parent:
+        raise UsageError(f"--out {args.out}: write the new scene into the folder of {args.scene} ({scene.parent}): "
+                         "the paths in a scene file are relative to its folder")
+    doc = _read_document(scene)
+    views = parse_views(doc.get("views"), scene.parent, str(scene))
+    check_outputs({"--out": out}, [scene, args.landmarks_2d, args.landmarks_3d, *_view_inputs(views)])
+    entry = _bone_entry(doc, args.bone, scene)
+    fit = fit_landmarks(read_landmarks_3d(args.landmarks_3d), read_landmarks_2d(args.landmarks_2d),
+                        {name: view.fluoroscope for name, view in views.items()},
+                        observations_file=args.landmarks_2d, model_file=args.landmarks_3d)
+    entry["initial_pose"] = {"world_from_mesh": fit.world_from_mesh.tolist()}
+    write_json(out, doc)
+    seen = [name for name in views if any(name in r for r in fit.residuals_px.values())]
+    width = max(len("landmark"), *map(len, fit.residuals_px))
+    print(f"{'landmark':<{width}}" + "".join(f" {name + ' px':>10}" for name in seen) + f" {'3D mm':>8}")
+    for landmark, residuals in fit.residuals_px.items():
+        mm = fit.residuals_mm.get(landmark)
+        print(f"{landmark:<{width}}" + "".join(f" {residuals[v]:>10.2f}" if v in residuals else f" {'-':>10}"
+                                              for v in seen) + (f" {mm:>8.2f}" if mm is not None else f" {'-':>8}"))
+    count = sum(map(len, fit.residuals_px.values()))
+    print(f"RMS {fit.rms_px:.2f} px over {count} picks; mm: triangulated landmark to the posed model's "
+          f"(- where seen in one view); initial pose of {args.bone or entry.get('name', 'bone')} -> {args.out}")
     return 0
 
 
@@ -736,6 +792,28 @@ def build_parser() -> argparse.ArgumentParser:
     platform_option(p)
     scale_option(p)
     p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("init", help="a bone's initial pose from anatomical landmarks picked in the views and on "
+                                    "the model",
+                       description="Fit a bone's rigid pose to landmarks picked in the scene's views (pixels) and "
+                                   "on its model (mm): the landmarks seen in two or more views are triangulated and "
+                                   "fitted rigidly, then the pose is refined on the reprojection error of every "
+                                   "pick (one view works from 3 landmarks off a line, with a weak depth). Prints "
+                                   "each landmark's residuals (px per view; mm between its triangulated point and "
+                                   "the posed model's) and the RMS, and writes a copy of SCENE with the bone's "
+                                   "initial_pose set (every other key kept). Refuses picks that do not fit one "
+                                   "pose, naming the landmark and view to check.")
+    p.add_argument("scene", help="scene file (JSON or YAML); its bones need no initial pose yet")
+    p.add_argument("--landmarks-2d", required=True, metavar="CSV",
+                   help="landmarks picked in the views: columns landmark,view,u_px,v_px (column and row, 0-based: "
+                        "(0, 0) is the centre of the top-left pixel, v down; view: a view name of SCENE)")
+    p.add_argument("--landmarks-3d", required=True, metavar="CSV",
+                   help="the same landmarks on the bone model: columns landmark,x_mm,y_mm,z_mm (the model's frame: "
+                        "the mesh after its mesh_scale, or the volume's mm frame)")
+    p.add_argument("--bone", help="the bone to pose (needed when SCENE has several)")
+    p.add_argument("--out", required=True,
+                   help="new scene file (JSON, written atomically) in SCENE's folder, whose paths are relative to it")
+    p.set_defaults(func=cmd_init)
 
     p = sub.add_parser("rig", help="write the fluoroscope views of a single-plane, biplane or N-view rig",
                        description="Write the views (name and fluoroscope, the form scene and sequence files take: "

@@ -57,9 +57,11 @@ def _rows(path, columns, what: str):
                 if missing:
                     raise InputError(f"{p}: line {lineno}: the header lacks column(s) {', '.join(missing)}: a "
                                      f"{what} file's header is {','.join(columns)}, got {','.join(cells)!r}")
+                last = max(header[c] for c in columns)
                 continue
-            if len(cells) != len(header):
-                raise InputError(f"{p}: line {lineno}: {len(cells)} values, the header has {len(header)}")
+            if len(cells) <= last:
+                raise InputError(f"{p}: line {lineno}: {len(cells)} values, too few for the header's "
+                                 f"{','.join(columns)}")
             yield f"{p}: line {lineno}", {c: cells[header[c]] for c in columns}
     if header is None:
         raise InputError(f"{p}: empty file: expected the header {','.join(columns)} and one row per landmark")
