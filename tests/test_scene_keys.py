@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
+from scipy import ndimage
 
 from drrreg.fluoroscope import biplane
 from drrreg.io.cameras import write_fluoroscope, write_mayacam, write_xmalab_dlt
@@ -326,3 +327,61 @@ def test_the_wrist_radiographs_collimator_is_excluded_by_grey_level():
     inside = (u - w / 2) ** 2 + (v - h / 2) ** 2 < (0.4 * w) ** 2
     assert not excluded[inside].any()
     assert 0.15 < excluded.mean() < 0.35  # the border, not the bones (the dark ones in a raw radiograph)
+
+
+# --- the wrist recipe as a scene file ------------------------------------------------------------------------
+
+
+def wrist_scene(folder) -> dict:
+    """The README's wrist recipe without Python: both views by camera file, the collimator excluded by grey level,
+    the radius registered with the ulna fixed in the DRR, both at the reference poses of frame 2."""
+    data = Path(os.path.relpath(WRIST, folder))  # paths relative to the scene file, as a user writes them
+    reference = json.loads((WRIST / "reference_0002.json").read_text())["bones"]
+    bones = [{"name": name, "volume": {"path": str(data / "volumes" / f"{stem}_dcm_cropped.tif"),
+                                       "voxel_size_mm": [0.39625, 0.39625, 0.625]},
+              "initial_pose": {"world_from_mesh": reference[name]["world_from_mesh"]}, "register": name == "radius"}
+             for name, stem in (("radius", "rad"), ("ulna", "uln"))]
+    views = [{"name": cam, "image": str(data / "radiographs" / cam / f"xr_rad_uln_{cam}_UND.0002.tif"),
+              "fluoroscope": {"camera_file": str(data / "calibration" / f"xr_calib_wrist_{cam}.txt"),
+                              "format": "mayacam"},
+              "exclude": {"below": 8, "margin_px": 24}, "preparation": {"log": True, "flatten_px": 50},
+              "roi": {"margin_mm": 5}} for cam in ("cam01", "cam02")]
+    return {"bones": bones, "views": views, "objective": {"gradient_correlation": 1.0},
+            "search": {"rotation_deg": 12, "translation_mm": 12},
+            "optimizer": {"global": "GN_CRS2_LM", "max_evals": 600, "coarse_size_px": 220, "restarts": 2,
+                          "restart_threshold": "agree"}}
+
+
+@pytest.mark.skipif(not WRIST.is_dir(), reason="needs ../shared/data/autoscoper_wrist")
+def test_the_wrist_scene_renders_as_the_python_recipe_does(tmp_path, renderer, gl_platform):
+    """`drrreg render` of the scene gives the DRRs of the README's Python recipe, over the radiographs' bones."""
+    from drrreg.cli import main
+    from drrreg.io.cameras import read_mayacam
+    from drrreg.io.volumes import read_volume
+    from drrreg.model import BoneModel
+    from drrreg.render import DRRRenderer
+
+    path = write(tmp_path, wrist_scene(tmp_path), "wrist.json")
+    scene = load_scene(path)
+    assert [(b.name, b.register) for b in scene.bones] == [("radius", True), ("ulna", False)]
+    out = tmp_path / "drr"
+    assert main(["render", str(path), "--kind", "volume_drr", "--out", str(out), "--platform", gl_platform]) == 0
+    reference = json.loads((WRIST / "reference_0002.json").read_text())["bones"]
+    models = [BoneModel(volume=read_volume(WRIST / "volumes" / f"{stem}_dcm_cropped.tif", frame="autoscoper",
+                                           voxel_size_mm=(0.39625, 0.39625, 0.625))) for stem in ("rad", "uln")]
+    poses = [np.array(reference[name]["world_from_mesh"]) for name in ("radius", "ulna")]
+    for cam, view in scene.views.items():
+        camera = read_mayacam(WRIST / "calibration" / f"xr_calib_wrist_{cam}.txt")
+        _same_projection(view.fluoroscope, camera)
+        drr = np.load(out / f"{cam}_volume_drr.npy")
+        python = DRRRenderer(renderer).render([camera], models, poses)[0]
+        assert np.abs(drr - python).max() < 1e-3 * python.max()  # two GL contexts: float32 sums, 2e-4 apart
+        data = read_view_targets(view)
+        raw, excluded = data["image"], data["exclude"]
+        np.testing.assert_array_equal(excluded, ~ndimage.binary_erosion(raw >= 8, iterations=24))  # the README's
+        assert drr.shape == raw.shape == (1760, 1760)
+        bone = drr > 0.2 * drr.max()
+        assert bone.mean() > 0.01 and not excluded[bone].any()  # the bones lie in the collimator's field
+        # and on the radiograph's bones: darker than the soft tissue around them
+        around = ndimage.binary_dilation(drr > 0, iterations=40) & ~(drr > 0) & ~excluded
+        assert np.median(raw[bone]) < np.median(raw[around]) - 15, (np.median(raw[bone]), np.median(raw[around]))
