@@ -227,19 +227,31 @@ def _check_names(path, views, bones=()) -> None:
 
 
 def cmd_render(args) -> int:
+    if args.out is None and args.overlay is None:
+        raise UsageError("give --out DIR (the renders), --overlay DIR (the initial poses over each view's "
+                         "target, to review before registering), or both")
+    if args.poses is not None and (args.out is None or args.overlay is not None):
+        raise UsageError("--poses renders a sequence into --out DIR; --overlay is for the scene's initial poses")
     scene = load_scene(args.scene, _scale(args.mesh_scale))
     _check_names(scene.path, scene.views, [b.name for b in scene.bones])
-    out = Path(args.out)
-    written = [] if args.poses is not None else [out / "renders.json", *(  # --poses: a new folder
+    out = None if args.out is None else Path(args.out)
+    written = [] if args.poses is not None or out is None else [out / "renders.json", *(  # --poses: a new folder
         out / f"{_render_stem(view, kind)}{ext}" for view in scene.views for kind in args.kind
         for ext in (".png", ".npy"))]
-    check_outputs({"--out": written}, [*_scene_inputs(scene), args.poses], {"--out": out})
+    overlays = [] if args.overlay is None else list(_overlay_paths(scene, Path(args.overlay)).values())
+    check_outputs({"--out": written, "--overlay": overlays}, [*_scene_inputs(scene), args.poses],
+                  {"--out": out, "--overlay": args.overlay})
     if args.poses is not None:
         return _render_poses(args, scene)
     with _renderer(args.platform) as renderer:
-        written = _render_views(renderer, scene.fluoroscopes, [b.model for b in scene.bones],
-                                [b.initial_world_from_mesh for b in scene.bones], args.kind, Path(args.out))
-    print(f"wrote {len(written)} images of {len(scene.views)} view(s) to {args.out}")
+        if out is not None:
+            written = _render_views(renderer, scene.fluoroscopes, [b.model for b in scene.bones],
+                                    [b.initial_world_from_mesh for b in scene.bones], args.kind, out)
+            print(f"wrote {len(written)} images of {len(scene.views)} view(s) to {args.out}")
+        if args.overlay is not None:
+            _write_overlays(scene, renderer, {b.name: b.initial_world_from_mesh for b in scene.bones if b.register},
+                            Path(args.overlay))
+            print(f"wrote {len(overlays)} overlay(s) of the initial pose over the views' targets to {args.overlay}")
     return 0
 
 
@@ -279,7 +291,8 @@ def _register_and_report(scene, renderer, out_json: Path, overlay_dir, quiet: bo
         doc = {"scene": str(scene.path), "bones": {name: r.to_dict() for name, r in results.items()}}
     write_json(out_json, doc)
     if overlay_dir is not None:
-        _write_overlays(scene, renderer, results, Path(overlay_dir))
+        _write_overlays(scene, renderer, {name: r.world_from_mesh for name, r in results.items()}, Path(overlay_dir),
+                        {name: r.quality for name, r in results.items()})
     return results
 
 
@@ -290,18 +303,18 @@ def _overlay_paths(scene, out: Path) -> dict:
             for bone in bones for view in scene.views}
 
 
-def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
+def _write_overlays(scene, renderer, fitted: dict, out: Path, qualities: dict | None = None) -> None:
+    """The review picture of each bone of `fitted` (name -> world_from_mesh) over each view's target, the
+    other bones at their initial poses; `qualities` (name -> a registration's quality) titles them."""
     drr = DRRRenderer(renderer)
     paths = _overlay_paths(scene, out)
-    poses = {b.name: results[b.name].world_from_mesh if b.name in results else b.initial_world_from_mesh
-             for b in scene.bones}
-    for bone in (b for b in scene.bones if b.name in results):
-        result = results[bone.name]
+    poses = {b.name: fitted.get(b.name, b.initial_world_from_mesh) for b in scene.bones}
+    for bone in (b for b in scene.bones if b.name in fitted):
         targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone,
-                                     result.world_from_mesh)
+                                     poses[bone.name])
         for name, view in scene.views.items():
             # coverage: its outline is sub-pixel smooth where a silhouette's is a staircase
-            coverage = renderer.render(view.fluoroscope, bone.model.mesh, result.world_from_mesh, "coverage")
+            coverage = renderer.render(view.fluoroscope, bone.model.mesh, poses[bone.name], "coverage")
             target = targets[name]
             image = read_image(view.image) if view.image is not None else None
             residual = None
@@ -309,7 +322,7 @@ def _write_overlays(scene, renderer, results: dict, out: Path) -> None:
                 rendered = drr.render([view.fluoroscope], [b.model for b in scene.bones],
                                       [poses[b.name] for b in scene.bones])[0]
                 residual = residual_image(target.image, rendered, target.roi)
-            quality = result.quality or {}
+            quality = (qualities or {}).get(bone.name) or {}
             # over a radiograph alone (no target outline), the model's outline only: a filled projection hides the bone
             write_overlay(paths[bone.name, name], target.mask, coverage >= 0.5 if target.has_silhouette else None,
                           image, list(target.contours), outline_contours(coverage),
@@ -773,7 +786,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "bone), alpha_deg, beta_deg, gamma_deg (thesis convention), x_mm, y_mm, z_mm (the "
                         "centroid's displacement), as drrreg track writes (a track CSV itself is read from its "
                         "4x4 columns T00..T33)")
-    p.add_argument("--out", required=True, help="output folder (created; with --poses it must be new or empty)")
+    p.add_argument("--out", help="output folder (created; with --poses it must be new or empty)")
+    p.add_argument("--overlay", metavar="DIR",
+                   help="write, per view, the initial pose's outline over the view's target (as drrreg register "
+                        "--overlay does), to review a guessed pose (drrreg init) before registering")
     platform_option(p)
     scale_option(p)
     p.set_defaults(func=cmd_render)

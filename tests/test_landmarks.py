@@ -291,3 +291,36 @@ def test_init_recovers_the_wrists_radius_pose_from_its_ct_through_both_cameras()
     fit = fit_landmarks(model, picks(model, cameras, truth, noise_px=2.0, seed=0), cameras)
     assert geodesic_angle_deg(fit.world_from_mesh, truth) < 3.0
     assert np.linalg.norm(centre_error_mm(fit.world_from_mesh, truth, reference["centroid_mesh_mm"])) < 1.5
+
+
+def overlap_fraction(path):
+    """Of an overlay picture's coloured pixels, the fraction where target and projection overlap (green)."""
+    import cv2
+
+    b, g, r = (channel.astype(int) for channel in cv2.split(cv2.imread(str(path))))
+    green = (g > 60) & (g > 2 * b) & (g > 2 * r)
+    blue_or_red = ((b > 60) & (b > 2 * g)) | ((r > 60) & (r > 2 * g))
+    return green.sum() / (green.sum() + blue_or_red.sum())
+
+
+def test_render_overlay_shows_the_initial_pose_that_init_found(tmp_path, renderer, humerus, model, truth,
+                                                               gl_platform, capsys):
+    from drrreg.synthetic import write_case
+
+    views = biplane(1000, 700, 1.6, (320, 320))
+    start = world_from_mesh([10, 0, 5], [15, -10, 5], "rotvec", mesh_centroid(humerus)) @ truth
+    scene = write_case(tmp_path / "case", MESH, humerus, views, truth, start, renderer, target="mask")
+    picked = write_picks(tmp_path / "p.csv", picks(model, views, truth, noise_px=0.5))
+    found = scene.with_name("scene_init.json")
+    assert main(["init", str(scene), "--landmarks-2d", str(picked), "--landmarks-3d",
+                 str(write_model(tmp_path / "m.csv", model)), "--out", str(found)]) == 0
+    for path, folder in ((scene, tmp_path / "start"), (found, tmp_path / "found")):
+        assert main(["render", str(path), "--overlay", str(folder), "--platform", gl_platform]) == 0
+        assert "overlay(s) of the initial pose" in capsys.readouterr().out
+        assert not (folder / "renders.json").exists()  # no --out: the overlays alone
+    for view in views:
+        # the mask is the silhouette at the truth: the found pose covers it, the start pose misses much of it
+        assert overlap_fraction(tmp_path / "found" / f"{view}_overlay.png") > 0.8
+        assert overlap_fraction(tmp_path / "start" / f"{view}_overlay.png") < 0.6
+    assert main(["render", str(scene), "--platform", gl_platform]) == 2
+    assert "give --out DIR" in capsys.readouterr().err
