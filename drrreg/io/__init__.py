@@ -20,6 +20,9 @@ defined once:
   and its ``.tra`` pose files.
 - `drrreg.io.dicom`: DICOM images and their geometry tags (header alone:
   `read_dicom_geometry`).
+- `drrreg.io.landmarks`: anatomical landmarks picked in the views (pixels) and
+  on the bone model (mm), for ``drrreg init`` (`read_landmarks_2d`,
+  `read_landmarks_3d`).
 
 The modules are imported by name (``from drrreg.io.scene import load_scene``):
 this package imports none of them, so the lowest stages can write through
