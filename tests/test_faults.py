@@ -69,7 +69,7 @@ from drrreg.fluoroscope import PerspectiveFluoroscope, biplane, world_from_sourc
 from drrreg.io.files import write_json
 from drrreg.io.images import read_image, read_mask, read_outline_csv
 from drrreg.io.scene import load_scene, scene_dict
-from drrreg.io.volumes import MAX_VOLUME_VOXELS, read_volume
+from drrreg.io.volumes import MAX_VOLUME_VOXELS, read_volume, read_volume_values
 from drrreg.mesh import load_mesh
 from drrreg.pose import geodesic_angle_deg, world_from_mesh
 
@@ -545,6 +545,7 @@ def inputs(tmp_path, ball_scene, ball_sequence):
 SAME_FILE = {
     "render": ("scene", lambda p, out: ["render", p["scene"], "--out", out]),
     "register": ("scene", lambda p, out: ["register", p["scene"], "--out", out, "--quiet"]),
+    "score": ("scene", lambda p, out: ["score", p["scene"], "--out", out]),
     "calibrate": ("camera", lambda p, out: ["calibrate", "mayacam", p["camera"], "--out", out]),
     "import-autoscoper": ("trial", lambda p, out: ["import-autoscoper", p["trial"], "--out", out]),
     "export-tra": ("poses", lambda p, out: ["export-tra", p["poses"], "--out", out]),
@@ -744,3 +745,70 @@ def test_poses_written_with_six_decimals_are_read_as_rigid_and_clearly_non_rigid
         write_json(result, {"scene": str(scene), "world_from_mesh": six_decimals(bad)})
         fails(["evaluate", result, scene, "--out", out], capsys, f"{result}: world_from_mesh is not a rotation",
               "not rigid")
+
+
+# --- NIfTI volumes ---------------------------------------------------------------------------------------------------
+def ct_cube_nifti(path: Path, **header) -> Path:
+    """A 24^3 NIfTI of 1 mm voxels stored as HU + 1024: a 12 mm cube of 1000 HU in air, scl_inter -1024."""
+    nibabel = pytest.importorskip("nibabel")
+    stored = np.full((24, 24, 24), 24, np.int16)  # -1000 HU
+    stored[6:18, 6:18, 6:18] = 2024  # 1000 HU
+    image = nibabel.Nifti1Image(stored, np.eye(4))
+    image.header.set_slope_inter(1, -1024)
+    nibabel.save(image, path)
+    return path
+
+
+def test_a_nifti_with_an_intercept_is_scaled_once(tmp_path, capsys):
+    nibabel = pytest.importorskip("nibabel")
+    ct = ct_cube_nifti(tmp_path / "ct.nii.gz")
+    values = read_volume_values(ct).values
+    assert values.dtype == np.float32
+    np.testing.assert_array_equal(values, nibabel.load(ct).get_fdata().transpose(2, 1, 0))
+    assert values.min() == -1000 and values.max() == 1000
+    out = tmp_path / "cube.stl"
+    assert main(["mesh", str(ct), "--threshold", "200", "--out", str(out)]) == 0  # twice scaled: no bone at 200 HU
+    assert load_mesh(out).volume == pytest.approx(12 ** 3, rel=0.1)
+
+
+def test_a_nifti_without_a_voxel_size_is_refused_naming_pixdim(tmp_path, capsys):
+    ct = ct_cube_nifti(tmp_path / "ct.nii")
+    raw = bytearray(ct.read_bytes())
+    raw[80:92] = struct.pack("<3f", 0, 0, 0)  # pixdim[1:4]
+    raw[252:256] = struct.pack("<2h", 0, 0)  # qform_code, sform_code: the affine is pixdim's
+    ct.write_bytes(bytes(raw))
+    fails(["mesh", ct, "--threshold", "200", "--out", tmp_path / "m.stl"], capsys, ct, "pixdim[1:4]",
+          "[0.0, 0.0, 0.0]", "no voxel size")
+    assert not (tmp_path / "m.stl").exists()
+
+
+def test_cifti_and_four_d_niftis_are_refused_in_words(tmp_path, capsys):
+    nibabel = pytest.importorskip("nibabel")
+    from nibabel import cifti2
+
+    brain = cifti2.BrainModelAxis.from_mask(np.ones((2, 2, 2), bool), affine=np.eye(4))
+    cifti = tmp_path / "scan.dtseries.nii"
+    cifti2.Cifti2Image(np.zeros((3, len(brain)), np.float32), header=(cifti2.SeriesAxis(0, 1, 3), brain)).to_filename(
+        cifti)
+    fails(["mesh", cifti, "--threshold", "200", "--out", tmp_path / "m.stl"], capsys, cifti, "Cifti2Image",
+          "not a NIfTI-1 or NIfTI-2 volume", absent=["AttributeError"])
+    series = tmp_path / "series.nii"
+    nibabel.save(nibabel.Nifti1Image(np.zeros((4, 4, 4, 3), np.int16), np.eye(4)), series)
+    fails(["mesh", series, "--threshold", "200", "--out", tmp_path / "m.stl"], capsys, series, "3 dimensions",
+          "(4, 4, 4, 3)")
+    assert not (tmp_path / "m.stl").exists()
+
+
+def test_a_volume_that_cannot_fit_in_memory_is_refused_from_its_header(tmp_path, capsys, monkeypatch):
+    nibabel = pytest.importorskip("nibabel")
+    import drrreg.io.volumes
+
+    ct = ct_cube_nifti(tmp_path / "ct.nii")
+    monkeypatch.setattr(drrreg.io.volumes, "_available_memory_bytes", lambda: 100_000)
+
+    def never(*args, **kwargs):
+        raise AssertionError("the voxels were read")
+
+    monkeypatch.setattr(nibabel.Nifti1Image, "get_fdata", never)
+    fails(["mesh", ct, "--threshold", "200", "--out", tmp_path / "m.stl"], capsys, ct, "24 x 24 x 24 voxels of 2 bytes",
+          "needs about 0.0 GiB", "crop it", "downsample")

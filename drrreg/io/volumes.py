@@ -27,8 +27,9 @@ DICOM series, NIfTI, NRRD: the patient frame, LPS by default
       oriented slices are refused, as are series mixed in one folder.
     - NIfTI: nibabel's affine (the sform, else the qform, else the pixdim
       scaling of nibabel's base affine) maps ``(i, j, k)`` to RAS+ mm; drrreg
-      negates x and y for LPS.
-      scl_slope / scl_inter are applied.
+      negates x and y for LPS.  A zero voxel size (pixdim) without an sform is
+      refused (nibabel would read 1 mm), as are CIFTI-2 and other non-volume images.
+      scl_slope / scl_inter are applied (once); values are read as float32.
     - NRRD: ``space directions`` (one column per axis, i first) and
       ``space origin``; a ``space`` of right-anterior-superior (or
       left-anterior-superior) is turned into LPS; ``scanner-xyz``,
@@ -100,12 +101,37 @@ __all__ = [
 MAX_VOLUME_VOXELS = 1024 ** 3
 
 
-def _check_voxels(shape, where: str) -> None:
-    """Refuse, from its header's shape, a volume of more than `MAX_VOLUME_VOXELS` voxels."""
+def _check_voxels(shape, where: str, stored_bytes: int = 4) -> None:
+    """Refuse, from its header, a volume of more than `MAX_VOLUME_VOXELS` voxels or one that cannot fit in memory.
+
+    Reading holds the stored values (`stored_bytes` a voxel) beside float32 values and their reordered copy.
+    """
     count = int(np.prod([int(n) for n in shape], dtype=object))
+    size = " x ".join(str(int(n)) for n in shape)
     if count > MAX_VOLUME_VOXELS:
-        raise InputError(f"{where}: the volume is {' x '.join(str(int(n)) for n in shape)} voxels ({count}), more "
+        raise InputError(f"{where}: the volume is {size} voxels ({count}), more "
                          f"than drrreg reads (at most {MAX_VOLUME_VOXELS}, e.g. 1024^3); crop or resample it first")
+    need, free = count * (stored_bytes + 8), _available_memory_bytes()
+    if free is not None and need > free:
+        raise InputError(f"{where}: reading the volume ({size} voxels of {stored_bytes} bytes) needs about "
+                         f"{need / 2 ** 30:.1f} GiB of memory, {free / 2 ** 30:.1f} GiB is available; crop it to the "
+                         "bone (e.g. 3D Slicer's Crop Volume) or downsample it (e.g. every second voxel) first")
+
+
+def _available_memory_bytes() -> int | None:
+    """Memory this process can still have (Linux's MemAvailable, within a cgroup limit); None where unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            free = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError):
+        return None
+    try:  # a container's limit (cgroup v2)
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit != "max":
+            free = min(free, int(limit) - int(Path("/sys/fs/cgroup/memory.current").read_text()))
+    except (OSError, ValueError):
+        pass
+    return free
 
 
 #: File name endings `read_volume` reads (a folder is a DICOM series).
@@ -427,14 +453,20 @@ def _check_frame(frame, allowed, where: str) -> None:
         raise InputError(f"{where}: frame must be one of {', '.join(allowed)} for this format, got {frame!r}")
 
 
+def _three_d_shape(shape: tuple, where: str, what: str) -> tuple:
+    """The 3-D shape of a volume of `shape`, without trailing singleton axes (NIfTI / NRRD keep them)."""
+    given = tuple(shape)
+    while len(shape) > 3 and shape[-1] == 1:
+        shape = shape[:-1]
+    if len(shape) != 3:
+        raise InputError(f"{where}: a volume needs 3 dimensions, this {what} has shape {given}")
+    if min(shape) < 1:
+        raise InputError(f"{where}: the {what} is empty (shape {given})")
+    return tuple(shape)
+
+
 def _three_d(values: np.ndarray, where: str, what: str) -> np.ndarray:
-    while values.ndim > 3 and values.shape[-1] == 1:  # NIfTI / NRRD keep trailing singleton axes
-        values = values[..., 0]
-    if values.ndim != 3:
-        raise InputError(f"{where}: a volume needs 3 dimensions, this {what} has shape {values.shape}")
-    if min(values.shape) < 1:
-        raise InputError(f"{where}: the {what} is empty (shape {values.shape})")
-    return values
+    return values.reshape(_three_d_shape(values.shape, where, what))
 
 
 def _voxel_size(voxel_size_mm, where: str, why: str) -> np.ndarray:
@@ -508,22 +540,35 @@ def _read_tiff(path: Path, voxel_size_mm, origin_mm, flip, frame: str, where: st
 def _read_nifti(path: Path, where: str):
     import nibabel
 
+    unreadable = (nibabel.filebasedimages.ImageFileError, nibabel.spatialimages.HeaderDataError, OSError, ValueError,
+                  EOFError)
     try:
+        with nibabel.openers.ImageOpener(str(path)) as f:  # the header as written: loading sets a zero pixdim to 1
+            block = f.read(nibabel.Nifti2Header.sizeof_hdr)
+        kinds = [kind for kind in (nibabel.Nifti1Header, nibabel.Nifti2Header) if kind.may_contain_header(block)]
+        written = kinds[0](block[:kinds[0].sizeof_hdr], check=False) if kinds else None  # else nibabel says why
+        pixdim = None if written is None else [float(x) for x in written["pixdim"][1:4]]
+        if pixdim is not None and written["sform_code"] == 0 and 0 in pixdim:
+            raise InputError(f"{where}: header field pixdim[1:4] (the voxel size, mm) is {pixdim} and there is no "
+                             "sform: the file gives no voxel size (it is not 1 mm); fix pixdim or the sform")
         image = nibabel.load(str(path))
-        _check_voxels(image.shape, where)
-        values = np.asarray(image.dataobj)
-        slope, inter = image.dataobj.slope, image.dataobj.inter
-        affine = np.asarray(image.affine, dtype=np.float64)
     except InputError:
         raise
-    except (nibabel.filebasedimages.ImageFileError, OSError, ValueError, EOFError) as exc:
+    except unreadable as exc:
         raise InputError(f"{where}: cannot read the NIfTI file: {exc}") from None
-    values = _three_d(values, where, "NIfTI image")
-    if (slope, inter) != (1.0, 0.0) and np.isfinite(slope) and np.isfinite(inter) and slope != 0:
-        values = values * slope + inter
+    if not isinstance(image, nibabel.Nifti1Image):  # NIfTI-2 is one; CIFTI-2 (.dtseries.nii, ...) is not a volume
+        raise InputError(f"{where}: a {type(image).__name__} file, not a NIfTI-1 or NIfTI-2 volume; give a 3-D CT "
+                         "volume")
+    shape = _three_d_shape(image.shape, where, "NIfTI image")
+    _check_voxels(shape, where, image.get_data_dtype().itemsize)
+    affine = np.asarray(image.affine, dtype=np.float64)
     if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) == 0:
         raise InputError(f"{where}: the NIfTI affine (sform / qform / pixdim) is singular or not finite: no spacing "
                          "or orientation; fix the header")
+    try:  # scl_slope / scl_inter applied once, by nibabel
+        values = image.get_fdata(dtype=np.float32, caching="unchanged").reshape(shape)
+    except (*unreadable, TypeError) as exc:
+        raise InputError(f"{where}: cannot read the NIfTI file's values: {exc}") from None
     return np.ascontiguousarray(values.transpose(2, 1, 0)), _LPS_FROM_RAS @ affine
 
 
