@@ -111,6 +111,16 @@ def test_single_view_fits_with_a_weak_depth_and_says_so(model, truth, humerus, c
     assert fit.residuals_mm == {} and fit.rms_px < 2.0
 
 
+def test_three_landmarks_in_one_view_are_said_to_fit_several_poses(model, truth, caplog):
+    """Three points in one perspective view fit up to four poses exactly (P3P): the warning names a rival."""
+    three = {name: model[name] for name in ("L0", "L1", "L2")}
+    view = {"A": biplane()["A"]}
+    with caplog.at_level(logging.WARNING, logger="drrreg.landmarks"):
+        fit = fit_landmarks(three, picks(three, view, truth), view)
+    assert "fits the landmarks almost as well" in caplog.text and "add a landmark" in caplog.text
+    assert fit.rms_px < 1e-6
+
+
 def fails(*args, match, **kwargs):
     with pytest.raises(InputError, match=match) as error:
         fit_landmarks(*args, **kwargs)
