@@ -84,6 +84,8 @@ def _as_bones(doc):
      "principal_point_px"),
     (("views", 1, "fluoroscope", "source_to_imag_mm"), 1000, "views[1].fluoroscope", "source_to_imag_mm",
      "source_to_image_mm"),
+    (("views", 0, "fluoroscope"), {"projection_matrix": np.eye(3, 4).tolist(), "image_size_px": [64, 64],
+                                   "pixel_spacing": 0.5}, "views[0].fluoroscope", "pixel_spacing", "pixel_spacing_mm"),
     (("views", 0, "exlude"), "a_mask.png", "views[0]", "exlude", "exclude"),
     (("views", 0, "roi"), {"margn_px": 5}, "views[0].roi", "margn_px", "margin_px"),
     (("views", 1, "preparation", "flaten_px"), 20, "views[1].preparation", "flaten_px", "flatten_px"),
@@ -98,6 +100,14 @@ def test_a_misspelt_scene_key_is_refused_with_the_closest_known_one(folder, keys
     message = load_error(load_scene, path)
     assert f"{path}{': ' + where if where else ''}: unknown key(s) [{wrong!r}] (did you mean {right!r}?); known: " \
         in message, message
+
+
+def test_a_dicom_fluoroscope_takes_its_geometry_from_the_file_alone(folder):
+    doc = scene_doc()
+    doc["views"][0]["fluoroscope"] = {"dicom": "a.dcm", "pixel_spacing_mm": 0.3}
+    path = write(folder, doc)
+    assert f"{path}: views[0].fluoroscope: unknown key(s) ['pixel_spacing_mm']; known: dicom" \
+        in load_error(load_scene, path)
 
 
 @pytest.mark.parametrize("keys, value, where, wrong, right", [
