@@ -66,6 +66,13 @@ def test_triangulation_leaves_out_a_landmark_in_one_view_and_reports_residuals(m
     assert all(0 < r < 4 for views_ in tri.residuals_px.values() for r in views_.values())
 
 
+def test_triangulation_leaves_out_landmarks_whose_rays_are_nearly_parallel(model, truth):
+    views = biplane(inter_beam_angle_deg=1.0)  # below MIN_RAY_ANGLE_DEG: no depth to speak of
+    assert triangulate(picks(model, views, truth), views).points_mm == {}
+    views = biplane(inter_beam_angle_deg=3.0)
+    assert len(triangulate(picks(model, views, truth), views).points_mm) == len(model)
+
+
 def test_biplane_pose_within_the_bound_that_1_px_of_noise_allows(model, truth, humerus):
     """1 px at the detector is 0.35 mm at the isocentre (0.5 mm / magnification 1.43); five landmarks
     whose least spread off the humerus's long axis is 24 mm give a rotation error of about
