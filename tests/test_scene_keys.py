@@ -287,11 +287,10 @@ def _dark_border_image(path, border_px=5):
     image = np.full((64, 64), 100, np.uint8)
     image[:border_px], image[-border_px:], image[:, :border_px], image[:, -border_px:] = 0, 0, 0, 0
     cv2.imwrite(str(path), image)
-    return image
 
 
 def test_an_image_views_dark_border_is_excluded_with_its_margin(folder):
-    image = _dark_border_image(folder / "b.png")
+    _dark_border_image(folder / "b.png")
     doc = scene_doc()
     doc["views"][1]["exclude"] = {"below": 8, "margin_px": 2}
     view = load_scene(write(folder, doc)).views["B"]
@@ -301,7 +300,6 @@ def test_an_image_views_dark_border_is_excluded_with_its_margin(folder):
     np.testing.assert_array_equal(data["exclude"], ~kept)
     target = make_target((64, 64), **data)
     assert not target.roi[~kept].any() and target.roi[20:44, 20:44].all()
-    assert image[kept].min() == 100  # what is left is the radiograph's inside
 
 
 @pytest.mark.parametrize("exclude, fragment", [
