@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .checks import MAX_IMAGE_SIZE_PX, check_keys
+from .checks import MAX_IMAGE_SIZE_PX, all_finite, check_keys
 from .errors import InputError
 
 __all__ = ["POLARITIES", "DarkExclusion", "Preparation", "prepare_image"]
@@ -118,9 +118,10 @@ class DarkExclusion:
     margin_px: int = 0
 
     def __post_init__(self):
-        if isinstance(self.below, bool) or not isinstance(self.below, (int, float)) or not np.isfinite(self.below):
+        if isinstance(self.below, bool) or not isinstance(self.below, (int, float)) or not all_finite(self.below):
             raise InputError(f"below must be a finite grey level of the raw image, got {self.below!r}")
-        if isinstance(self.margin_px, bool) or not isinstance(self.margin_px, int) or not 0 <= self.margin_px <= MAX_IMAGE_SIZE_PX:
+        margin = self.margin_px
+        if isinstance(margin, bool) or not isinstance(margin, int) or not 0 <= margin <= MAX_IMAGE_SIZE_PX:
             raise InputError(f"margin_px must be a whole number of pixels from 0 to {MAX_IMAGE_SIZE_PX}, "
                              f"got {self.margin_px!r}")
 

@@ -256,7 +256,9 @@ def test_a_view_reads_its_fluoroscope_from_a_vtkcam_file_in_its_length_unit(fold
     ({"camera_file": "cam.txt", "format": "mayacam", "pixel_spacing": 0.2},
      "views[0].fluoroscope: unknown key(s) ['pixel_spacing'] (did you mean 'pixel_spacing_mm'?)"),
     ({"camera_file": "cam.txt", "format": "mayacam", "pixel_spacing_mm": 0},
-     "views[0].fluoroscope.pixel_spacing_mm must be > 0"),
+     "views[0].fluoroscope.pixel_spacing_mm: the detector's pixel spacing along u must be a positive number of mm"),
+    ({"camera_file": "cam.txt", "format": "mayacam", "pixel_spacing_mm": "0.2"},
+     "views[0].fluoroscope.pixel_spacing_mm: the detector's pixel spacing along u must be a positive number of mm"),
     ({"camera_file": "cam.txt", "format": "mayacam", "length_unit": "inch"},
      "views[0].fluoroscope.length_unit: the camera file's length unit must be one of mm, cm, m, got 'inch'"),
     ({"camera_file": "bad.txt", "format": "mayacam"}, "views[0].fluoroscope.camera_file: "),
@@ -306,6 +308,7 @@ def test_an_image_views_dark_border_is_excluded_with_its_margin(folder):
     ({"below": 8, "margin": 2}, "views[1].exclude: unknown key(s) ['margin'] (did you mean 'margin_px'?)"),
     ({"margin_px": 2}, "views[1].exclude: give 'below': the grey level of the raw image"),
     ({"below": "8"}, "views[1].exclude.below must be a finite grey level of the raw image, got '8'"),
+    ({"below": 10 ** 400}, "views[1].exclude.below must be a finite grey level of the raw image"),
     ({"below": 8, "margin_px": 2.5}, "views[1].exclude.margin_px must be a whole number of pixels from 0 to 16384"),
     ({"below": 8, "margin_px": -1}, "views[1].exclude.margin_px must be a whole number of pixels"),
 ])

@@ -89,7 +89,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import all_finite, check_keys, image_size_px, positive
+from ..checks import all_finite, check_keys, image_size_px
 from ..errors import InputError
 from ..fluoroscope import fluoroscope_from_dict
 from ..mesh import load_mesh
@@ -295,8 +295,11 @@ def _camera_file(spec: dict, base: Path, where: str):
                          f"got {fmt!r}")
     check_keys(spec, {"camera_file", "format", *CAMERA_FORMATS[fmt]}, where, SceneError)
     path = resolve_path(base, spec["camera_file"], f"{where}.camera_file")
-    # without a pixel spacing, SID is in pixels (as drrreg calibrate without --pixel-spacing): the projection is the same
-    spacing = positive(spec.get("pixel_spacing_mm", 1.0), f"{where}.pixel_spacing_mm")
+    # without a pixel spacing SID is in pixels (as drrreg calibrate without --pixel-spacing): the same projection
+    spacing = spec.get("pixel_spacing_mm", 1.0)
+    if isinstance(spacing, bool) or not isinstance(spacing, (int, float)) or not all_finite(spacing) or spacing <= 0:
+        raise SceneError(f"{where}.pixel_spacing_mm: the detector's pixel spacing along u must be a positive number "
+                         f"of mm, got {spacing!r}")
     unit = spec.get("length_unit", "mm")
     if not isinstance(unit, str) or unit not in LENGTH_UNITS_MM:
         raise SceneError(f"{where}.length_unit: the camera file's length unit must be one of "
