@@ -238,6 +238,14 @@ def test_a_view_reads_its_fluoroscope_from_drrreg_calibrates_json_and_xmalab_dlt
     assert scene.views["B"].fluoroscope.source_to_image_mm == pytest.approx(1000)
 
 
+def test_a_sequence_view_reads_its_fluoroscope_from_a_camera_file_too(folder):
+    true = biplane(1000, 700, 2.0, (64, 64))["A"]
+    write_mayacam(folder / "cam.txt", true)
+    doc = sequence_doc()
+    doc["views"][0]["fluoroscope"] = {"camera_file": "cam.txt", "format": "mayacam", "pixel_spacing_mm": 2.0}
+    _same_projection(read_sequence(write(folder, doc, "sequence.json")).views["A"].fluoroscope, true)
+
+
 def test_a_view_reads_its_fluoroscope_from_a_vtkcam_file_in_its_length_unit(folder):
     (folder / "cam.yaml").write_text("version: 1.0\nfocal-point: [0.0, 0.0, 0.0]\ncamera-position: [0.0, -70.0, 0.0]\n"
                                      "view-up: [0.0, 0.0, 1.0]\nview-angle: 30.0\nimage-width: 64\nimage-height: 64\n")
