@@ -40,7 +40,8 @@ from .render import PLATFORMS, DRRRenderer, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
 from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
 from .synthetic import write_case, write_synthetic_sequence
-from .track import FLAGS, POSE_COLUMNS, load_sequence, read_poses, smooth_poses, track, write_overlays, write_poses
+from .track import (FLAGS, GOOD_FLAGS, POSE_COLUMNS, load_sequence, read_poses, smooth_poses, track, write_overlays,
+                    write_poses)
 from .volume import hu_to_attenuation, mesh_from_volume
 
 #: `drrreg render --kind` -> the renderer's kind; "volume_drr" is the DRR of the scene's bones
@@ -576,6 +577,10 @@ def cmd_import_autoscoper(args) -> int:
     return 0
 
 
+#: Most frames `drrreg export-tra` writes: a .tra file has a line per frame from 0 (16 min at 1000 frames/s).
+MAX_TRA_FRAMES = 1_000_000
+
+
 def cmd_export_tra(args) -> int:
     check_outputs({"--out": args.out}, [args.poses])
     rows = read_poses(args.poses)
@@ -583,15 +588,33 @@ def cmd_export_tra(args) -> int:
     if args.bone is None and len(bones) > 1:
         raise UsageError(f"{args.poses} holds several bones ({', '.join(bones)}): choose one with --bone")
     bone = args.bone or (bones[0] if bones else None)
-    chosen = {r["frame"]: np.array([r[c] for c in POSE_COLUMNS]).reshape(4, 4) for r in rows if r["bone"] == bone}
+    chosen, lines, untracked = {}, {}, 0  # frame -> pose (None: not tracked), its line
+    for line, row in enumerate(rows, 2):  # numbered as read_poses numbers them
+        if row["bone"] != bone:
+            continue
+        frame, where = row["frame"], f"{args.poses}, line {line}: frame {row['frame']}"
+        if frame in chosen:
+            raise UsageError(f"{where} of {bone} is also on line {lines[frame]}: keep one row per frame")
+        if not 0 <= frame < MAX_TRA_FRAMES:
+            raise UsageError(f"{where}: a .tra file has one line per frame from 0, so frame numbers run from 0 to "
+                             f"{MAX_TRA_FRAMES - 1}; fix the frame column")
+        pose = np.array([row[c] for c in POSE_COLUMNS]).reshape(4, 4)
+        if row["flag"] in GOOD_FLAGS and np.isnan(pose).any():
+            column = POSE_COLUMNS[int(np.flatnonzero(np.isnan(pose))[0])]
+            raise UsageError(f"{where}: column {column} is empty or NaN in a pose flagged {row['flag']}; give the "
+                             "whole pose, or flag the row missing_frame")
+        untracked += row["flag"] not in GOOD_FLAGS
+        chosen[frame], lines[frame] = (pose if row["flag"] in GOOD_FLAGS else None), line
     if not chosen:
         raise UsageError(f"{args.poses} has no poses of bone {bone!r} (bones: {', '.join(bones) or 'none'})")
-    if min(chosen) < 0:
-        raise UsageError(f"{args.poses}: negative frame numbers cannot be Autoscoper frame indices")
+    if untracked:
+        flags = " or ".join(f for f in FLAGS if f not in GOOD_FLAGS)
+        logger.warning("%s: %d frame(s) of %s flagged %s are written as NaN lines (not tracked, as Autoscoper writes "
+                       "frames without a pose)", args.poses, untracked, bone, flags)
     poses = [chosen.get(i) for i in range(max(chosen) + 1)]
     write_tra(args.out, poses, delimiter="," if args.delimiter == "comma" else " ")
-    print(f"wrote {sum(p is not None and not np.isnan(p).any() for p in poses)} pose(s) of {bone} "
-          f"(frames 0-{len(poses) - 1}, NaN where none) -> {args.out}")
+    print(f"wrote {sum(p is not None for p in poses)} pose(s) of {bone} (frames 0-{len(poses) - 1}, NaN where none) "
+          f"-> {args.out}")
     return 0
 
 

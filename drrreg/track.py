@@ -644,11 +644,11 @@ def _parse(fields: list[str], where: str) -> dict:
     return {c: out[c] for c in COLUMNS}
 
 
-def _read_lines(path: Path) -> tuple[list[str], bool]:
-    """Complete data lines of a track CSV, and whether an incomplete last line was left off."""
+def _read_lines(path: Path) -> tuple[list[str], str]:
+    """Complete data lines of a track CSV, and the text after its last newline ("" if none), left off."""
     text = read_text(path, "track CSV")
     lines = text.split("\n")
-    partial = lines.pop() != ""  # text after the last newline: a line cut by an interruption
+    partial = lines.pop()  # a line cut by an interruption, or a whole one without its newline
     header = next(csv.reader([lines[0]])) if lines else []
     if header != COLUMNS:
         raise ValueError(f"{path} is not a drrreg track CSV (its first line should be the header "
@@ -665,8 +665,14 @@ def read_poses(path) -> list[dict]:
         If the file is not a track CSV or a line is malformed (naming the line).
     """
     path = Path(path)
-    lines, _ = _read_lines(path)
-    return [_parse(fields, f"{path}, line {i}") for i, fields in enumerate(csv.reader(lines), 2)]
+    lines, last = _read_lines(path)
+    rows = [_parse(fields, f"{path}, line {i}") for i, fields in enumerate(csv.reader(lines), 2)]
+    if last:  # no newline at the end: a whole row (another tool's, an editor's) is read, a cut one left off
+        try:
+            rows.append(_parse(next(csv.reader([last])), ""))
+        except ValueError:
+            _log.warning("%s: its last line is incomplete (a run cut while writing it?) and is left out", path)
+    return rows
 
 
 def _resume(out: Path, sequence: Sequence) -> list[dict]:

@@ -812,3 +812,82 @@ def test_a_volume_that_cannot_fit_in_memory_is_refused_from_its_header(tmp_path,
     monkeypatch.setattr(nibabel.Nifti1Image, "get_fdata", never)
     fails(["mesh", ct, "--threshold", "200", "--out", tmp_path / "m.stl"], capsys, ct, "24 x 24 x 24 voxels of 2 bytes",
           "needs about 0.0 GiB", "crop it", "downsample")
+
+
+# --- export-tra of hand-edited or flagged track CSVs -----------------------------------------------------------------
+def track_csv(path: Path, frames, flags=None, final_newline: bool = True) -> Path:
+    """A track CSV of bone "rad": frame f at a rotation of f deg about z, each frame's flag from `flags` (ok)."""
+    from drrreg.track import COLUMNS, POSE_COLUMNS, write_poses
+
+    rows = []
+    for frame in frames:
+        row = {c: np.nan for c in COLUMNS}
+        flag = (flags or {}).get(frame, "ok")
+        row.update(frame=frame, bone="rad", evaluations=10, objective=0.1, seconds=1.0, flag=flag)
+        if flag != "missing_frame":
+            row.update(zip(POSE_COLUMNS, world_from_mesh([0, 0, frame], [1.0, 2.0, 3.0], "xyz").ravel().tolist()))
+        rows.append(row)
+    write_poses(path, rows)
+    if not final_newline:
+        path.write_text(path.read_text().removesuffix("\n"))
+    return path
+
+
+def test_export_tra_keeps_the_last_frame_of_a_csv_without_a_final_newline(tmp_path, capsys):
+    from drrreg.io.autoscoper import read_tra
+
+    poses = track_csv(tmp_path / "poses.csv", [0, 1, 2], final_newline=False)
+    tra = tmp_path / "rad.tra"
+    assert main(["export-tra", str(poses), "--out", str(tra)]) == 0
+    got = read_tra(tra)
+    assert len(got) == 3 and all(p is not None for p in got)
+    np.testing.assert_allclose(got[2], world_from_mesh([0, 0, 2], [1.0, 2.0, 3.0], "xyz"), atol=1e-12)
+    poses.write_text(poses.read_text()[:-5])  # a line cut by an interruption: left out, with a warning
+    capsys.readouterr()
+    assert main(["export-tra", str(poses), "--out", str(tra)]) == 0
+    assert len(read_tra(tra)) == 2 and f"drrreg: warning: {poses}: its last line is incomplete" in capsys.readouterr().err
+
+
+def test_export_tra_refuses_a_duplicated_frame_naming_it(tmp_path, capsys):
+    poses = track_csv(tmp_path / "poses.csv", [0, 1, 2, 1])
+    tra = tmp_path / "rad.tra"
+    fails(["export-tra", poses, "--out", tra], capsys, f"{poses}, line 5: frame 1 of rad is also on line 3",
+          "one row per frame")
+    assert not tra.exists()
+
+
+def test_export_tra_refuses_a_nan_cell_of_a_tracked_pose_naming_its_line_and_column(tmp_path, capsys):
+    poses = track_csv(tmp_path / "poses.csv", [0, 1, 2])
+    lines = poses.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[2].split(",")
+    cells[header.index("T12")] = "nan"
+    poses.write_text("\n".join([*lines[:2], ",".join(cells), *lines[3:]]) + "\n")
+    tra = tmp_path / "rad.tra"
+    fails(["export-tra", poses, "--out", tra], capsys, f"{poses}, line 3: frame 1: column T12 is empty or NaN",
+          "flagged ok", "missing_frame")
+    assert not tra.exists()
+
+
+def test_export_tra_writes_poor_and_missing_frames_as_untracked_nan_lines_with_a_warning(tmp_path, capsys):
+    from drrreg.io.autoscoper import read_tra
+
+    poses = track_csv(tmp_path / "poses.csv", [0, 1, 2, 3], {1: "poor", 2: "missing_frame", 3: "global_fallback"})
+    tra = tmp_path / "rad.tra"
+    capsys.readouterr()
+    assert main(["export-tra", str(poses), "--out", str(tra)]) == 0
+    captured = capsys.readouterr()
+    got = read_tra(tra)
+    assert [p is None for p in got] == [False, True, True, False]
+    assert tra.read_text().splitlines()[1] == ",".join(["NaN"] * 16)
+    assert (f"drrreg: warning: {poses}: 2 frame(s) of rad flagged poor or missing_frame are written as NaN lines"
+            in captured.err)
+    assert "wrote 2 pose(s) of rad" in captured.out
+
+
+def test_export_tra_refuses_an_absurd_frame_number(tmp_path, capsys):
+    poses = track_csv(tmp_path / "poses.csv", [0, 100_000_000])
+    tra = tmp_path / "rad.tra"
+    fails(["export-tra", poses, "--out", tra], capsys, f"{poses}, line 3: frame 100000000", "one line per frame",
+          "fix the frame column", absent=["MemoryError"])
+    assert not tra.exists()
