@@ -40,8 +40,8 @@ from .render import PLATFORMS, DRRRenderer, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
 from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
 from .synthetic import write_case, write_synthetic_sequence
-from .track import (FLAGS, GOOD_FLAGS, POSE_COLUMNS, load_sequence, read_poses, smooth_poses, track, write_overlays,
-                    write_poses)
+from .track import (FLAGS, GOOD_FLAGS, POSE_COLUMNS, load_sequence, overlay_paths, read_poses, smooth_poses, track,
+                    write_overlays, write_poses)
 from .volume import hu_to_attenuation, mesh_from_volume
 
 #: `drrreg render --kind` -> the renderer's kind; "volume_drr" is the DRR of the scene's bones
@@ -664,12 +664,14 @@ def cmd_track(args) -> int:
     sequence = load_sequence(args.sequence)
     out = Path(args.out)
     smoothed = out.with_name(f"{out.stem}_smoothed{out.suffix}") if args.smooth else None
+    overlays = []
     if args.overlay:
         _check_names(sequence.path, sequence.fluoroscopes)
+        overlays = overlay_paths(sequence, args.overlay)
     frames = [f for b in sequence.bones for files in b.frames.values() for f in files.values()]
     # --out is read too: tracking resumes it
-    check_outputs({"--out": out, "--smooth": smoothed}, [sequence.path, *(b.mesh_path for b in sequence.bones),
-                                                         *frames], {"--overlay": args.overlay})
+    check_outputs({"--out": out, "--smooth": smoothed, "--overlay": overlays},
+                  [sequence.path, *(b.mesh_path for b in sequence.bones), *frames], {"--overlay": args.overlay})
     bar = None
     if not args.quiet:
         from tqdm import tqdm

@@ -74,7 +74,7 @@ _log = logging.getLogger(__name__)
 
 __all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "SE_COLUMNS", "FLAGS", "TrackingSettings", "Sequence",
            "TrackResult", "load_sequence", "predict_pose", "threshold_from_floor", "track", "read_poses", "write_poses",
-           "smooth_poses", "write_overlays"]
+           "smooth_poses", "write_overlays", "overlay_paths"]
 
 FLAGS = ("ok", "global_fallback", "poor", "missing_frame")
 GOOD_FLAGS = ("ok", "global_fallback")  # frames whose poses feed the prediction and the smoothing
@@ -832,6 +832,10 @@ def _frame_caption(rows: dict, sequence, truth) -> tuple[str, list[str]]:
     return flag, lines
 
 
+#: The contact sheet's name in `write_overlays`' folder.
+CONTACT_SHEET = "contact_sheet.png"
+
+
 def write_overlays(sequence: Sequence, rows, out_dir, renderer, thumbnail_px: int = 192, truth=None) -> Path:
     """Overlay PNGs of every frame and view, and a contact sheet of them all.
 
@@ -864,10 +868,21 @@ def write_overlays(sequence: Sequence, rows, out_dir, renderer, thumbnail_px: in
         panels = []
         for view in sequence.fluoroscopes:
             args = _frame_overlay(sequence, frame, by_frame[frame], view, renderer)
-            write_overlay(out / f"frame_{frame:05d}_{view}.png", *args, title=f"frame {frame}, view {view}: {flag}",
+            write_overlay(_overlay_path(out, frame, view), *args, title=f"frame {frame}, view {view}: {flag}",
                           notes=caption)
             panels.append((view, overlay_picture(*args, labels=False, min_size_px=thumbnail_px,
                                                  max_size_px=thumbnail_px, min_aspect=1.0).rgb))
         cells.append(SheetCell(panels, [f"frame {frame}: {flag}", *caption], FLAG_COLOURS[flag]))
     key = [(f"border: {flag}", FLAG_COLOURS[flag]) for flag in FLAGS[:3]]
-    return write_png(out / "contact_sheet.png", contact_sheet(cells, thumbnail_px, key=key))
+    return write_png(out / CONTACT_SHEET, contact_sheet(cells, thumbnail_px, key=key))
+
+
+def _overlay_path(out: Path, frame: int, view: str) -> Path:
+    return out / f"frame_{frame:05d}_{view}.png"
+
+
+def overlay_paths(sequence: Sequence, out_dir) -> list[Path]:
+    """Every file `write_overlays` may write into `out_dir`: each frame's overlay per view, the contact sheet."""
+    out = Path(out_dir)
+    frames = [_overlay_path(out, f, view) for f in sequence.frames for view in sequence.fluoroscopes]
+    return [*frames, out / CONTACT_SHEET]

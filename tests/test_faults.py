@@ -891,3 +891,15 @@ def test_export_tra_refuses_an_absurd_frame_number(tmp_path, capsys):
     fails(["export-tra", poses, "--out", tra], capsys, f"{poses}, line 3: frame 100000000", "one line per frame",
           "fix the frame column", absent=["MemoryError"])
     assert not tra.exists()
+
+
+def test_track_refuses_an_overlay_folder_holding_frames_it_would_overwrite(ball_sequence, tmp_path, capsys):
+    review = tmp_path / "review"
+    review.mkdir()
+    for view in ball_sequence["views"]:  # frames named as track names its overlays of them
+        (review / f"frame_00000_{view['name']}.png").write_bytes(b"the user's frame")
+        view["frames"] = f"review/frame_*_{view['name']}.png"
+    sequence = write_json(tmp_path / "sequence.json", ball_sequence)
+    fails(["track", sequence, "--out", tmp_path / "p.csv", "--overlay", review, "--quiet"], capsys,
+          f"--overlay {review / 'frame_00000_A.png'}: is the input")
+    assert (review / "frame_00000_A.png").read_bytes() == b"the user's frame" and not (tmp_path / "p.csv").exists()

@@ -122,17 +122,21 @@ def check_outputs(files: dict, inputs=(), folders: dict | None = None) -> None:
     ...
     drrreg.errors.OutputError: --out ...scene.json: is the input ...scene.json; ...
     """
-    existing = []
+    def identity(path: Path):  # what os.path.samefile compares (links followed); None if there is no such file
+        try:
+            found = path.stat()
+        except OSError:
+            return None
+        return found.st_dev, found.st_ino
+
+    existing = {}  # file identity -> the input: one lookup per output, however many frames a sequence has
     for path in (Path(p) for p in inputs if p is not None):
-        if path.is_dir():
-            existing.extend(p for p in path.iterdir() if p.is_file())
-        elif path.exists():
-            existing.append(path)
+        for file in (p for p in path.iterdir() if p.is_file()) if path.is_dir() else [path]:
+            existing.setdefault(identity(file), file)
+    existing.pop(None, None)
 
     def input_at(path: Path):
-        if path.exists():
-            return next((p for p in existing if os.path.samefile(p, path)), None)
-        return None
+        return existing.get(identity(path))
 
     for option, path in (folders or {}).items():
         if path is None:
