@@ -19,7 +19,7 @@ import numpy as np
 from . import calibration, checks
 from .batch import run_batch
 from .errors import DrrregError, InputError
-from .evaluate import error_figure, evaluate, read_pose_table, read_truth, summarise, write_errors
+from .evaluate import error_figure, evaluate, read_pose_table, read_results, read_truth, summarise, write_errors
 from .features import outline_contours
 from .fluoroscope import biplane
 from .io import cameras
@@ -724,7 +724,9 @@ def cmd_batch(args) -> int:
 def cmd_evaluate(args) -> int:
     out = Path(args.out)
     figure = Path(args.figure or out.with_suffix(".png"))
-    check_outputs({"--out": out, "--figure": figure}, [args.results, args.truth, args.scene])
+    # without TRUTH, the scenes and sequences the results name hold it
+    named = [found.inputs for found in read_results(args.results)]
+    check_outputs({"--out": out, "--figure": figure}, [args.results, args.truth, args.scene, *named])
     result = evaluate(args.results, args.truth, args.landmark_mm, args.scene)
     if not result.rows:
         raise UsageError(f"{args.results}: no pose to score ({len(result.missing)} without a pose)")

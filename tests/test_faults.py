@@ -530,9 +530,9 @@ def inputs(tmp_path, ball_scene, ball_sequence):
     """One input file of each kind a command reads (the checks come first: most need not be valid)."""
     files = {"scene": write_json(tmp_path / "scene.json", ball_scene),
              "sequence": write_json(tmp_path / "sequence.json", ball_sequence),
-             "manifest": write_json(tmp_path / "manifest.json", ["scene.json"]),
-             "result": write_json(tmp_path / "result.json", {"scene": "scene.json"}),
-             "mesh": tmp_path / "ball.stl", "mask": tmp_path / "a_mask.png"}
+             "manifest": write_json(tmp_path / "manifest.json", ["scene.json"])}
+    files |= {"result": write_json(tmp_path / "result.json", {"scene": str(files["scene"]), "world_from_mesh": np.eye(4)}),
+              "mesh": tmp_path / "ball.stl", "mask": tmp_path / "a_mask.png"}
     for name, text in (("camera", "cam.txt"), ("trial", "trial.cfg"), ("poses", "poses.csv")):
         files[name] = tmp_path / text
         files[name].write_text(f"{name}\n")
@@ -601,6 +601,7 @@ def test_no_subcommand_writes_an_output_onto_its_input(inputs, tmp_path, capsys,
     (lambda p: ["evaluate", p["result"], p["scene"], "--out", p["scene"].parent / "e.csv", "--figure", p["scene"]],
      "scene"),
     (lambda p: ["evaluate", p["result"], "--out", p["scene"].parent / "e.csv", "--figure", p["result"]], "result"),
+    (lambda p: ["evaluate", p["result"], "--out", p["scene"]], "scene"),  # the truth is the scene's the result names
     (lambda p: ["segment", p["image"], *SEGMENT, "--out", p["image"].parent / "o.csv", "--mask", p["image"]],
      "image"),
     (lambda p: ["segment", p["image"], *SEGMENT, "--out", p["image"].parent / "o.csv", "--overlay", p["image"]],
