@@ -531,8 +531,9 @@ def inputs(tmp_path, ball_scene, ball_sequence):
     files = {"scene": write_json(tmp_path / "scene.json", ball_scene),
              "sequence": write_json(tmp_path / "sequence.json", ball_sequence),
              "manifest": write_json(tmp_path / "manifest.json", ["scene.json"])}
-    files |= {"result": write_json(tmp_path / "result.json", {"scene": str(files["scene"]), "world_from_mesh": np.eye(4)}),
-              "mesh": tmp_path / "ball.stl", "mask": tmp_path / "a_mask.png"}
+    result = {"scene": str(files["scene"]), "world_from_mesh": np.eye(4)}
+    files |= {"result": write_json(tmp_path / "result.json", result), "mesh": tmp_path / "ball.stl",
+              "mask": tmp_path / "a_mask.png"}
     for name, text in (("camera", "cam.txt"), ("trial", "trial.cfg"), ("poses", "poses.csv")):
         files[name] = tmp_path / text
         files[name].write_text(f"{name}\n")
@@ -846,7 +847,8 @@ def test_export_tra_keeps_the_last_frame_of_a_csv_without_a_final_newline(tmp_pa
     poses.write_text(poses.read_text()[:-5])  # a line cut by an interruption: left out, with a warning
     capsys.readouterr()
     assert main(["export-tra", str(poses), "--out", str(tra)]) == 0
-    assert len(read_tra(tra)) == 2 and f"drrreg: warning: {poses}: its last line is incomplete" in capsys.readouterr().err
+    warned = capsys.readouterr().err
+    assert len(read_tra(tra)) == 2 and f"drrreg: warning: {poses}: its last line is incomplete" in warned
 
 
 def test_export_tra_refuses_a_duplicated_frame_naming_it(tmp_path, capsys):
