@@ -27,6 +27,7 @@ from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_name, check_outputs, check_writable, write_atomic, write_folder, write_json
 from .io.images import check_mask_path, read_image, read_mask, write_mask, write_outline_csv
 from .io.landmarks import read_landmarks_2d, read_landmarks_3d
+from .io.manifest import read_manifest
 from .io.scene import _read_document, load_scene, parse_views
 from .io.volumes import read_volume
 from .mesh import SUPPORTED_EXTENSIONS, facet_deviation_mm, load_mesh, mesh_centroid, smooth_subdivide
@@ -711,7 +712,9 @@ def cmd_track(args) -> int:
 
 
 def cmd_batch(args) -> int:
-    check_outputs({}, [args.manifest], {"--out": args.out})
+    jobs = read_manifest(args.manifest, args.out)  # read again by run_batch: a small file
+    check_outputs({"--out": [Path(args.out) / "batch.json", *(job.out for job in jobs)]},
+                  [args.manifest, *(job.path for job in jobs)], {"--out": args.out})
     summary = run_batch(args.manifest, args.out, args.scheduler, args.jobs, args.platform,
                         progress=None if args.quiet else lambda e: print(f"{e['status']}: {e['path']}",
                                                                        file=sys.stderr))

@@ -603,6 +603,7 @@ def test_no_subcommand_writes_an_output_onto_its_input(inputs, tmp_path, capsys,
      "scene"),
     (lambda p: ["evaluate", p["result"], "--out", p["scene"].parent / "e.csv", "--figure", p["result"]], "result"),
     (lambda p: ["evaluate", p["result"], "--out", p["scene"]], "scene"),  # the truth is the scene's the result names
+    (lambda p: ["batch", p["manifest"], "--out", p["scene"].parent, "--quiet"], "scene"),  # OUT/scene.json: its result
     (lambda p: ["segment", p["image"], *SEGMENT, "--out", p["image"].parent / "o.csv", "--mask", p["image"]],
      "image"),
     (lambda p: ["segment", p["image"], *SEGMENT, "--out", p["image"].parent / "o.csv", "--overlay", p["image"]],
