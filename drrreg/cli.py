@@ -2,7 +2,9 @@
 
 Every error a user can cause (a bad scene file, a missing image, no GL) ends
 in one line ``drrreg: error: ...`` on stderr and exit status 2 (set
-``DRRREG_DEBUG=1`` for the traceback).
+``DRRREG_DEBUG=1`` for the traceback).  Every command checks its outputs
+first, with one policy (`drrreg.io.files.check_outputs`): none may be one of
+its inputs, read-only, a dangling link or other than a regular file.
 """
 
 from __future__ import annotations
