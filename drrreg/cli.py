@@ -38,7 +38,7 @@ from .model import BoneModel
 from .overlay import residual_image, write_overlay
 from .phantoms import phantom_path
 from .pose import geodesic_angle_deg, transform_points, world_from_mesh
-from .scene_registration import register_bones, targets_from_scene
+from .scene_registration import register_bones, score_bones, targets_from_scene
 from .render import PLATFORMS, DRRRenderer, GLUnavailableError
 from .segmentation import roi_from_box, segment_bone
 from .study import StudySettings, comparison_lines, read_thesis_errors, run_study, thesis_cases
@@ -367,7 +367,9 @@ def cmd_register(args) -> int:
     check_outputs({"--out": args.out, "--overlay": overlays}, _scene_inputs(scene), {"--overlay": args.overlay})
     with _renderer(args.platform) as renderer:
         results = _register_and_report(scene, renderer, Path(args.out), args.overlay, args.quiet,
-                                       seed=args.seed, global_max_evals=args.max_evals)
+                                       seed=args.seed, global_max_evals=args.max_evals,
+                                       finest_size_px=args.finest_size_px, hypotheses=args.hypotheses,
+                                       axial_starts=args.axial_starts, axial_range_mm=args.axial_range_mm)
     for name, result in results.items():
         rot = ", ".join(f"{a:.3f}" for a in result.rotation_deg)
         tra = ", ".join(f"{t:.3f}" for t in result.translation_mm)
@@ -427,6 +429,24 @@ def cmd_init(args) -> int:
     count = sum(map(len, fit.residuals_px.values()))
     print(f"RMS {fit.rms_px:.2f} px over {count} picks; mm: triangulated landmark to the posed model's "
           f"(- where seen in one view); initial pose of {args.bone or entry.get('name', 'bone')} -> {args.out}")
+    return 0
+
+
+def cmd_score(args) -> int:
+    scene = load_scene(args.scene, _scale(args.mesh_scale))
+    check_outputs({"--out": args.out}, [*_scene_inputs(scene), args.poses])
+    poses = {}
+    if args.poses is not None:
+        registered = [b.name for b in scene.bones if b.register]
+        for (bone, _), pose in read_truth(args.poses, {b.name: b.model.centroid_mm for b in scene.bones}).items():
+            # a result of one bone names it "bone": it is the scene's one registered bone
+            poses[registered[0] if bone == "bone" and len(registered) == 1 else bone] = pose
+    with _renderer(args.platform) as renderer:
+        scores = score_bones(scene, poses, renderer, finest_size_px=args.finest_size_px)
+    write_json(Path(args.out), {"scene": str(scene.path), "bones": scores})
+    for name, score in scores.items():
+        print(f"{name}: objective {score['objective']:.6g} at {score['finest_size_px']} px; fit "
+              f"{score['quality']['flag']} ({score['quality']['reason']})")
     return 0
 
 
@@ -836,10 +856,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlay", metavar="DIR", help="write overlay pictures into DIR")
     p.add_argument("--seed", type=_whole(0), help="random seed (overrides the scene's optimizer.seed)")
     p.add_argument("--max-evals", type=_whole(1), help="global-stage evaluation budget (overrides optimizer.max_evals)")
+    p.add_argument("--finest-size-px", type=_whole(16),
+                   help="longest image side of the finest level, where the fit is finished and scored (overrides "
+                        "optimizer.finest_size_px; default: the full images)")
+    p.add_argument("--hypotheses", type=_whole(1),
+                   help="distinct poses carried from the global search to the finest level (overrides "
+                        "optimizer.hypotheses)")
+    p.add_argument("--axial-starts", type=_whole(0),
+                   help="scan turns of the initial pose about the bone's long axis, this many in a full circle "
+                        "(overrides search.axial_starts)")
+    p.add_argument("--axial-range-mm", type=float,
+                   help="scan slides of the initial pose along the bone's long axis within +/- this (overrides "
+                        "search.axial_range_mm)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     platform_option(p)
     scale_option(p)
     p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("score", help="score poses of the scene's bones with its objective, ROI and preparation, "
+                                     "without moving them",
+                       description="Score the scene's initial poses (or those of --poses) as a registration ending "
+                                   "there would: the refinement objective at the finest level, its terms per view "
+                                   "and the fit's quality; to compare poses before and after a registration.")
+    p.add_argument("scene", help="scene file (JSON or YAML)")
+    p.add_argument("--poses", help="poses to score instead of the initial ones: a register result, scene or pose "
+                                   "table (as drrreg evaluate reads truths)")
+    p.add_argument("--out", required=True, help="scores JSON file (written atomically)")
+    p.add_argument("--finest-size-px", type=_whole(16),
+                   help="longest image side to score at (overrides optimizer.finest_size_px; default: full images)")
+    platform_option(p)
+    scale_option(p)
+    p.set_defaults(func=cmd_score)
 
     p = sub.add_parser("init", help="a bone's initial pose from anatomical landmarks picked in the views and on "
                                     "the model",

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from . import objectives as obj
 from .errors import InputError
 from .io.images import read_view_targets
-from .registration import RegistrationResult, register, settings_from_options
+from .registration import RegistrationResult, register, score_pose, settings_from_options
 from .registration.rois import projection_roi
 from .targets import RoiSpec, make_target
 
-__all__ = ["targets_from_scene", "register_bones", "register_scene", "DEFAULT_ROI_MARGIN_MM"]
+__all__ = ["targets_from_scene", "register_bones", "register_scene", "score_bones", "DEFAULT_ROI_MARGIN_MM"]
 
 
 def targets_from_scene(scene, polarity: str = "dark", renderer=None, bone=None, world_from_mesh=None) -> dict:
@@ -80,9 +82,8 @@ def register_bones(scene, renderer=None, progress=None, **overrides) -> dict:
                                          "need a mask or contour, or use the intensity objectives ('ncc', "
                                          "'gradient_correlation', 'local_ncc', 'mutual_information')")
                 fixed = [(b.model, poses[b.name]) for b in scene.bones if b is not bone]
-                follow = {n: v.roi for n, v in scene.views.items() if isinstance(v.roi, RoiSpec) and v.roi.follow}
                 result = register(bone.model, scene.fluoroscopes, targets, poses[bone.name], bone.pivot_mm,
-                                  settings, renderer, progress, fixed=fixed, follow_roi=follow)
+                                  settings, renderer, progress, fixed=fixed, follow_roi=_following(scene))
                 poses[bone.name] = result.world_from_mesh
                 results[bone.name] = result
         return results
@@ -102,3 +103,52 @@ def register_scene(scene, renderer=None, progress=None, **overrides) -> Registra
         raise InputError(f"{scene.path}: the scene registers {len(registered)} bones ({', '.join(registered)}): "
                          "use register_bones")
     return register_bones(scene, renderer, progress, **overrides)[registered[0]]
+
+
+def _following(scene) -> dict:
+    """The views whose ROI follows the bone: view name -> its `RoiSpec`."""
+    return {n: v.roi for n, v in scene.views.items() if isinstance(v.roi, RoiSpec) and v.roi.follow}
+
+
+def score_bones(scene, poses: dict | None = None, renderer=None, **overrides) -> dict:
+    """Score poses of a loaded scene's registered bones without moving them (`drrreg.registration.score_pose`).
+
+    Parameters
+    ----------
+    scene : drrreg.io.scene.Scene
+    poses : dict[str, (4, 4) array_like], optional
+        Bone name -> ``world_from_mesh`` to score (default: the scene's
+        initial poses); the other bones are drawn into the DRR at theirs.
+    renderer : drrreg.render.Renderer, optional
+    **overrides
+        Settings of the scene file replaced (e.g. ``finest_size_px=440``).
+
+    Returns
+    -------
+    dict[str, dict]
+        Bone name -> `score_pose`'s dict, with ``world_from_mesh``.
+    """
+    settings = settings_from_options(scene.registration_options, str(scene.path), **overrides)
+    poses = {b.name: b.initial_world_from_mesh for b in scene.bones} | dict(poses or {})
+    unknown = sorted(set(poses) - {b.name for b in scene.bones})
+    if unknown:
+        raise InputError(f"{scene.path}: no bone named {', '.join(map(repr, unknown))} to score; the scene's bones "
+                         f"are {', '.join(b.name for b in scene.bones)}")
+    own_renderer = renderer is None
+    if own_renderer:
+        from .render import Renderer
+
+        renderer = Renderer()
+    try:
+        scores = {}
+        for bone in (b for b in scene.bones if b.register):
+            targets = targets_from_scene(scene, scene.settings.get("polarity", "dark"), renderer, bone,
+                                         poses[bone.name])
+            fixed = [(b.model, poses[b.name]) for b in scene.bones if b is not bone]
+            scores[bone.name] = {"world_from_mesh": np.asarray(poses[bone.name], dtype=float).tolist(),
+                                 **score_pose(bone.model, scene.fluoroscopes, targets, poses[bone.name],
+                                              bone.pivot_mm, settings, renderer, fixed, _following(scene))}
+        return scores
+    finally:
+        if own_renderer:
+            renderer.close()

@@ -552,7 +552,7 @@ def scene_dict(mesh_path, fluoroscopes: dict, world_from_mesh, targets: dict | N
 #: fields (None: read elsewhere).  The "objective" section is the weights dict itself.
 SETTINGS_KEYS = {
     "search": {"rotation_deg": "rotation_range_deg", "translation_mm": "translation_range_mm", "pivot": None,
-               "axial_starts": "axial_starts"},
+               "axial_starts": "axial_starts", "axial_range_mm": "axial_range_mm"},
     "objective": None,
     "optimizer": {"global": "global_algorithm", "local": "local_algorithm", "max_evals": "global_max_evals",
                   "local_max_evals": "local_max_evals", "coarse_size_px": "coarse_size_px",

@@ -24,7 +24,8 @@ next seed, up to ``restarts`` times, and the best result is kept; with
 Modules: `settings` (how to search), `problem` (the objective of one level),
 `stages` (the pyramid), `strategies` (`register`: two-stage fit, shell
 estimation), `polish` (covariance and polish at the optimum), `quality` (fit
-flags and warnings), `rois` (regions from the bone's projection), `result`.
+flags and warnings), `rois` (regions from the bone's projection), `scoring` (a given pose's score),
+`result`.
 """
 
 from .polish import beam_directions
@@ -32,10 +33,11 @@ from .problem import Problem, points_jacobian, pose_from_x
 from .quality import fit_quality
 from .result import RegistrationResult
 from .rois import projection_roi
+from .scoring import score_pose
 from .settings import RegistrationSettings, settings_from_options
 from .stages import pyramid_levels
 from .strategies import SHELL_THICKNESSES_MM, register
 
 __all__ = ["RegistrationSettings", "RegistrationResult", "Problem", "register", "SHELL_THICKNESSES_MM",
            "pose_from_x", "points_jacobian", "projection_roi", "beam_directions", "fit_quality",
-           "pyramid_levels", "settings_from_options"]
+           "pyramid_levels", "settings_from_options", "score_pose"]

@@ -16,7 +16,7 @@ from ..model import BoneModel
 from ..pose import rigid, transform_points
 from ..render.drr import DRRRenderer
 
-__all__ = ["Problem", "pose_from_x", "points_jacobian"]
+__all__ = ["Problem", "pose_from_x", "x_from_pose", "points_jacobian"]
 
 
 def _shifted(mask: np.ndarray, du: int, dv: int) -> np.ndarray:
@@ -37,6 +37,13 @@ def pose_from_x(x, initial_world_from_mesh, pivot_mm) -> np.ndarray:
     R = Rotation.from_rotvec(np.radians(x[:3])).as_matrix() @ T0[:3, :3]
     pivot_world = transform_points(T0, c) + x[3:6]
     return rigid(R, pivot_world - R @ c)
+
+
+def x_from_pose(world_from_mesh, initial_world_from_mesh, pivot_mm) -> np.ndarray:
+    """The search coordinates (rotvec deg, translation mm; 6 values) of a pose: `pose_from_x` inverted."""
+    T, T0 = np.asarray(world_from_mesh, dtype=float), np.asarray(initial_world_from_mesh, dtype=float)
+    rotation = Rotation.from_matrix(T[:3, :3] @ T0[:3, :3].T).as_rotvec(degrees=True)
+    return np.r_[rotation, transform_points(T, pivot_mm) - transform_points(T0, pivot_mm)]
 
 
 def _left_jacobian(rotvec_rad) -> np.ndarray:

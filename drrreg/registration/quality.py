@@ -17,7 +17,8 @@ from ..pose import transform_points
 _log = logging.getLogger("drrreg.registration")
 
 __all__ = ["fit_quality", "warn_fit", "warn_restarts", "warn_outside", "warn_faceting",
-           "GOOD_RMS_PX", "POOR_RMS_PX", "GOOD_CORRELATION", "POOR_CORRELATION", "FACET_WARNING_PX"]
+           "GOOD_RMS_PX", "POOR_RMS_PX", "GOOD_CORRELATION", "POOR_CORRELATION", "CLEAR_BASIN_GAP",
+           "FACET_WARNING_PX"]
 
 
 #: Fit-quality thresholds: RMS outline distance (px) and correlation (1 - loss) of a good and of a poor fit.
@@ -25,10 +26,14 @@ __all__ = ["fit_quality", "warn_fit", "warn_restarts", "warn_outside", "warn_fac
 #: no DRR): the wrist's radius and ulna at their optimum have a gradient correlation of 0.37-0.41 a view.
 GOOD_RMS_PX, POOR_RMS_PX = 1.0, 3.0
 GOOD_CORRELATION, POOR_CORRELATION = 0.3, 0.15
+#: A fit's basin is clearly the best when the next distinct basin's objective is at least this fraction above
+#: its own: the wrist radius's two minima 5 deg apart differ by 1.3-1.4%, the held-out radiographs' wrong and
+#: true basins by 8-11%.
+CLEAR_BASIN_GAP = 0.02
 
 
 def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_bound: bool = False,
-                options: dict | None = None, unconfirmed_searches: int = 0) -> dict:
+                options: dict | None = None, unconfirmed_searches: int = 0, basins: list | None = None) -> dict:
     """How well a registration's renders fit each view, in plain units, and a flag with its reason.
 
     Per view: ``rms_px`` and ``rms_mm`` (at the bone) of the outline distance
@@ -40,6 +45,14 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
     below `GOOD_CORRELATION`, else "good" (beyond `POOR_RMS_PX` /
     `POOR_CORRELATION`: "failed").  `unconfirmed_searches` global searches
     that ended in as many poses (``restart_threshold="agree"``) make it at best "poor".
+
+    With `basins` (`RegistrationResult.basins`, the distinct poses a
+    multi-hypothesis search refined, best first) a correlation is judged
+    against what the model reaches on the same images, not against
+    `GOOD_CORRELATION`: real radiographs hold much that no DRR has, and right
+    fits correlated 0.3 while wrong ones 12 mm off passed it.  The fit is
+    "poor" when another basin's objective is within `CLEAR_BASIN_GAP` of the
+    best's; ``basin_gap`` is that fraction (None with one basin).
     """
     views = {name: {} for name in fluoroscopes}
     flag, reasons = "good", []
@@ -74,7 +87,7 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
             elif term in ("ncc", "gradient_correlation", "local_ncc"):
                 corr = 1.0 - value
                 views[view][f"{term}_correlation"] = corr
-                if corr < GOOD_CORRELATION:
+                if corr < (POOR_CORRELATION if basins else GOOD_CORRELATION):
                     worse("poor" if corr >= POOR_CORRELATION else "failed",
                           f"view {view}: {term} correlation {corr:.2f} only")
     if far:
@@ -86,7 +99,16 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
     if unconfirmed_searches:
         worse("poor", f"{unconfirmed_searches} global searches ended in {unconfirmed_searches} different poses "
                       "(the lowest objective is kept): check the start, widen the search or add restarts")
-    return {"flag": flag, "reason": "; ".join(reasons) or "every view fits", "views": views}
+    gap = None
+    if basins and len(basins) > 1:
+        best, runner_up = basins[0], basins[1]
+        gap = (runner_up["objective"] - best["objective"]) / max(abs(best["objective"]), 1e-12)
+        if gap < CLEAR_BASIN_GAP:
+            worse("poor", f"another basin {runner_up['rotation_from_best_deg']:.1f} deg / "
+                          f"{runner_up['translation_from_best_mm']:.1f} mm away scores within {100 * gap:.1f}% of "
+                          "this one: the images do not settle between them; overlay both (drrreg render --overlay) "
+                          "and check the start")
+    return {"flag": flag, "reason": "; ".join(reasons) or "every view fits", "views": views, "basin_gap": gap}
 
 
 def warn_fit(quality: dict, errors: dict, restarts: int, fluoroscopes: dict, agreeing: bool = False) -> None:

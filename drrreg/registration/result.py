@@ -63,6 +63,16 @@ class RegistrationResult:
     shell_profile : dict
         Then: ``thickness_mm`` and ``objective`` lists, the objective for
         each thickness tried at the pose before the last refit.
+    basins : list[dict]
+        The distinct poses the search refined to the finest level, best first
+        (the first is the result): ``objective`` there, ``origin`` (global
+        search, another basin, initial pose, an axial turn), ``x`` (search
+        coordinates around the initial pose), ``rotation_from_best_deg`` and
+        ``translation_from_best_mm`` (at the pivot).  A second basin whose
+        objective is close to the best's makes the fit "poor" (`fit_quality`).
+    finest_size_px : int or None
+        Longest image side of the finest level, where `objective`, `terms`,
+        the covariance and `quality` were computed.
     """
 
     world_from_mesh: np.ndarray
@@ -85,6 +95,8 @@ class RegistrationResult:
     quality: dict = field(default_factory=dict)
     shell_thickness_mm: float | None = None
     shell_profile: dict = field(default_factory=dict)
+    basins: list = field(default_factory=list)
+    finest_size_px: int | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -102,6 +114,8 @@ class RegistrationResult:
             **({"covariance": np.asarray(self.covariance).tolist(), "standard_errors": self.standard_errors}
                if self.covariance is not None else {}),
             "quality": self.quality,
+            "basins": self.basins,
+            "finest_size_px": self.finest_size_px,
             **({"shell_thickness_mm": self.shell_thickness_mm, "shell_profile": self.shell_profile}
                if self.shell_thickness_mm is not None else {}),
             "stages": self.stages,

@@ -43,6 +43,25 @@ class RegistrationSettings:
         Budgets of the global stage and of each local stage.
     coarse_size_px : int
         Longest image side at the global stage (the pyramid's coarsest level).
+    finest_size_px : int or None
+        Longest image side at the finest level, where the last refinement,
+        the uncertainty and the polish run (None: the full images).  The level
+        used is reported as `RegistrationResult.finest_size_px`.
+    hypotheses : int or None
+        Distinct poses carried from the global search through the finer levels
+        (`drrreg.registration.stages`): its best point, the lowest points of its
+        other basins and the initial pose; the finest level's objective chooses.
+        None: 3 when the refinement compares grey images (DRRs), whose coarse
+        levels have minima of their own, else 1.
+    axial_starts, axial_range_mm : int, float
+        The axial scan (`drrreg.registration.stages`): the initial pose turned
+        about the bone's long axis (its surface's main direction) by
+        ``360 k / axial_starts`` deg, k = 0 ... axial_starts - 1 (a full turn;
+        0 or 1: no turn), and slid along it in steps of
+        `drrreg.registration.stages.AXIAL_STEP_MM` within +/- `axial_range_mm`
+        (0: no slide), scored at the coarsest level; the `hypotheses` best
+        grid poses join the search's.  For a start whose roll or position
+        along the axis is a guess (the wrist's radius: 37 deg and 17 mm off).
     global_faces : int or None
         Decimate the mesh to about this many faces for the coarser levels
         (None: always the full mesh).
@@ -110,6 +129,10 @@ class RegistrationSettings:
     global_max_evals: int = 1000
     local_max_evals: int = 400
     coarse_size_px: int = 64
+    finest_size_px: int | None = None
+    hypotheses: int | None = None
+    axial_starts: int = 0
+    axial_range_mm: float = 0.0
     global_faces: int | None = 1000
     seed: int = 0
     restarts: int = 2
@@ -172,10 +195,16 @@ class RegistrationSettings:
                 raise ValueError(f"second_stage_range must be two positive numbers (deg, mm), "
                                  f"got {self.second_stage_range!r}")
             self.second_stage_range = (float(second[0]), float(second[1]))
+        if isinstance(self.axial_range_mm, bool) or not isinstance(self.axial_range_mm, (int, float)) or not (
+                0 <= self.axial_range_mm <= 1000):
+            raise InputError(f"axial_range_mm must be a distance in mm from 0 to 1000, got {self.axial_range_mm!r}")
         if not (np.isfinite(self.sid_range_mm) and self.sid_range_mm > 0):
             raise ValueError(f"sid_range_mm must be positive, got {self.sid_range_mm!r}")
+        if self.hypotheses is None:
+            grey = {obj.OBJECTIVES[n].render_kind for n, w in self.refine_objective.items() if w} == {"path_length"}
+            self.hypotheses = 3 if grey else 1
         for name, least in (("global_max_evals", 1), ("local_max_evals", 1), ("coarse_size_px", 1), ("seed", 0),
-                            ("restarts", 0)):
+                            ("restarts", 0), ("hypotheses", 1), ("axial_starts", 0)):
             value = getattr(self, name)
             try:
                 whole = not isinstance(value, bool) and int(value) == value and least <= int(value) < 2 ** 32
@@ -184,6 +213,12 @@ class RegistrationSettings:
             if not whole:
                 raise InputError(f"{name} must be a whole number of at least {least} (below 2^32), got {value!r}")
             setattr(self, name, int(value))
+        if self.finest_size_px is not None:
+            value = self.finest_size_px
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) or value < 16:
+                raise InputError(f"finest_size_px must be a whole number of pixels of at least 16 (or null: the full "
+                                 f"images), got {value!r}")
+            self.finest_size_px = int(value)
         if self.restart_threshold == "agree" and self.restarts < 1:
             raise InputError("restart_threshold 'agree' compares searches: give restarts of at least 1")
 
