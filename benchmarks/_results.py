@@ -17,3 +17,18 @@ def write_csv(path, rows: list[dict], fields=None) -> Path:
         writer.writerows(rows)
     print(f"wrote {out}")
     return out
+
+
+def capture_lines(rows: list[dict], start_key: str, edges, unit: str) -> list[str]:
+    """The capture range: per bin of a start's distance from the truth (``row[start_key]``), the success rate.
+
+    Also the flag's calibration per bin: how many runs the fit flagged "good" ended wrong (``row["wrong"]``).
+    """
+    lines = [f"{'start ' + unit:>14} {'runs':>5} {'success':>8} {'good & wrong':>13}"]
+    for low, high in zip(edges[:-1], edges[1:]):
+        inside = [r for r in rows if low <= r[start_key] < high]
+        if inside:
+            success = sum(r["success"] for r in inside) / len(inside)
+            wrong = sum(r["flag"] == "good" and r["wrong"] for r in inside)
+            lines.append(f"{f'{low:g}-{high:g}':>14} {len(inside):5d} {100 * success:7.0f}% {wrong:13d}")
+    return lines

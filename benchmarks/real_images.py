@@ -67,7 +67,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import write_csv  # noqa: E402
+from _results import capture_lines, write_csv  # noqa: E402
 
 MODELS = ("volume", "mesh", "mesh+shell")
 OBJECTIVES = ("gradient_correlation", "local_ncc", "ncc", "mutual_information")
@@ -77,6 +77,10 @@ OBJECTIVE_OPTIONS = {"local_ncc": {"patch_px": [9.0]}, "mutual_information": {"b
 TRUE_ROTVEC_DEG = (4.0, -6.0, 10.0)
 TRUE_OFFSET_MM = (3.0, -2.0, -40.0)
 SUCCESS_DEG, SUCCESS_MM = 0.5, 0.5
+#: A fit flagged "good" this far from the truth is a wrong flag (issue: at most 1 run in 100).
+WRONG_DEG, WRONG_MM = 2.0, 2.0
+#: Bins of the start's distance from the truth (deg of rotation, mm of translation) of the capture range.
+CAPTURE_EDGES = (0, 10, 20, 30, 40, 60)
 
 
 @dataclass
@@ -231,6 +235,8 @@ def run_one(case: Case, kind: str, objective: str, seed: int, args, renderer, ov
             **{f"r{axis}_deg": float(v) for axis, v in zip("xyz", rotation)},
             **{f"t{axis}_mm": float(v) for axis, v in zip("xyz", moved)},
             "success": bool(rotation_deg <= SUCCESS_DEG and translation_mm <= SUCCESS_MM),
+            "wrong": bool(rotation_deg > WRONG_DEG or translation_mm > WRONG_MM), "flag": result.quality["flag"],
+            "basins": len(result.basins), "basin_gap": result.quality.get("basin_gap"),
             "objective_value": result.objective, "shell_mm": result.shell_thickness_mm,
             "restarts": result.restarts, "evaluations": result.evaluations,
             "seconds": seconds, "cpu_seconds": cpu_seconds}
@@ -245,7 +251,8 @@ def summary(rows: list[dict]) -> dict:
             "median_mm": float(np.median(mm)), "p95_mm": float(np.percentile(mm, 95)),
             "evaluations": float(np.mean([r["evaluations"] for r in rows])),
             "seconds": float(np.mean([r["seconds"] for r in rows])),
-            "cpu_seconds": float(np.mean([r["cpu_seconds"] for r in rows]))}
+            "cpu_seconds": float(np.mean([r["cpu_seconds"] for r in rows])),
+            "good_wrong": sum(r["flag"] == "good" and r["wrong"] for r in rows)}
 
 
 def parser() -> argparse.ArgumentParser:
@@ -331,11 +338,15 @@ def main(argv=None) -> int:
           f"local {args.local_evals}/level, ROI margin {args.margin:g} mm then {args.follow_margin:g} mm, "
           f"flatten {args.flatten} px, {overrides}")
     print(f"{'model':11} {'objective':21} {'success':>8} {'med deg':>8} {'p95 deg':>8} {'med mm':>8} {'p95 mm':>8} "
-          f"{'evals':>6} {'s/reg':>6} {'cpu s':>6}")
+          f"{'evals':>6} {'s/reg':>6} {'cpu s':>6} {'good&wrong':>10}")
     for kind, objective in cells:
         s = summary([r for r in rows if r["model"] == kind and r["objective"] == objective])
         print(f"{kind:11} {objective:21} {100 * s['success']:7.0f}% {s['median_deg']:8.3f} {s['p95_deg']:8.3f} "
-              f"{s['median_mm']:8.3f} {s['p95_mm']:8.3f} {s['evaluations']:6.0f} {s['seconds']:6.2f} {s['cpu_seconds']:6.2f}")
+              f"{s['median_mm']:8.3f} {s['p95_mm']:8.3f} {s['evaluations']:6.0f} {s['seconds']:6.2f} {s['cpu_seconds']:6.2f} {s['good_wrong']:10d}")
+    print(f"capture range (success: within {SUCCESS_DEG:g} deg and {SUCCESS_MM:g} mm; wrong: beyond {WRONG_DEG:g} deg "
+          f"or {WRONG_MM:g} mm), every cell's runs by the start's rotation and translation from the truth:")
+    for key, unit in (("start_deg", "deg"), ("start_mm", "mm")):
+        print("\n".join(capture_lines(rows, key, CAPTURE_EDGES, unit)))
     shells = [r["shell_mm"] for r in rows if r["shell_mm"] is not None]
     if shells:
         print(f"shell thickness estimated from the images: median {np.median(shells):.2f} mm "

@@ -119,3 +119,17 @@ def test_the_finest_level_is_where_the_result_is_scored(renderer, decoy_case):
     assert {s["level"] for s in result.stages} == {4, 2}  # 128 px over 4 and 2, never 1
     assert result.stages[-1]["algorithm"] == "uncertainty" and result.stages[-1]["level"] == 2
     assert result.to_dict()["finest_size_px"] == 64
+
+
+def test_one_warning_line_per_registration(renderer, decoy_case, caplog):
+    import logging
+
+    model, views, targets, truth, start, pivot = decoy_case
+    (name, view), = list(views.items())[:1]
+    settings = RegistrationSettings(objective={"gradient_correlation": 1.0}, coarse_size_px=32, global_max_evals=60,
+                                    local_max_evals=20, restarts=1, restart_threshold=0.0, hypotheses=1)
+    with caplog.at_level(logging.WARNING, logger="drrreg.registration"):
+        result = register(model, {name: view}, {name: targets[name]}, start, pivot, settings, renderer)
+    records = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert result.restarts == 1 and len(records) == 1, [r.getMessage() for r in records]
+    assert "restarted 1 time(s)" in records[0].getMessage() and "single plane" in records[0].getMessage()

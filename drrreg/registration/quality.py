@@ -16,7 +16,7 @@ from ..pose import transform_points
 
 _log = logging.getLogger("drrreg.registration")
 
-__all__ = ["fit_quality", "warn_fit", "warn_restarts", "warn_outside", "warn_faceting",
+__all__ = ["fit_quality", "warn_fit", "warn_outside", "warn_faceting",
            "GOOD_RMS_PX", "POOR_RMS_PX", "GOOD_CORRELATION", "POOR_CORRELATION", "CLEAR_BASIN_GAP",
            "FACET_WARNING_PX"]
 
@@ -111,28 +111,27 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
     return {"flag": flag, "reason": "; ".join(reasons) or "every view fits", "views": views, "basin_gap": gap}
 
 
-def warn_fit(quality: dict, errors: dict, restarts: int, fluoroscopes: dict, agreeing: bool = False) -> None:
-    """Say, through logging, what a result's reader must know (and what to do about it)."""
+def warn_fit(quality: dict, errors: dict, restarts: int, views: int, agreeing: bool = False) -> None:
+    """Say in one logged line per registration what its reader must know (and what to do about it)."""
+    parts = []
     if quality["flag"] != "good":
-        _log.warning("fit %s: %s", quality["flag"], quality["reason"])
-    warn_restarts(restarts, agreeing)
-    if len(fluoroscopes) == 1 and errors:
+        parts.append(f"fit {quality['flag']}: {quality['reason']}")
+    if restarts and not agreeing:
+        parts.append(f"the global search was restarted {restarts} time(s): the first fit's objective was above "
+                     "restart_threshold (each restart costs another search; a start nearer the pose, or a wider "
+                     "first search, saves them)")
+    if views == 1 and errors:
         # Always: a sub-mm standard error still hid depth errors of 3-4 of them (the model's and the
         # target's systematic errors are in no standard error), and in-plane errors are far smaller.
         (view,) = errors["views"].values()
         along, across = view["translation_along_beam_mm"], view["translation_across_beam_mm"]
-        _log.warning("single plane: the depth along the beam is weakly determined (standard error %.3g mm, %.0fx "
-                     "the %.2g mm across it; errors of the model or the target add to it); add a second view or "
-                     "trust the in-plane pose only", along, along / across if across > 0 else math.inf, across)
-
-
-def warn_restarts(restarts: int, agreeing: bool = False) -> None:
-    if restarts and agreeing:
-        _log.info("%d global searches until two agreed on the pose", restarts + 1)
+        parts.append(f"single plane: the depth along the beam is weakly determined (standard error {along:.3g} mm, "
+                     f"{along / across if across > 0 else math.inf:.0f}x the {across:.2g} mm across it; errors of "
+                     "the model or the target add to it); add a second view or trust the in-plane pose only")
+    if parts:
+        _log.warning("; ".join(parts))
     elif restarts:
-        _log.warning("the global search was restarted %d time(s): the first fit's objective was above "
-                     "restart_threshold (each restart costs another search; a start nearer the pose, or a wider "
-                     "first search, saves them)", restarts)
+        _log.info("%d global searches until two agreed on the pose", restarts + 1)
 
 
 def warn_outside(fluoroscopes: dict, model: BoneModel, world_from_mesh) -> None:

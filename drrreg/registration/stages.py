@@ -25,7 +25,7 @@ from ..pose import geodesic_angle_deg, pose_parameters, transform_points
 from ..uncertainty import pose_standard_errors
 from .polish import beam_directions, covariance_and_polish, sid_profile
 from .problem import Problem, pose_from_x, x_from_pose
-from .quality import fit_quality, warn_fit
+from .quality import fit_quality
 from .result import RegistrationResult
 from .rois import rois_at
 
@@ -327,7 +327,6 @@ def search_pyramid(model, fluoroscopes, targets, T0, pivot, settings, renderer, 
         # Small standard errors at a pose in the wrong basin would reassure a reader: say what they describe.
         errors["caveat"] = (f"the fit is flagged {quality['flag']}: these standard errors are the spread within "
                             "the basin found, not the error of the pose")
-    warn_fit(quality, errors, attempt, fitted, settings.restart_threshold == "agree")
     return RegistrationResult(pose, settings.convention, rotation, translation, pivot, float(value), terms,
                               sum(s["evaluations"] for s in search.stages), time.perf_counter() - start,
                               search.stages, np.asarray(search.history), attempt, attempts,

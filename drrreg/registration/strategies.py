@@ -13,7 +13,7 @@ from ..model import BoneModel
 from ..pose import check_rigid, transform_points
 from ..targets import RoiSpec
 from .problem import Problem
-from .quality import warn_faceting, warn_outside, warn_restarts
+from .quality import warn_faceting, warn_fit, warn_outside
 from .result import RegistrationResult, joined
 from .rois import rois_at
 from .settings import RegistrationSettings
@@ -96,52 +96,60 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
 
         renderer = Renderer()
     try:
-        # With the shell's thickness to estimate, the first fit only gives the pose its profile is taken at, and
-        # a restart threshold is judged on the fit with the estimated shell: the guessed one's objective is higher.
-        restart_later = settings.estimate_shell_thickness and settings.restart_threshold not in (None, "agree")
-        first = search_pyramid(model, fluoroscopes, targets, T0, pivot,
-                          replace(settings, uncertainty=False, restarts=0 if restart_later else settings.restarts)
-                          if settings.estimate_shell_thickness else settings,
-                          renderer, progress, x0, fixed, follow_roi)
-        if settings.second_stage_range is not None:
-            deg, mm = settings.second_stage_range
-            wider = replace(settings, rotation_range_deg=deg, translation_range_mm=mm, second_stage_range=None)
-            second = search_pyramid(model, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer, progress,
-                               np.zeros(6), fixed, follow_roi)
-            first = joined(second if second.objective < first.objective else first, first, second)
-        if not settings.estimate_shell_thickness:
-            return first
-        # The first fit's pose leans towards its guessed thickness: profile and refit until the estimate settles.
-        local = replace(settings, global_algorithm=None, restarts=0, restart_threshold=None, second_stage_range=None,
-                        estimate_shell_thickness=False)
-        # One model (and inner surface) per thickness, for every round's profile and refit.
-        with_shell = functools.cache(lambda t: BoneModel(mesh=model.mesh, shell=replace(model.shell, thickness_mm=t),
-                                                         name=model.name))
-        shelled = model
-        for round_ in range(_SHELL_ROUNDS):
-            thickness, profile = _shell_profile(renderer, shelled, with_shell, fluoroscopes, targets,
-                                                first.world_from_mesh, pivot, settings, fixed, follow_roi)
-            if round_ and abs(thickness - shelled.shell.thickness_mm) < _SHELL_SETTLED_MM:
-                break
-            shelled = with_shell(thickness)
-            second = search_pyramid(shelled, fluoroscopes, targets, first.world_from_mesh, pivot, local, renderer,
-                               progress, np.zeros(6), fixed, follow_roi)
-            first = joined(second, first, second)
-        for restart in range(settings.restarts if restart_later else 0):
-            if first.objective <= settings.restart_threshold:
-                break
-            again = search_pyramid(shelled, fluoroscopes, targets, T0, pivot,
-                              replace(settings, restarts=0, estimate_shell_thickness=False,
-                                      seed=settings.seed + 1 + restart), renderer, progress, x0, fixed, follow_roi)
-            first = joined(again if again.objective < first.objective else first, first, again, restarted=True)
-        if restart_later:
-            warn_restarts(first.restarts)
-        return replace(first, shell_thickness_mm=shelled.shell.thickness_mm, shell_profile=profile)
+        result = _strategies(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed,
+                             follow_roi)
     finally:
         if own_renderer:
             renderer.close()
+    warn_fit(result.quality, result.standard_errors, result.restarts, len(fluoroscopes),
+             settings.restart_threshold == "agree")
+    return result
 
 
+def _strategies(model, fluoroscopes, targets, T0, pivot, settings, renderer, progress, x0, fixed, follow_roi):
+    """The pyramid search, then the two-stage fit's second search or the shell's estimation and refits."""
+    # With the shell's thickness to estimate, the first fit only gives the pose its profile is taken at, and
+    # a restart threshold is judged on the fit with the estimated shell: the guessed one's objective is higher.
+    restart_later = settings.estimate_shell_thickness and settings.restart_threshold not in (None, "agree")
+    first = search_pyramid(model, fluoroscopes, targets, T0, pivot,
+                           replace(settings, uncertainty=False, restarts=0 if restart_later else settings.restarts)
+                           if settings.estimate_shell_thickness else settings,
+                           renderer, progress, x0, fixed, follow_roi)
+    if settings.second_stage_range is not None:
+        deg, mm = settings.second_stage_range
+        wider = replace(settings, rotation_range_deg=deg, translation_range_mm=mm, second_stage_range=None)
+        second = search_pyramid(model, fluoroscopes, targets, first.world_from_mesh, pivot, wider, renderer,
+                                progress, np.zeros(6), fixed, follow_roi)
+        first = joined(second if second.objective < first.objective else first, first, second)
+    if not settings.estimate_shell_thickness:
+        return first
+    # The first fit's pose leans towards its guessed thickness: profile and refit until the estimate settles.
+    local = replace(settings, global_algorithm=None, restarts=0, restart_threshold=None, second_stage_range=None,
+                    estimate_shell_thickness=False)
+    # One model (and inner surface) per thickness, for every round's profile and refit.
+    with_shell = functools.cache(lambda t: BoneModel(mesh=model.mesh, shell=replace(model.shell, thickness_mm=t),
+                                                     name=model.name))
+    shelled = model
+    for round_ in range(_SHELL_ROUNDS):
+        thickness, profile = _shell_profile(renderer, shelled, with_shell, fluoroscopes, targets,
+                                            first.world_from_mesh, pivot, settings, fixed, follow_roi)
+        if round_ and abs(thickness - shelled.shell.thickness_mm) < _SHELL_SETTLED_MM:
+            break
+        shelled = with_shell(thickness)
+        second = search_pyramid(shelled, fluoroscopes, targets, first.world_from_mesh, pivot, local, renderer,
+                                progress, np.zeros(6), fixed, follow_roi)
+        first = joined(second, first, second)
+    for restart in range(settings.restarts if restart_later else 0):
+        if first.objective <= settings.restart_threshold:
+            break
+        again = search_pyramid(shelled, fluoroscopes, targets, T0, pivot,
+                               replace(settings, restarts=0, estimate_shell_thickness=False,
+                                       seed=settings.seed + 1 + restart), renderer, progress, x0, fixed, follow_roi)
+        first = joined(again if again.objective < first.objective else first, first, again, restarted=True)
+    return replace(first, shell_thickness_mm=shelled.shell.thickness_mm, shell_profile=profile)
+
+
+#: Cortical thicknesses (mm) `estimate_shell_thickness` tries: metaphyses' ~1 mm to long bones' shafts' 5 mm.
 SHELL_THICKNESSES_MM = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0)
 #: At most this many profiles and refits; the estimate has settled when it moves less than this (mm).
 _SHELL_ROUNDS, _SHELL_SETTLED_MM = 3, 0.1
