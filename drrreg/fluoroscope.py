@@ -51,6 +51,7 @@ __all__ = [
     "OrthographicFluoroscope",
     "world_from_source_looking_at",
     "pixel_jacobian",
+    "pixels_per_mm",
     "pixel_sid_derivative",
     "single_plane",
     "biplane",
@@ -422,6 +423,17 @@ def pixel_jacobian(fluoroscope, points_world) -> np.ndarray:
     h = _points(points_world) @ P[:, :3].T + P[:, 3]
     uv = h[:, :2] / h[:, 2:3]
     return (P[None, :2, :3] - uv[:, :, None] * P[None, 2:3, :3]) / h[:, 2, None, None]
+
+
+def pixels_per_mm(fluoroscope, point_world) -> float:
+    """The image's scale at a world point: pixels per mm moved across the beam there (the mean of the two).
+
+    >>> f = OrthographicFluoroscope(direction=(0, 0, 1), pixel_spacing_mm=0.5, image_size_px=(64, 64))
+    >>> pixels_per_mm(f, [0.0, 0.0, 0.0])
+    2.0
+    """
+    jacobian = pixel_jacobian(fluoroscope, np.asarray(point_world, dtype=float)[None])[0]
+    return float(np.mean(np.linalg.svd(jacobian, compute_uv=False)))
 
 
 def pixel_sid_derivative(fluoroscope, uv) -> np.ndarray:

@@ -9,7 +9,7 @@ import weakref
 import numpy as np
 
 from .. import objectives as obj
-from ..fluoroscope import pixel_jacobian
+from ..fluoroscope import pixels_per_mm
 from ..mesh import facet_deviation_mm
 from ..model import BoneModel
 from ..pose import transform_points
@@ -75,8 +75,7 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
                 continue
             if term in ("contour_distance", "distance"):
                 rms = math.sqrt(max(value, 0.0))
-                mm_per_px = 1.0 / float(np.mean(np.linalg.svd(pixel_jacobian(f, np.asarray(pivot_world)[None])[0],
-                                                              compute_uv=False)))
+                mm_per_px = 1.0 / pixels_per_mm(f, pivot_world)
                 views[view].update(rms_px=rms, rms_mm=rms * mm_per_px)
                 if rms > GOOD_RMS_PX:
                     far = far or rms > POOR_RMS_PX
@@ -160,8 +159,7 @@ _faceting_warned = weakref.WeakSet()  # meshes already warned about: tracking re
 
 def warn_faceting(model: BoneModel, fluoroscopes: dict, point_world) -> None:
     """Warn (once per mesh) when the mesh's facets are coarse for the views' pixels at the bone."""
-    px_per_mm = {name: float(np.mean(np.linalg.svd(pixel_jacobian(f, np.asarray(point_world)[None])[0],
-                                                   compute_uv=False))) for name, f in fluoroscopes.items()}
+    px_per_mm = {name: pixels_per_mm(f, point_world) for name, f in fluoroscopes.items()}
     view = max(px_per_mm, key=px_per_mm.get)
     deviation_mm = facet_deviation_mm(model.mesh)
     error_px = deviation_mm * px_per_mm[view]

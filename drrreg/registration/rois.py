@@ -6,7 +6,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import GeometryError, InputError
-from ..fluoroscope import pixel_jacobian
+from ..fluoroscope import pixels_per_mm
 from ..model import BoneModel
 from ..pose import transform_points
 
@@ -39,8 +39,7 @@ def projection_roi(renderer, model, fluoroscope, world_from_mesh, margin_px: flo
     T = np.asarray(world_from_mesh, dtype=float)
     if margin_mm is not None:
         pivot = model.centroid_mm if pivot_mm is None else np.asarray(pivot_mm, dtype=float)
-        J = pixel_jacobian(fluoroscope, transform_points(T, pivot)[None])[0]  # px per mm, (2, 3)
-        margin_px = float(margin_mm) * float(np.mean(np.linalg.svd(J, compute_uv=False)))
+        margin_px = float(margin_mm) * pixels_per_mm(fluoroscope, transform_points(T, pivot))
     silhouette = np.asarray(renderer.render(fluoroscope, model.mesh, T, "silhouette"), dtype=bool)
     if not silhouette.any():
         raise GeometryError("the bone does not project into the view at its initial pose: check the initial pose "

@@ -10,7 +10,7 @@ from .problem import Problem
 from .quality import fit_quality
 from .rois import rois_at
 from .settings import RegistrationSettings
-from .stages import pyramid_levels
+from .stages import levels_for
 
 __all__ = ["score_pose"]
 
@@ -51,7 +51,7 @@ def score_pose(model, fluoroscopes: dict, targets: dict, world_from_mesh, pivot_
 
         renderer = Renderer()
     try:
-        finest = pyramid_levels(fluoroscopes, settings.coarse_size_px, settings.finest_size_px)[-1]
+        finest = levels_for(settings, model, fluoroscopes, transform_points(pose, pivot))[-1]
         moved = rois_at(renderer, model, fluoroscopes, targets, dict(follow_roi), pose, pivot)
         views = {n: f.downsampled(finest) for n, f in fluoroscopes.items()}
         problem = Problem(renderer, model, views, {n: t.downsampled(finest) for n, t in moved.items()},

@@ -45,8 +45,9 @@ class RegistrationSettings:
         Longest image side at the global stage (the pyramid's coarsest level).
     finest_size_px : int or None
         Longest image side at the finest level, where the last refinement,
-        the uncertainty and the polish run (None: the full images).  The level
-        used is reported as `RegistrationResult.finest_size_px`.
+        the uncertainty and the polish run.  None: for a CT volume, from its
+        voxels (`drrreg.registration.stages.levels_for`), else the full
+        images.  The level used is reported as `RegistrationResult.finest_size_px`.
     hypotheses : int or None
         Distinct poses carried from the global search through the finer levels
         (`drrreg.registration.stages`): its best point, the lowest points of its

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import objectives as obj
+from ..fluoroscope import pixels_per_mm
 from ..mesh import levels_of_detail
 from ..model import BoneModel
 from ..optimize import LEAST_SQUARES, least_squares, minimize
@@ -29,7 +30,7 @@ from .quality import fit_quality
 from .result import RegistrationResult
 from .rois import rois_at
 
-__all__ = ["pyramid_levels", "search_pyramid", "agree", "long_axis", "AGREEMENT_DEG", "AGREEMENT_MM", "AXIAL_STEP_MM",
+__all__ = ["pyramid_levels", "levels_for", "search_pyramid", "agree", "long_axis", "AGREEMENT_DEG", "AGREEMENT_MM", "AXIAL_STEP_MM",
            "DISTINCT_FRACTION"]
 
 
@@ -56,6 +57,24 @@ def pyramid_levels(fluoroscopes, coarse_size_px: int, finest_size_px: int | None
     while levels[-1] > finest:
         levels.append(max(finest, levels[-1] // 4))
     return levels
+
+
+def levels_for(settings, model: BoneModel, fluoroscopes: dict, point_world) -> list[int]:
+    """The pyramid of a registration (`pyramid_levels`), its finest level `RegistrationSettings.finest_size_px`.
+
+    Without one, a CT volume's finest level is the coarsest whose pixels at `point_world` (the bone) are at most
+    half its smallest voxel: finer pixels show only the DRR's interpolation between voxels, at up to 16 times
+    the cost (the wrist's 0.4 mm voxels: 880 px of its 1760 px radiographs).  Meshes use the full images.
+    """
+    finest = settings.finest_size_px
+    if finest is None and model.drr == "volume":
+        voxel_mm = float(np.min(model.volume.voxel_size_mm))
+        mm_per_px = min(1.0 / pixels_per_mm(f, point_world) for f in fluoroscopes.values())
+        factor = 1
+        while 2 * factor * mm_per_px <= voxel_mm / 2:
+            factor *= 2
+        finest = max(max(f.image_size_px) for f in fluoroscopes.values()) // factor if factor > 1 else None
+    return pyramid_levels(fluoroscopes, settings.coarse_size_px, finest)
 
 
 #: Spacing (mm) of the axial scan's slides along the bone's long axis: half its basin's width there.
@@ -104,7 +123,7 @@ class _PyramidSearch:
         self.model, self.fluoroscopes, self.targets, self.T0, self.pivot = model, fluoroscopes, targets, T0, pivot
         self.settings, self.renderer, self.progress, self.fixed, self.follow_roi = (settings, renderer, progress,
                                                                                      fixed, follow_roi)
-        self.levels = pyramid_levels(fluoroscopes, settings.coarse_size_px, settings.finest_size_px)
+        self.levels = levels_for(settings, model, fluoroscopes, transform_points(T0, pivot))
         self.light = model
         kinds = {obj.OBJECTIVES[n].render_kind for n in {**settings.objective, **settings.refine_objective}}
         needs_mesh = kinds != {"path_length"} or model.drr != "volume"
