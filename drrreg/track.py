@@ -462,15 +462,17 @@ def _track_frame(sequence, frame, history, renderer, narrow, views_narrow, thres
         fixed = [(b.model, predicted[b.name]) for b in sequence.bones
                  if b is not bone] if sequence.frame_type == "image" else []
         coarse = {n: t.downsampled(factor) for n, t in targets.items()}
-        results = [register(bone.model, views_narrow, coarse, guess, bone.pivot_mm, narrow, renderer, fixed=fixed)]
+        # the frame's flag says how its searches fit (`_track`'s write logs the poor ones): the searches say nothing
+        results = [register(bone.model, views_narrow, coarse, guess, bone.pivot_mm, narrow, renderer, fixed=fixed,
+                            warn=False)]
         if poor(results[-1]):
             # the same local search in a wider box, on from where the narrow one stopped (a jump beyond its box)
             results.append(register(bone.model, views_narrow, coarse, guess, bone.pivot_mm, wide, renderer,
-                                    start_x=np.asarray(results[0].attempts[-1]["x"])[:6], fixed=fixed))
+                                    start_x=np.asarray(results[0].attempts[-1]["x"])[:6], fixed=fixed, warn=False))
         best = min(results, key=lambda r: r.objective)
         if poor(best):
             results.append(register(bone.model, sequence.fluoroscopes, targets, guess, bone.pivot_mm,
-                                    sequence.settings, renderer, fixed=fixed))
+                                    sequence.settings, renderer, fixed=fixed, warn=False))
             # objectives at the tracking resolution and at full resolution do not compare: the global one's counts
             best = min(results, key=lambda r: r.objective) if factor == 1 else results[-1]
         objectives = [r.objective for r in results]
@@ -567,6 +569,11 @@ def _track(sequence: Sequence, out: Path, renderer, progress) -> TrackResult:
             for row in new:
                 if row["bone"] in tries and thresholds[row["bone"]] is not None:
                     row["flag"] = _flag(tries[row["bone"]], thresholds[row["bone"]])
+                if row["flag"] == "poor":  # one line per poor frame, what its CSV row says
+                    threshold = thresholds[row["bone"]]
+                    logger.warning("frame %d, bone %r: poor fit, objective %.4g %s", row["frame"], row["bone"],
+                                   row["objective"], f"above the fallback threshold {threshold:.4g} after every "
+                                   "search" if threshold is not None else "flagged by every search's fit quality")
         append_text(out, "".join(_line(r) for new, _ in frames for r in new))
 
     for i, frame in enumerate(pending, 1):

@@ -324,9 +324,13 @@ def test_many_poor_frames_say_what_to_change(coarse_case, renderer, tmp_path, ca
     doc["tracking"] = {"fallback_threshold": 1.0}  # below the coarse model's floor: every frame poor
     path = coarse_case.parent / "low.json"
     path.write_text(json.dumps(doc))
-    with caplog.at_level(logging.WARNING, logger="drrreg.track"):
+    with caplog.at_level(logging.WARNING, logger="drrreg"):
         result = track(load_sequence(path), tmp_path / "poses.csv", renderer)
     assert [r["flag"] for r in result.rows] == ["poor"] * 4
+    # what is logged is what the CSV says: one line per poor frame, none from the frames' searches
+    poor_lines = [r.getMessage() for r in caplog.records if "poor fit, objective" in r.getMessage()]
+    assert len(poor_lines) == 4 and all("above the fallback threshold 1" in line for line in poor_lines), poor_lines
+    assert not [r for r in caplog.records if r.name == "drrreg.registration" and r.getMessage().startswith("fit ")]
     assert "4 of 4 frames poor for bone 'humerus'" in result.advice and "raise tracking.fallback_threshold" in \
         result.advice and "finer mesh" in result.advice
     assert result.advice in caplog.text

@@ -208,15 +208,19 @@ class _PyramidSearch:
                     found.append(_Hypothesis(self.T0, x, "global search, another basin"))
             if settings.hypotheses > 1 and all(_distinct(x0, h.x, self.upper) for h in found):
                 found.append(_Hypothesis(self.T0, x0, "initial pose"))
-        return found + self._axial_scan(coarse, x0)
+        centres = {"start": pose_from_x(x0, self.T0, self.pivot)}
+        if settings.global_algorithm and _distinct(found[0].x, x0, self.upper):
+            # the shaft's edges fix a long bone's axis first: the search's best may hold it, its roll and slide wrong
+            centres["global search's best"] = self.pose_of(found[0])
+        return found + self._axial_scan(coarse, centres, x0[6:])
 
-    def _axial_scan(self, coarse: Problem, x0) -> list[_Hypothesis]:
-        """The `hypotheses` best poses of a grid of turns about the bone's long axis and slides along it.
+    def _axial_scan(self, coarse: Problem, centres: dict, sid_x) -> list[_Hypothesis]:
+        """The `hypotheses` best poses of grids of turns about the bone's long axis and slides along it.
 
         A long bone's roll and its position along its axis are what a start set by eye gets most wrong, and
         their basins are narrow (the wrist radius's: about +/-4 mm along the axis at 110 px, behind a barrier
-        of 50% of the objective): a grid over both, scored at the coarsest level, finds them where a global
-        search in a box about the start does not.
+        of 50% of the objective): a grid over both about each of `centres` (name -> pose), scored at the
+        coarsest level, finds them where a global search in a box about the start does not.
         """
         settings = self.settings
         turns = max(settings.axial_starts, 1)
@@ -224,27 +228,24 @@ class _PyramidSearch:
         if turns == 1 and reach == 0:
             return []
         began = time.perf_counter()
-        axis_world = self.T0[:3, :3] @ long_axis(self.model)
         scored = []
-        for k in range(turns):
-            for slide in AXIAL_STEP_MM * np.arange(-reach, reach + 1):
-                if k == 0 and slide == 0:
-                    continue  # the start: already a hypothesis
-                # the search coordinates hold any turn: only the refinement's box needs a centre near the pose
-                x = np.r_[360.0 * k / turns * axis_world, slide * axis_world, x0[6:]]
-                scored.append((coarse(x), x, f"axial scan: turned {360.0 * k / turns:.0f} deg, slid {slide:+.0f} mm"))
+        for name, centre in centres.items():
+            axis_world = centre[:3, :3] @ long_axis(self.model)
+            for k in range(turns):
+                for slide in AXIAL_STEP_MM * np.arange(-reach, reach + 1):
+                    if k == 0 and slide == 0:
+                        continue  # the centre itself: already a hypothesis
+                    pose = pose_from_x(np.r_[360.0 * k / turns * axis_world, slide * axis_world], centre, self.pivot)
+                    value = coarse(np.r_[x_from_pose(pose, self.T0, self.pivot), sid_x])
+                    scored.append((value, pose, f"axial scan about the {name}: turned {360.0 * k / turns:.0f} deg, "
+                                                f"slid {slide:+.0f} mm"))
         self.stages.append({"algorithm": "axial scan", "level": self.levels[0], "evaluations": len(scored),
                             "seconds": time.perf_counter() - began, "value": float(min(v for v, _, _ in scored)),
-                            "status": f"{turns} turns x {2 * reach + 1} slides"})
+                            "status": f"{turns} turns x {2 * reach + 1} slides about {len(centres)} pose(s)"})
         self.history.extend(v for v, _, _ in scored)
         self.done += len(scored)
-        picked = []
-        for value, x, origin in sorted(scored, key=lambda item: item[0]):
-            if len(picked) >= settings.hypotheses:
-                break
-            if np.isfinite(value):
-                picked.append(_Hypothesis(pose_from_x(x, self.T0, self.pivot), np.r_[np.zeros(6), x0[6:]], origin))
-        return picked
+        best = sorted((item for item in scored if np.isfinite(item[0])), key=lambda item: item[0])
+        return [_Hypothesis(pose, np.r_[np.zeros(6), sid_x], origin) for _, pose, origin in best[:settings.hypotheses]]
 
     def refine(self, hypotheses, seed) -> list[_Hypothesis]:
         """Each hypothesis refined level by level, duplicates merged after each; sorted, best first."""

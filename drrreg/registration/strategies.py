@@ -24,7 +24,7 @@ __all__ = ["register", "SHELL_THICKNESSES_MM"]
 
 def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, pivot_mm=None,
              settings: RegistrationSettings | None = None, renderer=None, progress=None,
-             start_x=None, fixed=(), follow_roi=()) -> RegistrationResult:
+             start_x=None, fixed=(), follow_roi=(), warn: bool = True) -> RegistrationResult:
     """Find the pose of a bone whose renders best match `targets`.
 
     Parameters
@@ -59,6 +59,9 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
         (see `Problem`).  A ROI made once at the start is offset from the
         bone's projection at the optimum by the start's error, and its edges
         bias the weakly seen directions (a long bone's axial rotation).
+    warn : bool
+        Log the result's one warning line (`drrreg.registration.quality.warn_fit`);
+        a caller that flags the fit in its own terms (the tracker) says its own.
 
     Returns
     -------
@@ -101,8 +104,9 @@ def register(model, fluoroscopes: dict, targets: dict, initial_world_from_mesh, 
     finally:
         if own_renderer:
             renderer.close()
-    warn_fit(result.quality, result.standard_errors, result.restarts, len(fluoroscopes),
-             settings.restart_threshold == "agree")
+    if warn:
+        warn_fit(result.quality, result.standard_errors, result.restarts, len(fluoroscopes),
+                 settings.restart_threshold == "agree")
     return result
 
 
