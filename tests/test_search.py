@@ -118,10 +118,10 @@ def test_a_volume_s_finest_level_is_chosen_from_its_voxels():
     # 0.25 mm pixels at the isocentre (1000 mm SID, 700 mm to the isocentre, 0.357 mm detector pixels)
     views = biplane(1000.0, 700.0, 0.25 * 1000 / 700, (1024, 1024), 90.0)
     settings = RegistrationSettings(objective={"gradient_correlation": 1.0})
-    for voxel_mm, finest in ((0.4, 1), (1.0, 2), (2.0, 4), (0.1, 1)):
+    for voxel_mm, finest in ((0.4, 1), (0.5, 2), (1.0, 4), (2.0, 8), (0.1, 1)):
         volume = Volume(np.ones((8, 8, 8)), mesh_from_voxel_affine([voxel_mm, 1.5 * voxel_mm, 2 * voxel_mm]))
         levels = levels_for(settings, BoneModel(volume=volume), views, [0.0, 0.0, 0.0])
-        assert levels[-1] == finest, (voxel_mm, levels)  # pixels at most half the smallest voxel
+        assert levels[-1] == finest, (voxel_mm, levels)  # pixels at the bone at most the smallest voxel
     assert levels_for(settings, BoneModel(mesh=trimesh.creation.icosphere(2)), views, [0.0, 0.0, 0.0])[-1] == 1
     explicit = RegistrationSettings(objective={"gradient_correlation": 1.0}, finest_size_px=1024)
     assert levels_for(explicit, BoneModel(volume=volume), views, [0.0, 0.0, 0.0])[-1] == 1

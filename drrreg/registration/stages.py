@@ -63,15 +63,17 @@ def levels_for(settings, model: BoneModel, fluoroscopes: dict, point_world) -> l
     """The pyramid of a registration (`pyramid_levels`), its finest level `RegistrationSettings.finest_size_px`.
 
     Without one, a CT volume's finest level is the coarsest whose pixels at `point_world` (the bone) are at most
-    half its smallest voxel: finer pixels show only the DRR's interpolation between voxels, at up to 16 times
-    the cost (the wrist's 0.4 mm voxels: 880 px of its 1760 px radiographs).  Meshes use the full images.
+    its smallest voxel: finer pixels show only the DRR's interpolation between voxels, at 4 times the cost a
+    level.  The wrist's 0.40 mm voxels at 0.17 mm a pixel of its 1760 px radiographs: 880 px, where the ulna
+    ends 4.1 deg from the reference as at 1760 px (3.9), and at 440 px 11.6 deg, its roll left unsettled.
+    Meshes use the full images.
     """
     finest = settings.finest_size_px
     if finest is None and model.drr == "volume":
         voxel_mm = float(np.min(model.volume.voxel_size_mm))
         mm_per_px = min(1.0 / pixels_per_mm(f, point_world) for f in fluoroscopes.values())
         factor = 1
-        while 2 * factor * mm_per_px <= voxel_mm / 2:
+        while 2 * factor * mm_per_px <= voxel_mm:
             factor *= 2
         finest = max(max(f.image_size_px) for f in fluoroscopes.values()) // factor if factor > 1 else None
     return pyramid_levels(fluoroscopes, settings.coarse_size_px, finest)
