@@ -9,7 +9,10 @@ views 75 deg apart) and projected by the CPU reference
 (`drrreg.render.reference.volume_line_integrals`, not the GL path).  The
 image chain of a flat-panel detector follows: Beer-Lambert transmission
 ``exp(-mu_scale L)`` with a smooth heel-effect trend, Poisson quantum noise,
-a Gaussian detector PSF, electronic noise, and 8-bit quantisation, bone dark.
+a Gaussian detector PSF, electronic noise, and 8-bit quantisation, bone dark.  The noise is one
+draw per ``--seed`` (each view its own stream; Poisson quanta by the inverse CDF, so a change in the
+line integrals' last digits redraws nothing); the runs of one seed share it and vary the start, so
+the error floor is that draw's: report several seeds (0.16 and 0.41 deg medians were two draws).
 
 The models registered are what a user would have (`drrreg.synthetic.target_model`),
 not the generator's voxels: ``volume``, the bone segmented from the CT and
@@ -107,18 +110,31 @@ def image_chain(line_integral, rng, mu_scale: float = 1.0, photons: float = 2000
 
     h, w = line_integral.shape
     v, u = np.mgrid[0:h, 0:w] / max(h, w)
+    from scipy.stats import poisson
+
     phase = rng.uniform(0, 2 * np.pi, 2)
     trend = 1.0 + heel * (0.6 * (u - 0.5) + 0.4 * np.sin(2.0 * v + phase[0]) * np.cos(1.5 * u + phase[1]))
-    quanta = rng.poisson(photons * trend * np.exp(-mu_scale * np.asarray(line_integral, dtype=float)))
-    blurred = ndimage.gaussian_filter(quanta.astype(float), psf_px) if psf_px > 0 else quanta.astype(float)
-    grey = blurred * (air_grey / photons) + rng.normal(0.0, electronic, blurred.shape)
+    # Poisson quanta by the inverse CDF of uniforms drawn apart from the expected counts: numpy's sampler takes
+    # a varying number of draws, so a 1e-6 change in the line integrals (a CPU reference's summation order)
+    # redrew 85-93% of the pixels, and the benchmark's median moved from 0.16 to 0.41 deg with the draw alone.
+    uniform, electronic_noise = rng.uniform(size=(h, w)), rng.normal(0.0, electronic, (h, w))
+    quanta = poisson.ppf(uniform, photons * trend * np.exp(-mu_scale * np.asarray(line_integral, dtype=float)))
+    blurred = ndimage.gaussian_filter(quanta, psf_px) if psf_px > 0 else quanta
+    grey = blurred * (air_grey / photons) + electronic_noise
     return np.clip(np.round(grey), 0, 255).astype(np.uint8)
 
 
 def _cache_key(args) -> str:
+    """The radiographs' arguments and the code that makes them (a cache keyed on arguments alone kept stale images)."""
+    import inspect
+
+    from drrreg.render import reference
+    from drrreg.synthetic import ct
+
     keys = {k: getattr(args, k) for k in ("ct_spacing", "seed", "size", "fov", "angle", "mu_scale", "photons", "psf",
                                           "electronic", "heel", "step", "ribs", "other_bone", "soft_tissue")}
-    keys.update(rotvec=TRUE_ROTVEC_DEG, offset=TRUE_OFFSET_MM, version=1)
+    code = "".join(inspect.getsource(m) for m in (reference, ct)) + inspect.getsource(image_chain)
+    keys.update(rotvec=TRUE_ROTVEC_DEG, offset=TRUE_OFFSET_MM, code=hashlib.sha1(code.encode()).hexdigest())
     return hashlib.sha1(json.dumps(keys, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -143,10 +159,11 @@ def make_case(args) -> Case:
     if cache is not None and cache.exists():
         images = dict(np.load(cache))
     else:
-        rng = np.random.default_rng(args.seed)
-        images = {name: image_chain(volume_line_integrals(ct.volume, f, truth, step_voxels=args.step), rng,
-                                    args.mu_scale, args.photons, args.psf, args.electronic, args.heel)
-                  for name, f in views.items()}
+        # one noise stream per view: a view's noise does not depend on the other's image
+        images = {name: image_chain(volume_line_integrals(ct.volume, f, truth, step_voxels=args.step),
+                                    np.random.default_rng([args.seed, i]), args.mu_scale, args.photons, args.psf,
+                                    args.electronic, args.heel)
+                  for i, (name, f) in enumerate(views.items())}
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(cache, **images)

@@ -21,7 +21,7 @@ tolerance, and a "good" flag is wrong beyond twice it.  Prints the success
 rate per bone, the capture range by start distance, the flags' calibration,
 evaluations and seconds, and writes every run to CSV.
 
-    .venv/bin/python benchmarks/wrist.py [--starts 40] [--finest 440] [--csv benchmarks/wrist.csv]
+    .venv/bin/python benchmarks/wrist.py [--starts 40] [--finest 880] [--csv benchmarks/wrist.csv]
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--range-deg", type=float, default=30.0, help="start rotations, +/- deg (default: %(default)s)")
     p.add_argument("--range-mm", type=float, default=20.0, help="start translations, +/- mm (default: %(default)s)")
     p.add_argument("--bones", nargs="+", default=["radius", "ulna"], choices=["radius", "ulna"])
-    p.add_argument("--finest", type=int, default=440, help="finest level's image side, px (default: %(default)s)")
+    p.add_argument("--finest", type=int, help="finest level's image side, px (default: from the voxels, 880)")
     p.add_argument("--box-deg", type=float, default=20.0, help="search box, +/- deg (default: %(default)s)")
     p.add_argument("--box-mm", type=float, default=20.0, help="search box, +/- mm (default: %(default)s)")
     p.add_argument("--global-evals", type=int, default=1000, help="global search budget (default: %(default)s)")
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     print(file=sys.stderr)
     print(f"wrist frame 0002 against reference_0002.json; starts +/-{args.range_deg:g} deg / +/-{args.range_mm:g} mm "
           f"of it and INITIAL; box +/-{args.box_deg:g} deg / {args.box_mm:g} mm, {args.global_evals} global "
-          f"evaluations, finest {args.finest} px, axial scan {args.axial_starts} turns x +/-"
+          f"evaluations, finest {args.finest or 'auto'} px, axial scan {args.axial_starts} turns x +/-"
           f"{args.axial_range_mm:g} mm, {args.hypotheses} hypotheses; one process on {os.cpu_count()} cores "
           f"(load {os.getloadavg()[0]:.1f})")
     print(f"{'bone':7} {'start':10} {'success':>8} {'med deg':>8} {'med mm':>7} {'good&wrong':>10} {'evals':>6} "

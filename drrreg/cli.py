@@ -438,9 +438,10 @@ def cmd_score(args) -> int:
     poses = {}
     if args.poses is not None:
         registered = [b.name for b in scene.bones if b.register]
-        for (bone, _), pose in read_truth(args.poses, {b.name: b.model.centroid_mm for b in scene.bones}).items():
-            # a result of one bone names it "bone": it is the scene's one registered bone
-            poses[registered[0] if bone == "bone" and len(registered) == 1 else bone] = pose
+        for found in read_results(args.poses):
+            for (bone, _), pose in found.poses.items():
+                # a result of one bone does not name it: it is the scene's one registered bone
+                poses[registered[0] if bone is None and len(registered) == 1 else bone] = pose
     with _renderer(args.platform) as renderer:
         scores = score_bones(scene, poses, renderer, finest_size_px=args.finest_size_px)
     write_json(Path(args.out), {"scene": str(scene.path), "bones": scores})
@@ -879,8 +880,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "there would: the refinement objective at the finest level, its terms per view "
                                    "and the fit's quality; to compare poses before and after a registration.")
     p.add_argument("scene", help="scene file (JSON or YAML)")
-    p.add_argument("--poses", help="poses to score instead of the initial ones: a register result, scene or pose "
-                                   "table (as drrreg evaluate reads truths)")
+    p.add_argument("--poses", help="poses to score instead of the initial ones: a register result (JSON)")
     p.add_argument("--out", required=True, help="scores JSON file (written atomically)")
     p.add_argument("--finest-size-px", type=_whole(16),
                    help="longest image side to score at (overrides optimizer.finest_size_px; default: full images)")

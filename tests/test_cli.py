@@ -73,6 +73,24 @@ def test_register_writes_result_and_overlays(case, tmp_path, gl_platform, capsys
     assert "pose (thesis)" in capsys.readouterr().out
 
 
+def test_score_scores_poses_without_moving_them(case, tmp_path, gl_platform, capsys):
+    doc = json.loads(case.read_text())
+    truth = np.array(doc["truth"]["world_from_mesh"])
+    poses = tmp_path / "truth.json"
+    poses.write_text(json.dumps({"world_from_mesh": truth.tolist()}))
+    out, at_truth = tmp_path / "start.json", tmp_path / "truth_score.json"
+    assert main(["score", str(case), "--out", str(out), "--platform", gl_platform]) == 0
+    assert main(["score", str(case), "--poses", str(poses), "--out", str(at_truth), "--platform", gl_platform]) == 0
+    (start,), (true,) = json.loads(out.read_text())["bones"].values(), json.loads(at_truth.read_text())["bones"].values()
+    # the scored poses are the given ones, unmoved
+    np.testing.assert_array_equal(start["world_from_mesh"], doc["initial_pose"]["world_from_mesh"])
+    np.testing.assert_array_equal(true["world_from_mesh"], truth)
+    # the masks were rendered at the truth: its contour distance is a pixel's fraction, the start's several px
+    assert true["objective"] < 0.3 < 3.0 < start["objective"], (true["objective"], start["objective"])
+    assert true["quality"]["flag"] == "good" and start["quality"]["flag"] != "good"
+    assert "objective" in capsys.readouterr().out
+
+
 def _edit(path, change):
     doc = json.loads(path.read_text())
     change(doc)
