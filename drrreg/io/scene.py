@@ -30,7 +30,10 @@ A scene is a JSON file (YAML too, when PyYAML is installed)::
          #     about the pivot (mesh frame, mm; default: search.pivot, itself the centroid by default)
       "search": {...}, "objective": {...}, "optimizer": {...}    # used by registration: the
          # fields of drrreg.registration.RegistrationSettings, e.g. "optimizer": {"restarts": 2,
-         # "restart_threshold": "agree"} searches again until two searches agree on the pose
+         # "restart_threshold": "agree"} searches again until two searches agree on the pose;
+         # "search": {"axial_starts": 12, "axial_range_mm": 20} also scans turns about the bone's
+         # long axis and slides along it (a start set by eye); "optimizer": {"finest_size_px": 880}
+         # finishes the fit at that image size
       "truth": {"world_from_mesh": 4x4}        # optional, ignored (a synthetic case's true pose)
       "notes": [...], "autoscoper": {...}      # optional, ignored (what `drrreg import-autoscoper` records)
     }
