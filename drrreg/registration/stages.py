@@ -274,10 +274,16 @@ class _PyramidSearch:
         return hypotheses
 
     def _merged(self, hypotheses) -> list[_Hypothesis]:
-        """Hypotheses in order of objective, those that `agree` with a lower one dropped."""
+        """Hypotheses in order of objective, those within `AGREEMENT_DEG` and `AGREEMENT_MM` of a lower one dropped.
+
+        Compared as poses (geodesic angle, pivot distance): the search coordinates of poses turned about the
+        axis by half a turn, near the rotation vector's wrap, can be far apart for two close poses.
+        """
         kept = []
         for h in sorted(hypotheses, key=lambda h: h.value):
-            if not any(agree(self.x_of(h), self.x_of(k)) for k in kept):
+            pose, pivot = self.pose_of(h), transform_points(self.pose_of(h), self.pivot)
+            if not any(geodesic_angle_deg(pose, self.pose_of(k)) <= AGREEMENT_DEG and np.linalg.norm(
+                    pivot - transform_points(self.pose_of(k), self.pivot)) <= AGREEMENT_MM for k in kept):
                 kept.append(h)
         return kept
 
