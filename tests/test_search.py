@@ -150,3 +150,14 @@ def test_one_warning_line_per_registration(renderer, decoy_case, caplog):
     records = [r for r in caplog.records if r.levelno >= logging.WARNING]
     assert result.restarts == 1 and len(records) == 1, [r.getMessage() for r in records]
     assert "restarted 1 time(s)" in records[0].getMessage() and "single plane" in records[0].getMessage()
+
+
+def test_the_standard_errors_of_a_flagged_fit_say_what_they_describe(renderer, decoy_case):
+    model, views, targets, truth, start, pivot = decoy_case
+    # a box of 0.5 deg / 0.5 mm about a start 3 mm off: the fit ends on its bound, "failed"
+    settings = RegistrationSettings(objective={"gradient_correlation": 1.0}, coarse_size_px=32, global_algorithm=None,
+                                    rotation_range_deg=0.5, translation_range_mm=0.5, local_max_evals=40, restarts=0)
+    result = register(model, views, targets, start, pivot, settings, renderer)
+    assert result.quality["flag"] == "failed" and "bound" in result.quality["reason"]
+    assert "not the error of the pose" in result.standard_errors["caveat"]
+    assert result.to_dict()["standard_errors"]["caveat"] == result.standard_errors["caveat"]
