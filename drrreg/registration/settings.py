@@ -55,14 +55,15 @@ class RegistrationSettings:
         None: 3 when the refinement compares grey images (DRRs), whose coarse
         levels have minima of their own, else 1.
     axial_starts, axial_range_mm : int, float
-        The axial scan (`drrreg.registration.stages`): the initial pose turned
-        about the bone's long axis (its surface's main direction) by
-        ``360 k / axial_starts`` deg, k = 0 ... axial_starts - 1 (a full turn;
-        0 or 1: no turn), and slid along it in steps of
-        `drrreg.registration.stages.AXIAL_STEP_MM` within +/- `axial_range_mm`
-        (0: no slide), scored at the coarsest level; the `hypotheses` best
-        grid poses join the search's.  For a start whose roll or position
-        along the axis is a guess (the wrist's radius: 37 deg and 17 mm off).
+        The axial scan (`drrreg.registration.stages`): the initial pose, and
+        the global search's best, turned about the bone's long axis (its
+        surface's main direction) by ``360 k / axial_starts`` deg, k = 0 ...
+        axial_starts - 1 (a full turn; 0 or 1: no turn), and slid along it in
+        steps of `drrreg.registration.stages.AXIAL_STEP_MM` within +/-
+        `axial_range_mm` (0: no slide), scored at the coarsest level; the
+        `hypotheses` best grid poses join the search's.  For a start whose
+        roll or position along the axis is a guess (the wrist's radius: 37
+        deg and 17 mm off).
     global_faces : int or None
         Decimate the mesh to about this many faces for the coarser levels
         (None: always the full mesh).
@@ -113,7 +114,7 @@ class RegistrationSettings:
     uncertainty : bool
         Compute the pose's covariance and standard errors at the optimum
         (`RegistrationResult.covariance`): one Jacobian for contour distances,
-        finite-difference derivatives (73 evaluations at full resolution)
+        finite-difference derivatives (73 evaluations at the finest level)
         otherwise, then a Newton step (2 more) and a line search along the
         Hessian's flattest direction (up to 10 more) that move the pose where
         the objective is lower.
