@@ -32,3 +32,22 @@ def capture_lines(rows: list[dict], start_key: str, edges, unit: str) -> list[st
             wrong = sum(r["flag"] == "good" and r["wrong"] for r in inside)
             lines.append(f"{f'{low:g}-{high:g}':>14} {len(inside):5d} {100 * success:7.0f}% {wrong:13d}")
     return lines
+
+
+def profile_lines(stages: list[dict], longest_px: int) -> list[str]:
+    """Where the time goes, per pyramid level (all runs' `RegistrationResult.stages` together).
+
+    Per level: evaluations, and ms per evaluation in all, in GL rendering (with read-back), in comparing
+    (ROIs, preparation, objectives), and the rest (the optimiser and Python).
+    """
+    lines = [f"{'level px':>8} {'evals':>7} {'ms/eval':>8} {'render':>7} {'compare':>8} {'other':>7}"]
+    for level in sorted({s["level"] for s in stages if "render_seconds" in s}, reverse=True):
+        at = [s for s in stages if s["level"] == level and "render_seconds" in s]
+        evaluations = sum(s["evaluations"] for s in at)
+        if not evaluations:
+            continue
+        total, render, compare = (1000 * sum(s[k] for s in at) / evaluations
+                                  for k in ("seconds", "render_seconds", "objective_seconds"))
+        lines.append(f"{longest_px // level:8d} {evaluations:7d} {total:8.2f} {render:7.2f} {compare:8.2f} "
+                     f"{total - render - compare:7.2f}")
+    return lines

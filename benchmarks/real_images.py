@@ -70,7 +70,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import capture_lines, write_csv  # noqa: E402
+from _results import capture_lines, profile_lines, write_csv  # noqa: E402
 
 MODELS = ("volume", "mesh", "mesh+shell")
 OBJECTIVES = ("gradient_correlation", "local_ncc", "ncc", "mutual_information")
@@ -255,7 +255,7 @@ def run_one(case: Case, kind: str, objective: str, seed: int, args, renderer, ov
             "wrong": bool(rotation_deg > WRONG_DEG or translation_mm > WRONG_MM), "flag": result.quality["flag"],
             "basins": len(result.basins), "basin_gap": result.quality.get("basin_gap"),
             "objective_value": result.objective, "shell_mm": result.shell_thickness_mm,
-            "restarts": result.restarts, "evaluations": result.evaluations,
+            "restarts": result.restarts, "evaluations": result.evaluations, "stages": result.stages,
             "seconds": seconds, "cpu_seconds": cpu_seconds}
 
 
@@ -364,11 +364,13 @@ def main(argv=None) -> int:
           f"or {WRONG_MM:g} mm), every cell's runs by the start's rotation and translation from the truth:")
     for key, unit in (("start_deg", "deg"), ("start_mm", "mm")):
         print("\n".join(capture_lines(rows, key, CAPTURE_EDGES, unit)))
+    print(f"profile of the optimiser stages, every run ({len(rows)}):")
+    print("\n".join(profile_lines([s for r in rows for s in r["stages"]], args.size)))
     shells = [r["shell_mm"] for r in rows if r["shell_mm"] is not None]
     if shells:
         print(f"shell thickness estimated from the images: median {np.median(shells):.2f} mm "
               f"({min(shells):.2f}-{max(shells):.2f}; the search started from {args.shell_mm:g} mm)")
-    write_csv(args.csv, rows)
+    write_csv(args.csv, rows, [k for k in rows[0] if k != "stages"])
     return 0
 
 

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _results import capture_lines, write_csv  # noqa: E402
+from _results import capture_lines, profile_lines, write_csv  # noqa: E402
 
 DATA = Path(os.environ.get("DRRREG_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data" / \
     "autoscoper_wrist"
@@ -168,6 +168,7 @@ def main(argv=None) -> int:
                              "wrong": deg > 2 * max_deg or mm > 2 * max_mm, "flag": result.quality["flag"],
                              "basin_gap": result.quality["basin_gap"], "basins": len(result.basins),
                              "objective": result.objective, "evaluations": result.evaluations,
+                             "stages": result.stages,
                              "seconds": time.perf_counter() - began})
                 print(f"\r{len(rows)}/{len(args.bones) * len(starts)} runs", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
@@ -194,7 +195,9 @@ def main(argv=None) -> int:
               "wrong: beyond twice that)")
         print("\n".join(capture_lines(group, "start_deg", CAPTURE_EDGES_DEG, "deg")))
         print("\n".join(capture_lines(group, "start_mm", CAPTURE_EDGES_MM, "mm")))
-    write_csv(args.csv, rows)
+    print(f"profile of the optimiser stages, every run ({len(rows)}):")
+    print("\n".join(profile_lines([s for r in rows for s in r["stages"]], 1760)))
+    write_csv(args.csv, rows, [k for k in rows[0] if k != "stages"])
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -123,6 +124,8 @@ class Problem:
         self._groups = [list(fluoroscopes)] if len(sizes) == 1 else [[n] for n in fluoroscopes]
         self.sid_views = tuple(sid_views)
         self.evaluations = 0
+        #: Seconds spent rendering (GL and read-back) and comparing (preparation, ROIs, objectives), for profiles.
+        self.render_seconds = self.objective_seconds = 0.0
 
     def views(self, x) -> dict:
         """The fluoroscopes at search point x (their SIDs moved by ``x[6:]``)."""
@@ -244,8 +247,13 @@ class Problem:
         return targets
 
     def terms(self, world_from_mesh, fluoroscopes=None) -> tuple[float, dict]:
-        return obj.evaluate(self.weights, self.targets_at(world_from_mesh, fluoroscopes),
-                            self.renders(world_from_mesh, fluoroscopes), self.options)
+        began = time.perf_counter()
+        renders = self.renders(world_from_mesh, fluoroscopes)
+        rendered = time.perf_counter()
+        out = obj.evaluate(self.weights, self.targets_at(world_from_mesh, fluoroscopes), renders, self.options)
+        self.render_seconds += rendered - began
+        self.objective_seconds += time.perf_counter() - rendered
+        return out
 
     def __call__(self, x) -> float:
         self.evaluations += 1

@@ -27,7 +27,9 @@ class RegistrationResult:
     evaluations : int
     seconds : float
     stages : list[dict]
-        Per stage: algorithm, level (downsampling factor), evaluations, seconds, value, status.
+        Per stage: algorithm, level (downsampling factor), evaluations, seconds, value, status; the
+        optimiser stages also ``render_seconds`` (GL render and read-back) and ``objective_seconds``
+        (ROIs, preparation and objectives), the rest of their seconds being the optimiser's and Python's.
     history : ndarray
         Best objective so far after each evaluation (all stages in order;
         values of different levels are not comparable).

@@ -168,6 +168,7 @@ class _PyramidSearch:
     def run(self, problem, level, algorithm, x0, max_evals, seed, step=None, seen=None):
         """One optimiser stage; every evaluation's ``(value, x)`` appended to `seen` if given."""
         settings, first = self.settings, problem.evaluations
+        rendering, comparing = problem.render_seconds, problem.objective_seconds
 
         def traced(evaluate):
             def fun(x):
@@ -189,7 +190,9 @@ class _PyramidSearch:
                            initial_step=step, population=settings.population)
         self.done += res.evaluations
         self.stages.append({"algorithm": algorithm, "level": level, "evaluations": res.evaluations,
-                            "seconds": res.seconds, "value": res.value, "status": res.status})
+                            "seconds": res.seconds, "render_seconds": problem.render_seconds - rendering,
+                            "objective_seconds": problem.objective_seconds - comparing, "value": res.value,
+                            "status": res.status})
         self.history.extend(res.history.tolist())
         return res
 
