@@ -5,7 +5,10 @@ sequence files): a scene is registered as ``drrreg register`` does, its result
 written to ``OUT/NAME.json``; a sequence is tracked as ``drrreg track`` does,
 its poses written to ``OUT/NAME.csv``.  ``OUT/batch.json`` lists every entry
 with its status, rewritten as each one finishes.  Rerunning resumes: scenes
-whose result exists are kept, sequences continue where they stopped.
+whose result exists are kept when their inputs are those it was made from
+(the result records them: `drrreg.io.scene.input_record`), registered again
+otherwise; sequences continue where they stopped (`drrreg.track.track`
+refuses a CSV tracked from other inputs).
 
 `run_jobs` is the runner underneath, for any task (the study's registrations
 too).  Every worker makes its state (a renderer, a mesh and its targets) once
@@ -33,6 +36,7 @@ writes into it.
 from __future__ import annotations
 
 import ctypes
+import json
 import logging
 import os
 import pickle
@@ -49,7 +53,7 @@ from pathlib import Path
 from .errors import InputError
 from .io.files import lock_folder, write_json
 from .io.manifest import Job, read_manifest
-from .io.scene import load_scene
+from .io.scene import changed_inputs, input_record, load_scene
 from .scene_registration import register_scene
 from .track import FLAGS, load_sequence, track
 
@@ -191,6 +195,17 @@ def _renderer(platform: str | None):
     return Renderer(platform)
 
 
+def _kept_inputs(out: Path) -> dict | None:
+    """The `input_record` an earlier run wrote into the scene result `out`; None where there is none to keep."""
+    try:
+        kept = json.loads(out.read_text(encoding="utf-8"))["inputs"]
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError):  # unreadable, or written before inputs were recorded
+        return {}
+    return kept if isinstance(kept, dict) else {}
+
+
 def run_job(renderer, job: Job) -> dict:
     """Register a scene or track a sequence with `renderer`; writes the output file.
 
@@ -198,16 +213,23 @@ def run_job(renderer, job: Job) -> dict:
     -------
     dict
         The job's fields with ``status`` ("done" or "kept": a scene result
-        already there), ``seconds``, ``worker`` (host:pid) and a summary:
+        already there from the same inputs, `drrreg.io.scene.input_record`;
+        one from other inputs is registered again, with a warning), ``seconds``, ``worker`` (host:pid) and a summary:
         objective and evaluations of a scene; frames and flags of a sequence.
     """
     start = time.perf_counter()
     info = {**asdict(job), "worker": f"{socket.gethostname()}:{os.getpid()}"}
     if job.kind == "scene":
-        if Path(job.out).exists():
-            return {**info, "status": "kept", "seconds": 0.0}
+        inputs = input_record(job.path)
+        kept = _kept_inputs(Path(job.out))
+        if kept is not None:
+            changed = changed_inputs(kept, inputs)
+            if not changed:
+                return {**info, "status": "kept", "seconds": 0.0}
+            logger.warning("%s: registered again: %s changed since %s was written", job.path, ", ".join(changed),
+                           job.out)
         result = register_scene(load_scene(job.path), renderer)
-        write_json(job.out, {"scene": job.path, **result.to_dict()})
+        write_json(job.out, {"scene": job.path, "inputs": inputs, **result.to_dict()})
         summary = {"objective": result.objective, "evaluations": result.evaluations}
     else:
         result = track(load_sequence(job.path), job.out, renderer)

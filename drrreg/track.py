@@ -45,12 +45,17 @@ search, was needed and fits), ``poor`` (none fits; the best pose is
 written) or ``missing_frame`` (no pose).  Each frame's rows are appended in one write,
 flushed and fsync'ed: an interrupted run loses at most the frame in
 progress, and a rerun skips the frames already in the file (their poses feed
-the prediction), so it writes the same poses as an uninterrupted run.
+the prediction), so it writes the same poses as an uninterrupted run.  A
+hidden file beside the CSV (`inputs_path`) records the inputs its rows come
+from (`drrreg.io.scene.input_record`: the sequence's content, its meshes and
+other files, frames aside); a rerun whose inputs differ is refused, naming
+what changed.
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 import time
@@ -60,10 +65,11 @@ from pathlib import Path
 import numpy as np
 
 from . import objectives as obj
+from .errors import InputError
 from .features import outline_contours
-from .io.files import append_text, lock_file, read_text, write_text
+from .io.files import append_text, lock_file, read_text, write_json, write_text
 from .io.images import read_mask, read_target_file, write_png
-from .io.scene import SceneError
+from .io.scene import SceneError, changed_inputs, input_record
 from .io.sequence import Bone, read_sequence
 from .overlay import SheetCell, contact_sheet, overlay_picture, write_overlay
 from .pose import geodesic_angle_deg, invert_rigid, pose_parameters, rigid, transform_points
@@ -74,7 +80,7 @@ _log = logging.getLogger(__name__)
 
 __all__ = ["COLUMNS", "POSE_COLUMNS", "DOF_COLUMNS", "SE_COLUMNS", "FLAGS", "TrackingSettings", "Sequence",
            "TrackResult", "load_sequence", "predict_pose", "threshold_from_floor", "track", "read_poses", "write_poses",
-           "smooth_poses", "write_overlays", "overlay_paths"]
+           "smooth_poses", "write_overlays", "overlay_paths", "inputs_path"]
 
 FLAGS = ("ok", "global_fallback", "poor", "missing_frame")
 GOOD_FLAGS = ("ok", "global_fallback")  # frames whose poses feed the prediction and the smoothing
@@ -512,7 +518,8 @@ def track(sequence: Sequence, out_csv, renderer, progress=None) -> TrackResult:
     ------
     ValueError
         If `out_csv` is not a track CSV of this sequence (other columns,
-        bones or frames).
+        bones or frames), or its rows were tracked from other inputs
+        (`drrreg.errors.InputError`, naming what changed).
     drrreg.errors.OutputError
         If another run is writing `out_csv` (`drrreg.io.files.lock_file`).
     """
@@ -682,10 +689,38 @@ def read_poses(path) -> list[dict]:
     return rows
 
 
+def inputs_path(out) -> Path:
+    """The hidden file beside a track CSV recording the inputs its rows were tracked from (`input_record`)."""
+    out = Path(out)
+    return out.with_name(f".{out.name}.inputs.json")
+
+
+def _check_inputs(out: Path, sequence: Sequence, rows: list, inputs: dict) -> None:
+    """Refuse to resume rows of `out` that other inputs (the sequence's settings, rig, meshes) produced."""
+    try:
+        kept = json.loads(inputs_path(out).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        _log.warning("%s: no record of the inputs its %d row(s) were tracked from (%s is missing): they are kept "
+                     "unchecked", out, len(rows), inputs_path(out).name)
+        return
+    except (OSError, ValueError):
+        kept = {}
+    changed = changed_inputs(kept if isinstance(kept, dict) else {}, inputs)
+    if changed:
+        raise InputError(f"{out}: its {len({r['frame'] for r in rows})} frame(s) were tracked from other inputs: "
+                         f"{', '.join(changed)} of {sequence.path} changed since, and resuming would keep poses "
+                         f"of the old ones; give a new --out file, or delete {out} to track again")
+
+
 def _resume(out: Path, sequence: Sequence) -> list[dict]:
-    """Complete frames already in `out`; writes the header to a new file, repairs a cut one."""
+    """Complete frames already in `out`; writes the header to a new file, repairs a cut one.
+
+    The sequence's `input_record` is kept beside `out` (`inputs_path`); rows from other inputs are refused.
+    """
+    inputs = input_record(sequence.path)
     if not out.exists() or out.stat().st_size == 0:
         out.parent.mkdir(parents=True, exist_ok=True)
+        write_json(inputs_path(out), inputs)
         append_text(out, ",".join(COLUMNS) + "\n")
         return []
     lines, partial = _read_lines(out)
@@ -695,6 +730,9 @@ def _resume(out: Path, sequence: Sequence) -> list[dict]:
     if foreign:
         raise ValueError(f"{out} holds bones or frames that {sequence.path} does not have ({foreign[:5]}): it "
                          "belongs to another sequence; use another --out file, or delete it to start again")
+    if rows:
+        _check_inputs(out, sequence, rows, inputs)
+    write_json(inputs_path(out), inputs)
     by_frame, duplicates = {}, 0
     for row, line in zip(rows, lines):
         entries = by_frame.setdefault(row["frame"], [])

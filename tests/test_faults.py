@@ -72,6 +72,7 @@ from drrreg.io.scene import load_scene, scene_dict
 from drrreg.io.volumes import MAX_VOLUME_VOXELS, read_volume, read_volume_values
 from drrreg.mesh import load_mesh
 from drrreg.pose import geodesic_angle_deg, world_from_mesh
+from drrreg.synthetic import write_case, write_synthetic_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 LATIN1 = "Gelenkfl\xe4che".encode("latin-1")  # a name saved by an editor in Latin-1
@@ -907,3 +908,78 @@ def test_track_refuses_an_overlay_folder_holding_frames_it_would_overwrite(ball_
     fails(["track", sequence, "--out", tmp_path / "p.csv", "--overlay", review, "--quiet"], capsys,
           f"--overlay {review / 'frame_00000_A.png'}: is the input")
     assert (review / "frame_00000_A.png").read_bytes() == b"the user's frame" and not (tmp_path / "p.csv").exists()
+
+
+# --- resumes of outputs made from other inputs ------------------------------------------------------------------------
+TINY = {"search": {"rotation_deg": 3, "translation_mm": 3},
+        "optimizer": {"max_evals": 20, "local_max_evals": 10, "restarts": 0}}
+
+
+@pytest.fixture
+def ball_case(tmp_path, renderer):
+    """A 64 px biplane scene of a ball, its start at the truth, with tiny budgets (a registration in a second)."""
+    trimesh.creation.icosphere(2, radius=30.0).export(tmp_path / "ball.stl")
+    truth = world_from_mesh([5, -10, 20], [1, 2, 3])
+    return write_case(tmp_path / "case", tmp_path / "ball.stl", load_mesh(tmp_path / "ball.stl"),
+                      biplane(1000, 700, 2.0, (64, 64)), truth, truth, renderer, **TINY)
+
+
+def test_a_batch_resume_registers_again_a_scene_whose_inputs_changed(ball_case, tmp_path, gl_platform, capsys):
+    manifest = write_json(tmp_path / "manifest.json", ["case/scene.json"])
+    out = tmp_path / "out"
+    argv = ["batch", manifest, "--out", out, "--scheduler", "inline", "--quiet", "--platform", gl_platform]
+
+    def run() -> tuple:
+        capsys.readouterr()
+        assert main([str(a) for a in argv]) == 0
+        (entry,) = json.loads((out / "batch.json").read_text())["entries"]
+        return entry["status"], capsys.readouterr().err
+
+    assert run()[0] == "done"
+    first = (out / "case__scene.json").read_text()
+    ball_case.write_text(json.dumps(json.loads(ball_case.read_text()), indent=4))  # the layout alone: kept
+    assert run() == ("kept", "") and (out / "case__scene.json").read_text() == first
+    doc = json.loads(ball_case.read_text())
+    doc["optimizer"]["seed"] = 7
+    doc["objective"] = {"iou": 1.0}
+    doc["initial_pose"]["world_from_mesh"][0][3] += 2.0
+    write_json(ball_case, doc)
+    status, err = run()
+    assert status == "done" and f"{ball_case}: registered again: the document's content" in err, err
+    second = json.loads((out / "case__scene.json").read_text())
+    assert second["inputs"] != json.loads(first)["inputs"]
+    assert run()[0] == "kept"
+    trimesh.creation.icosphere(2, radius=31.0).export(tmp_path / "ball.stl")  # a file the scene names
+    status, err = run()
+    assert status == "done" and f"{tmp_path / 'ball.stl'} (edited) changed" in err and "document" not in err, err
+
+
+def test_a_track_resume_refuses_rows_of_a_sequence_whose_rig_changed(tmp_path, renderer, gl_platform, capsys):
+    from drrreg.track import inputs_path
+
+    trimesh.creation.icosphere(2, radius=30.0).export(tmp_path / "ball.stl")
+    poses = np.stack([world_from_mesh([0, 0, k], [k, 0, 0]) for k in range(2)])
+    sequence = write_synthetic_sequence(tmp_path / "walk", biplane(1000, 700, 2.0, (64, 64)),
+                                        {"ball": (tmp_path / "ball.stl", load_mesh(tmp_path / "ball.stl"))},
+                                        {"ball": poses}, renderer, tracking={"max_evals": 20})
+    out = tmp_path / "poses.csv"
+    argv = ["track", sequence, "--out", out, "--quiet", "--platform", gl_platform]
+    assert main([str(a) for a in argv]) == 0
+    tracked = out.read_text()
+    assert main([str(a) for a in argv]) == 0 and out.read_text() == tracked  # the same inputs: resumed
+    doc = json.loads(sequence.read_text())
+    doc["views"][0]["fluoroscope"]["source_to_image_mm"] *= 1.2
+    write_json(sequence, doc)
+    fails(argv, capsys, f"{out}: its 2 frame(s) were tracked from other inputs", "the document's content",
+          f"of {sequence} changed since", "give a new --out file", f"delete {out}")
+    assert out.read_text() == tracked
+    doc["views"][0]["fluoroscope"]["source_to_image_mm"] /= 1.2
+    write_json(sequence, doc)
+    trimesh.creation.icosphere(2, radius=31.0).export(tmp_path / "ball.stl")
+    fails(argv, capsys, "ball.stl (edited)", absent=["document"])
+    assert out.read_text() == tracked
+    inputs_path(out).unlink()  # a CSV from before inputs were recorded: kept, with a warning
+    capsys.readouterr()
+    assert main([str(a) for a in argv]) == 0 and out.read_text() == tracked
+    assert "no record of the inputs" in capsys.readouterr().err and inputs_path(out).exists()
+

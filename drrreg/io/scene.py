@@ -85,6 +85,7 @@ Every error is a `SceneError` naming the file and the key to fix.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -106,7 +107,8 @@ from .files import read_text
 from .volumes import volume_from_dict
 
 __all__ = ["SceneError", "View", "Scene", "SceneBone", "load_scene", "parse_bone", "scene_dict", "resolve_path", "parse_views",
-           "parse_initial_pose", "registration_options", "search_half_width", "SETTINGS_KEYS"]
+           "parse_initial_pose", "registration_options", "search_half_width", "SETTINGS_KEYS", "input_record",
+           "changed_inputs"]
 
 TARGET_KEYS = ("image", "mask", "contour")
 
@@ -219,6 +221,65 @@ def _read_document(path: Path) -> dict:
     if not isinstance(doc, dict):
         raise SceneError(f"{path}: the scene must be an object with keys 'mesh', 'views', 'initial_pose'")
     return doc
+
+
+def _content_digest(path: Path) -> str:
+    """SHA-256 of a file's bytes, or of every file in a folder (a DICOM series) with its relative name."""
+    digest = hashlib.sha256()
+    for file in sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]:
+        digest.update(file.relative_to(path).as_posix().encode() if path.is_dir() else b"")
+        with open(file, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+#: Keys whose strings name no input `input_record` hashes: names (a view's may be a frame folder's) and frame
+#: patterns (a resumed sequence may have gained frames).
+_UNHASHED_KEYS = {"name", "frames"}
+
+
+def input_record(path) -> dict:
+    """What a scene or sequence file resolves to, so that a resumed run can tell it produced the kept results.
+
+    Returns ``{"document": sha256 of the parsed document (its settings, seed,
+    start, geometry; not its layout), "files": {path as written: sha256 of the
+    content}}`` for every string of the document that names an existing file
+    or folder relative to the file's folder (meshes, volumes, targets, ROIs,
+    camera files), frame patterns left out.
+    """
+    path = Path(path).expanduser().resolve()
+    doc = _read_document(path)
+    files = {}
+
+    def walk(value) -> None:
+        if isinstance(value, dict):
+            for key, item in value.items():
+                if key not in _UNHASHED_KEYS:
+                    walk(item)
+        elif isinstance(value, list):
+            for item in value:
+                walk(item)
+        elif isinstance(value, str) and value and value not in files:
+            named = (path.parent / Path(value).expanduser()).resolve()
+            if named.exists() and not path.is_relative_to(named):  # "." would hash the whole case folder
+                files[value] = _content_digest(named)
+
+    walk(doc)
+    text = json.dumps(doc, sort_keys=True, allow_nan=True)
+    return {"document": hashlib.sha256(text.encode()).hexdigest(), "files": files}
+
+
+def changed_inputs(old: dict, new: dict) -> list[str]:
+    """What differs between two `input_record` results, in words (empty if nothing)."""
+    changed = ["the document's content (its settings, seed, start pose or geometry)"] if (
+        old.get("document") != new["document"]) else []
+    before = old.get("files", {})
+    for name in sorted(set(before) | set(new["files"])):
+        if before.get(name) != new["files"].get(name):
+            how = "new" if name not in before else "gone" if name not in new["files"] else "edited"
+            changed.append(f"{name} ({how})")
+    return changed
 
 
 def resolve_path(base: Path, value, where: str, must_exist: bool = True) -> Path:
