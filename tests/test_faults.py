@@ -983,3 +983,27 @@ def test_a_track_resume_refuses_rows_of_a_sequence_whose_rig_changed(tmp_path, r
     assert main([str(a) for a in argv]) == 0 and out.read_text() == tracked
     assert "no record of the inputs" in capsys.readouterr().err and inputs_path(out).exists()
 
+
+def test_render_poses_removes_the_temporary_folders_a_killed_run_left_and_keeps_a_live_one(ball_scene, tmp_path,
+                                                                                            gl_platform):
+    import fcntl
+
+    scene = write_json(tmp_path / "scene.json", ball_scene)
+    poses = tmp_path / "poses.csv"
+    poses.write_text("frame,alpha_deg,beta_deg,gamma_deg,x_mm,y_mm,z_mm\n0,1,2,3,4,5,6\n1,2,3,4,5,6,7\n")
+    killed = tmp_path / ".seq.k1ll3d_0.tmp"  # as write_folder names them: a run killed while rendering
+    (killed / "A").mkdir(parents=True)
+    (killed / "A" / "bone_00000.png").write_bytes(b"half a frame")
+    live = tmp_path / ".seq.wr1t1ng0.tmp"  # a run writing it now holds its lock
+    live.mkdir()
+    other = tmp_path / ".sequel.k1ll3d_0.tmp"  # another output's
+    other.mkdir()
+    fd = os.open(live, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert main(["render", str(scene), "--poses", str(poses), "--out", str(tmp_path / "seq"),
+                     "--platform", gl_platform]) == 0
+    finally:
+        os.close(fd)
+    assert not killed.exists() and live.is_dir() and other.is_dir()
+    assert sorted(p.name for p in (tmp_path / "seq" / "A").iterdir()) == ["bone_00000.png", "bone_00001.png"]

@@ -10,7 +10,8 @@ One implementation serves every writer in drrreg:
 - `append_text` appends whole lines durably (one write, flush, fsync), so an
   interrupted run loses at most the line being written.
 - `write_folder` gives a temporary folder that replaces an output folder
-  when it is complete (all or nothing for outputs of many files).
+  when it is complete (all or nothing for outputs of many files); a rerun
+  removes those a killed run left.
 - `check_writable` refuses, before any work starts, an output whose folder
   cannot be written, that is read-only, or whose path is not a regular file
   or is a dangling link; `check_outputs` applies it to a command's outputs
@@ -36,6 +37,7 @@ import contextlib
 import fcntl
 import json
 import os
+import re
 import shutil
 import stat
 import tempfile
@@ -222,7 +224,9 @@ def write_folder(path):
 
     All or nothing for outputs of many files: a reader finds the whole folder
     or none, and an error removes the temporary folder.  ``path`` must not
-    exist, or be an empty folder.
+    exist, or be an empty folder.  Temporary folders of ``path`` that killed
+    runs left (SIGKILL: no clean-up ran) are removed first; the one being
+    written is locked, so a run beside it leaves it alone.
 
     Raises
     ------
@@ -243,16 +247,35 @@ def write_folder(path):
         raise OutputError(f"{path}: exists and is not an empty folder; choose a new output folder")
     check_writable(path / "_")
     path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_folders(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
-        os.chmod(tmp, 0o777 & ~_umask())
-        yield tmp
-        if path.exists():
-            path.rmdir()
-        os.rename(tmp, path)
+        # locked while it is written: a run killed before its end leaves it unlocked, for the next run to remove
+        with _locked(os.open(tmp, os.O_RDONLY), f"{tmp}: another drrreg run is writing it"):
+            os.chmod(tmp, 0o777 & ~_umask())
+            yield tmp
+            if path.exists():
+                path.rmdir()
+            os.rename(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _remove_stale_folders(path: Path) -> None:
+    """Remove the temporary folders of `write_folder(path)` that killed runs left: those no live run holds locked."""
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.[a-z0-9_]{{8}}\.tmp")  # mkdtemp's names
+    for stale in path.parent.iterdir():
+        if not pattern.fullmatch(stale.name) or stale.is_symlink() or not stale.is_dir():
+            continue
+        fd = os.open(stale, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            continue  # a run writing it now
+        finally:
+            os.close(fd)
+        shutil.rmtree(stale, ignore_errors=True)
 
 
 def read_text(path, what: str = "file") -> str:
