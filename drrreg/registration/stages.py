@@ -353,7 +353,8 @@ def search_pyramid(model, fluoroscopes, targets, T0, pivot, settings, renderer, 
     on_bound = bool(np.any(np.abs(np.asarray(h.x)[:6]) >= 0.999 * settings.bounds))
     unconfirmed = len(attempts) if settings.restart_threshold == "agree" and not agreed else 0
     quality = fit_quality(terms, final.targets, fitted, transform_points(pose, pivot), on_bound,
-                          settings.objective_options, unconfirmed, basins if settings.hypotheses > 1 else None)
+                          settings.objective_options, unconfirmed,
+                          basins if settings.hypotheses > 1 or len(basins) > 1 else None)
     if errors and quality["flag"] != "good":
         # Small standard errors at a pose in the wrong basin would reassure a reader: say what they describe.
         errors["caveat"] = (f"the fit is flagged {quality['flag']}: these standard errors are the spread within "
