@@ -1007,3 +1007,35 @@ def test_render_poses_removes_the_temporary_folders_a_killed_run_left_and_keeps_
         os.close(fd)
     assert not killed.exists() and live.is_dir() and other.is_dir()
     assert sorted(p.name for p in (tmp_path / "seq" / "A").iterdir()) == ["bone_00000.png", "bone_00001.png"]
+
+
+# --- YAML scene files ------------------------------------------------------------------------------------------------
+def alias_bomb(levels: int = 9) -> str:
+    """'Billion laughs' in YAML: each level lists the one before 9 times (9^9 strings from 1.9 KB)."""
+    lines = ['l0: &l0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    lines += [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, levels)]
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("edit, fragments", [
+    (lambda text: "notes:\n\t- indented by a tab\n" + text, ["line 2, column 1", "not valid YAML", "not tabs"]),
+    (lambda text: text + "views: [1, 2\n", ["not valid YAML", "expected ','"]),
+    (lambda text: text + "notes: !!python/object/apply:os.system [echo hi]\n",
+     ["python/object/apply:os.system", "remove the tag"]),
+    (lambda text: text + "notes: &start [1, 2]\ntruth: *start\n", ["a YAML alias (*start)", "write the value out"]),
+    (lambda text: "notes:\n" + "".join(f"  {line}\n" for line in alias_bomb().splitlines()) + text,
+     ["line 3: a YAML alias (*l0)"]),
+])
+def test_malformed_yaml_scenes_are_named_by_line_quickly(ball_scene, tmp_path, capsys, edit, fragments):
+    import time
+
+    import yaml
+
+    scene = tmp_path / "scene.yaml"
+    text = yaml.safe_dump(json.loads(json.dumps(ball_scene)), sort_keys=False)
+    scene.write_text(text)
+    assert load_scene(scene).views.keys() == {"A", "B"}  # the file as written is a scene
+    scene.write_text(edit(text))
+    start = time.perf_counter()
+    fails(["register", scene, "--out", tmp_path / "r.json", "--quiet"], capsys, f"{scene}", *fragments)
+    assert time.perf_counter() - start < 5 and not (tmp_path / "r.json").exists()

@@ -205,11 +205,7 @@ def _read_document(path: Path) -> dict:
     text = read_text(path, "scene file")
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
-            try:
-                import yaml
-            except ImportError:
-                raise SceneError(f"{path}: YAML scene files need PyYAML (pip install pyyaml), or use JSON") from None
-            doc = yaml.safe_load(text)
+            doc = _read_yaml(path, text)
         else:
             doc = json.loads(text)
     except RecursionError:
@@ -221,6 +217,35 @@ def _read_document(path: Path) -> dict:
     if not isinstance(doc, dict):
         raise SceneError(f"{path}: the scene must be an object with keys 'mesh', 'views', 'initial_pose'")
     return doc
+
+
+def _read_yaml(path: Path, text: str):
+    """A YAML scene's document: safe types only, no aliases, errors named by line."""
+    try:
+        import yaml
+    except ImportError:
+        raise SceneError(f"{path}: YAML scene files need PyYAML (pip install pyyaml), or use JSON") from None
+
+    class Loader(yaml.SafeLoader):
+        def compose_node(self, parent, index):
+            # an alias repeats a node: nested ones multiply (1.9 KB grow to GBs), and a scene needs none
+            if self.check_event(yaml.AliasEvent):
+                event = self.peek_event()
+                raise SceneError(f"{path}, line {event.start_mark.line + 1}: a YAML alias (*{event.anchor}): scene "
+                                 "files are read without aliases; write the value out where it is used (or use JSON)")
+            return super().compose_node(parent, index)
+
+    try:
+        return yaml.load(text, Loader=Loader)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        hint = ("; scene files hold plain values (numbers, strings, lists, mappings): remove the tag"
+                if isinstance(exc, yaml.constructor.ConstructorError) else
+                "; indent with spaces, not tabs" if "\\t" in str(exc.problem) else "")
+        at = f", line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise SceneError(f"{path}{at}: not valid YAML: {exc.problem or exc.context}{hint}") from None
+    except yaml.YAMLError as exc:
+        raise SceneError(f"{path}: not valid YAML: {exc}") from None
 
 
 def _content_digest(path: Path) -> str:
