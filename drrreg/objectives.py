@@ -913,6 +913,10 @@ OBJECTIVES = {o.name: o for o in (
 """Objective name -> its `Objective` record."""
 
 
+#: The least and the largest non-zero objective weight.
+WEIGHT_RANGE = (1e-6, 1e6)
+
+
 def check_objectives(weights: dict, options: dict | None = None) -> None:
     """Check objective weights and options against `OBJECTIVES` before anything is rendered.
 
@@ -927,7 +931,8 @@ def check_objectives(weights: dict, options: dict | None = None) -> None:
     ------
     drrreg.errors.InputError
         Unknown objective names or options (the message lists the known
-        ones), or weights that are negative or not finite numbers.
+        ones), or weights that are negative, not finite numbers or outside
+        `WEIGHT_RANGE` (0 aside).
 
     Examples
     --------
@@ -957,6 +962,10 @@ def check_objectives(weights: dict, options: dict | None = None) -> None:
         if not finite or float(wt) < 0:
             # a negative weight would maximise the mismatch
             raise InputError(f"weight of {name!r} must be a finite number of at least 0, got {wt!r}")
+        if float(wt) and not WEIGHT_RANGE[0] <= float(wt) <= WEIGHT_RANGE[1]:
+            # only the weights' ratios matter; beyond these a weighted sum overflows or a term vanishes in the others
+            raise InputError(f"weight of {name!r} must be 0 or from {WEIGHT_RANGE[0]:g} to {WEIGHT_RANGE[1]:g} (only "
+                             f"the weights' ratios matter: scale them together), got {wt!r}")
 
 
 def evaluate(weights: dict, targets: dict, renders: dict, options: dict | None = None):

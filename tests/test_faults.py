@@ -335,6 +335,29 @@ def test_search_ranges_are_named_as_written(ball_scene, tmp_path, capsys, key, v
     assert not out.exists()
 
 
+@pytest.mark.parametrize("section, key, value, fragments", [
+    ("search", "translation_mm", 1e308, ["search.translation_mm", "of at most 1000"]),
+    ("search", "rotation_deg", 1e-308, ["search.rotation_deg", "at least 1e-06"]),
+    ("optimizer", "xtol_deg", 1e308, ["xtol_deg must be a number from 1e-12 to 10"]),
+    ("optimizer", "xtol_mm", 1e-308, ["xtol_mm must be a number from 1e-12 to 10"]),
+    ("optimizer", "ftol_rel", -1, ["ftol_rel must be a number from 1e-15 to 0.5 or null"]),
+    ("optimizer", "ftol_abs", 1e-308, ["ftol_abs must be a number from 1e-12"]),
+    ("optimizer", "sid_range_mm", 1e308, ["sid_range_mm must be positive and at most 1000"]),
+    ("optimizer", "population", 10 ** 9, ["population must be a whole number from 1 to 100000"]),
+    ("objective", "iou", 1e308, ["objective: weight of 'iou' must be 0 or from 1e-06 to 1e+06", "scale them"]),
+    ("objective", "distance", 1e-308, ["weight of 'distance' must be 0 or from 1e-06"]),
+])
+def test_settings_of_absurd_magnitude_are_refused_naming_the_key(ball_scene, tmp_path, capsys, section, key, value,
+                                                                  fragments):
+    ball_scene.setdefault(section, {})[key] = value
+    if key == "sid_range_mm":
+        ball_scene["optimizer"]["estimate_sid"] = True
+    scene = write_json(tmp_path / "scene.json", ball_scene)
+    fails(["register", scene, "--out", tmp_path / "r.json", "--quiet"], capsys, scene, *fragments,
+          absent=["nlopt", "SVD", "bad_alloc"])
+    assert not (tmp_path / "r.json").exists()
+
+
 @pytest.mark.parametrize("key, value, fragment", [
     ("max_evals", -1, "optimizer.max_evals: the global search's evaluation budget"),
     ("max_evals", 10 ** 30, "optimizer.max_evals"),
@@ -1039,3 +1062,4 @@ def test_malformed_yaml_scenes_are_named_by_line_quickly(ball_scene, tmp_path, c
     start = time.perf_counter()
     fails(["register", scene, "--out", tmp_path / "r.json", "--quiet"], capsys, f"{scene}", *fragments)
     assert time.perf_counter() - start < 5 and not (tmp_path / "r.json").exists()
+

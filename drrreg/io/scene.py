@@ -657,12 +657,17 @@ SETTINGS_KEYS = {
 }
 
 
+#: The least search half-width (deg or mm): a narrower box searches nothing.
+LEAST_RANGE = 1e-6
+
+
 def search_half_width(value, where: str, unit: str, around: str, per_axis: bool = True):
     """Check a search range as a scene or sequence file gives it: a half-width > 0, or three (one per axis).
 
     `where` names the file and key as written (e.g. ``"scene.json: search.rotation_deg"``);
     `around` says what the search is centred on.  A rotation (`unit` "deg")
-    is at most 180: a larger turn about an axis repeats a smaller one.
+    is at most 180: a larger turn about an axis repeats a smaller one; a
+    translation at most 1000 mm.
     Returns `value`.
 
     Examples
@@ -673,18 +678,18 @@ def search_half_width(value, where: str, unit: str, around: str, per_axis: bool 
     Traceback (most recent call last):
     ...
     drrreg.io.scene.SceneError: search.rotation_deg: a search range is a half-width in deg (the search runs from \
--it to +it around the initial pose): give one positive number such as 20, or three (one per axis) of at most 180, \
-got [20, -20]
+-it to +it around the initial pose): give one positive number such as 20, or three (one per axis) of at most 180 \
+(and at least 1e-06), got [20, -20]
     """
-    most = 180.0 if unit == "deg" else math.inf
+    most = 180.0 if unit == "deg" else 1000.0  # a longer box overflows the optimiser's, and leaves any rig
 
     def positive(x):
-        return isinstance(x, (int, float)) and not isinstance(x, bool) and all_finite(x) and 0 < x <= most
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and all_finite(x) and LEAST_RANGE <= x <= most
 
     ok = positive(value) or (per_axis and isinstance(value, list) and len(value) == 3 and all(map(positive, value)))
     if not ok:
         form = ("one positive number such as 20" + (", or three (one per axis)" if per_axis else "")
-                + (" of at most 180" if unit == "deg" else ""))
+                + f" of at most {most:g} (and at least {LEAST_RANGE:g})")
         hint = "; not a min / max object" if isinstance(value, dict) else (
             "; a number, not a string" if isinstance(value, str) else "")
         raise SceneError(f"{where}: a search range is a half-width in {unit} (the search runs from -it to +it around "

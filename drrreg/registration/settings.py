@@ -153,10 +153,12 @@ class RegistrationSettings:
     uncertainty: bool = True
 
     def __post_init__(self):
-        for name in ("rotation_range_deg", "translation_range_mm"):
+        for name, most in (("rotation_range_deg", 180.0), ("translation_range_mm", 1000.0)):
             arr = np.broadcast_to(np.asarray(getattr(self, name), dtype=float), (3,))
             if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
                 raise ValueError(f"{name} must be positive (a search range of 0 or less is empty), got {getattr(self, name)!r}")
+            if np.any(arr < 1e-6) or np.any(arr > most):  # a wider box overflows nlopt's, a narrower one is no search
+                raise InputError(f"{name} must be from 1e-06 to {most:g}, got {getattr(self, name)!r}")
             setattr(self, name, tuple(float(a) for a in arr))
         if not isinstance(self.objective, dict) or not self.objective:
             raise ValueError("objective must map objective names to weights, e.g. {'distance': 1.0}")
@@ -200,8 +202,19 @@ class RegistrationSettings:
         if isinstance(self.axial_range_mm, bool) or not isinstance(self.axial_range_mm, (int, float)) or not (
                 0 <= self.axial_range_mm <= 1000):
             raise InputError(f"axial_range_mm must be a distance in mm from 0 to 1000, got {self.axial_range_mm!r}")
-        if not (np.isfinite(self.sid_range_mm) and self.sid_range_mm > 0):
-            raise ValueError(f"sid_range_mm must be positive, got {self.sid_range_mm!r}")
+        if not (np.isfinite(self.sid_range_mm) and 0 < self.sid_range_mm <= 1000):
+            raise ValueError(f"sid_range_mm must be positive and at most 1000, got {self.sid_range_mm!r}")
+        # nlopt stops at once or never on tolerances beyond these, or refuses them
+        for name, least, most, optional in (("xtol_deg", 1e-12, 10.0, False), ("xtol_mm", 1e-12, 10.0, False),
+                                            ("ftol_rel", 1e-15, 0.5, True), ("ftol_abs", 1e-12, 1e6, True)):
+            value = getattr(self, name)
+            if not (optional and value is None) and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                                     or not least <= value <= most):
+                raise InputError(f"{name} must be a number from {least:g} to {most:g}{' or null' if optional else ''}, "
+                                 f"got {value!r}")
+        if self.population is not None and (isinstance(self.population, bool) or not isinstance(self.population, int)
+                                            or not 1 <= self.population <= 100_000):
+            raise InputError(f"population must be a whole number from 1 to 100000 or null, got {self.population!r}")
         if self.hypotheses is None:
             grey = {obj.OBJECTIVES[n].render_kind for n, w in self.refine_objective.items() if w} == {"path_length"}
             self.hypotheses = 3 if grey else 1
