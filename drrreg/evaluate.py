@@ -348,13 +348,18 @@ class Evaluation:
 def _match(poses: dict, truth: dict, where: str) -> list:
     """``[(bone, frame, found, true)]`` of the poses that have a truth, in order of bone and frame.
 
-    One bone on each side is the same bone whatever the names (a register
-    result or a table without a bone column has none); a single pose of a
-    bone (a scene's truth, a register result) matches whatever its frame.
+    One bone on each side is the same bone where one side has no name (a
+    register result or a table without a bone column); two names that differ
+    are refused.  A single pose of a bone (a scene's truth, a register
+    result) matches whatever its frame.
     """
     pose_bones, truth_bones = {b for b, _ in poses}, {b for b, _ in truth}
     if len(pose_bones) == 1 and len(truth_bones) == 1:
-        (bone,) = pose_bones
+        (bone,), (true_bone,) = pose_bones, truth_bones
+        if None not in (bone, true_bone) and bone != true_bone:
+            raise InputError(f"{where}: the results are of bone {bone!r} and the truth of bone {true_bone!r}: these "
+                             "are different bones; give the truth of the same bone, or name the bone alike in both "
+                             "files")
         truth = {(bone, f): t for (_, f), t in truth.items()}
     elif None in truth_bones:
         raise InputError(f"{where}: the results hold several bones ({', '.join(map(str, pose_bones))}): give the "

@@ -1063,3 +1063,16 @@ def test_malformed_yaml_scenes_are_named_by_line_quickly(ball_scene, tmp_path, c
     fails(["register", scene, "--out", tmp_path / "r.json", "--quiet"], capsys, f"{scene}", *fragments)
     assert time.perf_counter() - start < 5 and not (tmp_path / "r.json").exists()
 
+
+# --- evaluate ---------------------------------------------------------------------------------------------------------
+def test_evaluate_refuses_a_truth_of_another_bone_naming_both(tmp_path, capsys):
+    poses = track_csv(tmp_path / "poses.csv", [0, 1, 2])
+    truth = {"frames": [0, 1, 2], "world_from_mesh": [world_from_mesh([0, 0, f], [1.0, 2.0, 3.0], "xyz").tolist()
+                                                      for f in range(3)]}
+    out = tmp_path / "scores.csv"
+    fails(["evaluate", poses, write_json(tmp_path / "ulna.json", {"truth": {"ulna": truth}}), "--out", out], capsys,
+          poses, "the results are of bone 'rad' and the truth of bone 'ulna'", "give the truth of the same bone")
+    assert not out.exists()
+    assert main(["evaluate", str(poses), str(write_json(tmp_path / "rad.json", {"truth": {"rad": truth}})),
+                 "--out", str(out)]) == 0
+    assert out.exists()
