@@ -1076,3 +1076,38 @@ def test_evaluate_refuses_a_truth_of_another_bone_naming_both(tmp_path, capsys):
     assert main(["evaluate", str(poses), str(write_json(tmp_path / "rad.json", {"truth": {"rad": truth}})),
                  "--out", str(out)]) == 0
     assert out.exists()
+
+
+# --- Autoscoper trials ------------------------------------------------------------------------------------------------
+@pytest.fixture
+def autoscoper_trial(tmp_path):
+    """A one-camera Autoscoper trial of volume vol/rad.tif (not written): its .cfg."""
+    from drrreg.io.cameras import write_mayacam
+
+    pose = world_from_source_looking_at([0.0, -900.0, 0.0], [0.0, 0.0, 0.0], up=(0.0, 0.0, 1.0))
+    write_mayacam(tmp_path / "cam01.txt", PerspectiveFluoroscope(6000.0, 1.0, (64, 48), (31.5, 23.5), pose))
+    (tmp_path / "frames").mkdir()
+    tifffile.imwrite(tmp_path / "frames" / "cam01.0000.tif", np.zeros((48, 64), np.uint8))
+    (tmp_path / "vol").mkdir()
+    trial = tmp_path / "trial.cfg"
+    trial.write_text("mayaCam_csv cam01.txt\nCameraRootDir frames\nVolumeFile vol/rad.tif\nVoxelSize 0.4 0.4 0.6\n")
+    return trial
+
+
+@pytest.mark.parametrize("volume, fragment", [
+    (None, "no such file; fix the path"),
+    (b"not a TIFF", "cannot be read as a TIFF stack"),
+    (np.zeros((5, 6), np.uint16), "a TIFF of 1 page(s)"),
+])
+def test_import_autoscoper_refuses_a_volume_it_cannot_read(autoscoper_trial, tmp_path, capsys, volume, fragment):
+    path = tmp_path / "vol" / "rad.tif"
+    if isinstance(volume, bytes):
+        path.write_bytes(volume)
+    elif volume is not None:
+        tifffile.imwrite(path, volume)
+    out = tmp_path / "scene.json"
+    fails(["import-autoscoper", autoscoper_trial, "--out", out], capsys,
+          f"{autoscoper_trial}: VolumeFile 1 of 1 ({path}): {fragment}")
+    assert not out.exists()
+    tifffile.imwrite(path, np.zeros((3, 5, 6), np.uint16), photometric="minisblack")
+    assert main(["import-autoscoper", str(autoscoper_trial), "--out", str(out)]) == 0 and out.exists()

@@ -43,6 +43,10 @@ def trial_dir(tmp_path):
             tifffile.imwrite(frames / f"{name}.{k:04d}.tif", np.full((48, 64), k, np.uint8))
         (frames / ".hidden.tif").write_bytes(b"")
         (frames / "notes.txt").write_text("not a frame")
+    (tmp_path / "Volumes").mkdir()
+    for name in ("rad", "uln"):
+        tifffile.imwrite(tmp_path / "Volumes" / f"{name}.tif", np.full((4, 5, 6), 1500, np.uint16),
+                         photometric="minisblack")
     cfg = ("# written by Autoscoper\nVersion 1.1\n"
            "mayaCam_csv Calibration\\xr_cam01.txt\nmayaCam_csv Calibration\\xr_cam02.txt\n"
            "CameraRootDir Radiographs\\cam01\\\nCameraRootDir Radiographs/cam02\n"
@@ -239,14 +243,8 @@ def test_the_shared_wrist_cameras_make_a_scene(tmp_path):
 
 
 def test_an_imported_trial_with_initial_tra_poses_loads_as_a_scene(trial_dir, tmp_path, capsys):
-    import tifffile
-
     from drrreg.io.scene import load_scene
 
-    (trial_dir / "Volumes").mkdir()
-    for name in ("rad", "uln"):
-        tifffile.imwrite(trial_dir / "Volumes" / f"{name}.tif", np.full((4, 5, 6), 1500, np.uint16),
-                         photometric="minisblack")
     pose = rigid(Rotation.from_euler("xyz", [10, -20, 30], degrees=True).as_matrix(), [5.0, -3.0, 800.0])
     write_tra(tmp_path / "rad.tra", [None, None, pose])
     out = tmp_path / "scene.json"

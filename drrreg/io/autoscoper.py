@@ -310,8 +310,27 @@ def _views_and_bones(trial, pixel_spacing_mm, length_unit_mm):
     if len({v["name"] for v in views}) != len(views):
         for i, v in enumerate(views):
             v["name"] = f"{v['name']}_{i}"
+    for i, volume in enumerate(trial.volumes):
+        _check_volume_file(volume.path, f"{trial.path}: VolumeFile {i + 1} of {len(trial.volumes)} ({volume.path})")
     bones = [{"name": v.path.name.split(".")[0], "volume": v.to_dict()} for v in trial.volumes]
     return trial, views, bones
+
+
+def _check_volume_file(path: Path, where: str) -> None:
+    """Refuse a volume that is missing or not a TIFF stack (Autoscoper's volumes), from its header alone."""
+    import tifffile
+
+    if not path.is_file():
+        raise InputError(f"{where}: {'not a file' if path.exists() else 'no such file'}; fix the path (relative "
+                         "to the trial file's folder) or put the volume there")
+    try:
+        with tifffile.TiffFile(path) as tif:
+            pages = len(tif.pages)
+    except (tifffile.TiffFileError, OSError, ValueError) as exc:
+        raise InputError(f"{where}: cannot be read as a TIFF stack ({exc}); give the volume Autoscoper reads, "
+                         "a TIFF of one slice per page") from None
+    if pages < 2:
+        raise InputError(f"{where}: a TIFF of {pages} page(s); a volume is a stack of one slice per page")
 
 
 def write_tra(path, world_from_mesh, volume_from_mesh=None, delimiter: str = ",", rows: bool = True,
