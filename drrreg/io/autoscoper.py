@@ -22,7 +22,9 @@ Trial files
     working directory, and drrreg takes them relative to the trial file too
     (logged).  Autoscoper requires at least one camera, as many
     ``CameraRootDir`` as ``mayaCam_csv``, at least one volume and one
-    ``VoxelSize`` per volume: so does drrreg.  A camera file is MayaCam 1, 2
+    ``VoxelSize`` per volume: so does drrreg, and `autoscoper_scene` and
+    `autoscoper_sequence` refuse a ``VolumeFile`` that is missing or not a
+    TIFF stack (from its header).  A camera file is MayaCam 1, 2
     or VTKCam (`drrreg.io.cameras.read_autoscoper_camera`).  A camera's
     frames are the files of its folder whose suffix starts with ``tif``, not
     hidden, sorted by name (``Video::Video``).
