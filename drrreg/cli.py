@@ -23,7 +23,7 @@ from .batch import run_batch
 from .errors import DrrregError, InputError
 from .evaluate import error_figure, evaluate, read_pose_table, read_results, read_truth, summarise, write_errors
 from .features import outline_contours
-from .fluoroscope import biplane
+from .fluoroscope import MIN_BEAM_ANGLE_DEG, biplane, close_views
 from .io import cameras
 from .io.autoscoper import autoscoper_scene, read_tra, write_tra
 from .io.files import check_name, check_outputs, check_writable, write_atomic, write_folder, write_json
@@ -513,6 +513,12 @@ def cmd_rig(args) -> int:
         views = biplane(sid, sod, spacing, size, angle, names=names)
     except InputError as exc:  # --sid and --sod are checked above: two views along one line
         raise UsageError(f"--angle: {exc}; give an inter-beam angle such as 60 or 90") from None
+    close = close_views(views, (0.0, 0.0, 0.0))  # at the isocentre
+    if close:
+        (a, b, apart), *_ = close
+        raise UsageError(f"--angle {angle:g}: views {a!r} and {b!r} look along beams {apart:.2g} deg apart: together "
+                         f"they see as one view does, and depth along the beams is unseen; give an inter-beam angle "
+                         f"at least {MIN_BEAM_ANGLE_DEG:g} deg from any multiple of 180, such as 60 or 90")
     doc = {"views": [{"name": name, "fluoroscope": f.to_dict()} for name, f in views.items()],
            "rig": {"source_to_image_mm": sid, "source_to_isocentre_mm": sod, "pixel_spacing_mm": list(spacing),
                    "image_size_px": list(size), "inter_beam_angle_deg": angle, "magnification_at_isocentre": sid / sod,

@@ -56,6 +56,8 @@ __all__ = [
     "single_plane",
     "biplane",
     "orthographic_views",
+    "close_views",
+    "MIN_BEAM_ANGLE_DEG",
     "fluoroscope_from_dict",
     "pixel_grid",
 ]
@@ -568,6 +570,42 @@ _MISSING_HINTS = {
     "world_from_detector": "the 4x4 pose of the detector frame in the world (rigid, mm; +z along the projection "
                            "direction), e.g. from drrreg.fluoroscope.world_from_source_looking_at",
 }
+
+
+#: Least angle (deg) between two views' beams through the bone: closer ones see it as one view does.
+MIN_BEAM_ANGLE_DEG = 1.0
+
+
+def close_views(fluoroscopes: dict, point_mm, least_deg: float = MIN_BEAM_ANGLE_DEG) -> list[tuple[str, str, float]]:
+    """Pairs of views whose beams through `point_mm` lie within `least_deg` of one line: ``(a, b, angle_deg)``.
+
+    Such views see a bone there as one view does: its position along the
+    beams (its depth) is unseen.  Opposed views (180 deg apart) count as on
+    one line.
+
+    Examples
+    --------
+    >>> [(a, b, round(angle, 6)) for a, b, angle in close_views(biplane(inter_beam_angle_deg=0.0001), (0, 0, 0))]
+    [('A', 'B', 0.0001)]
+    >>> close_views(biplane(inter_beam_angle_deg=90.0), (0, 0, 0))
+    []
+    """
+    point = np.asarray(point_mm, dtype=float)
+    beams = {}
+    for name, fluoroscope in fluoroscopes.items():
+        ray = (fluoroscope.direction if isinstance(fluoroscope, OrthographicFluoroscope)
+               else point - fluoroscope.source_position_mm)
+        if np.linalg.norm(ray) > 0:  # a point at a source is refused where it is projected
+            beams[name] = ray / np.linalg.norm(ray)
+    names = list(beams)
+    close = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            # atan2, not arccos: exact for beams a ten-thousandth of a degree apart
+            angle = math.degrees(math.atan2(np.linalg.norm(np.cross(beams[a], beams[b])), abs(beams[a] @ beams[b])))
+            if angle < least_deg:
+                close.append((a, b, angle))
+    return close
 
 
 def _get(d: dict, key: str, where: str):

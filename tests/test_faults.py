@@ -1111,3 +1111,32 @@ def test_import_autoscoper_refuses_a_volume_it_cannot_read(autoscoper_trial, tmp
     assert not out.exists()
     tifffile.imwrite(path, np.zeros((3, 5, 6), np.uint16), photometric="minisblack")
     assert main(["import-autoscoper", str(autoscoper_trial), "--out", str(out)]) == 0 and out.exists()
+
+
+# --- rigs whose views look along one line ----------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, fragment", [
+    (["--angle", "0.0001"], "views 'A' and 'B' look along beams 0.0001 deg apart"),
+    (["--angle", "179.5"], "views 'A' and 'B' look along beams 0.5 deg apart"),
+    (["--angle", "90.0001", "--views", "3"], "views 'A' and 'C' look along beams 0.0002 deg apart"),
+])
+def test_rig_refuses_views_along_one_line(tmp_path, capsys, argv, fragment):
+    out = tmp_path / "rig.json"
+    fails(["rig", "--sid", "1000", "--sod", "700", "--pixel-spacing", "0.3", "--image-size", "64", "64", *argv,
+           "--out", out], capsys, f"--angle {argv[1]}: {fragment}", "depth along the beams is unseen",
+          "such as 60 or 90")
+    assert not out.exists()
+
+
+def test_a_scene_of_views_along_one_line_is_warned_of_naming_them(ball_scene, tmp_path, gl_platform, capsys):
+    scene = write_json(tmp_path / "scene.json", ball_scene)
+    argv = ["render", scene, "--out", tmp_path / "renders", "--platform", gl_platform]
+    capsys.readouterr()
+    assert main([str(a) for a in argv]) == 0 and "warning" not in capsys.readouterr().err  # 90 deg apart
+    close = biplane(1000, 700, 2.0, (64, 64), inter_beam_angle_deg=0.0001)
+    for view in ball_scene["views"]:
+        view["fluoroscope"] = close[view["name"]].to_dict()
+    write_json(scene, ball_scene)
+    assert main([str(a) for a in argv[:3] + [tmp_path / "close"] + argv[4:]]) == 0
+    err = capsys.readouterr().err
+    assert (f"drrreg: warning: {scene}: views 'A' and 'B' look at bone 'bone' along beams 0.0001 deg apart" in err
+            and "its depth along the beams is unseen" in err), err

@@ -87,6 +87,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -94,7 +95,7 @@ import numpy as np
 
 from ..checks import all_finite, check_keys, image_size_px
 from ..errors import InputError
-from ..fluoroscope import fluoroscope_from_dict
+from ..fluoroscope import MIN_BEAM_ANGLE_DEG, close_views, fluoroscope_from_dict
 from ..mesh import load_mesh
 from ..model import BoneModel, CorticalShell
 from ..pose import check_rigid, world_from_mesh
@@ -107,9 +108,11 @@ from .volumes import volume_from_dict
 
 __all__ = ["SceneError", "View", "Scene", "SceneBone", "load_scene", "parse_bone", "scene_dict", "resolve_path", "parse_views",
            "parse_initial_pose", "registration_options", "search_half_width", "SETTINGS_KEYS", "input_record",
-           "changed_inputs"]
+           "changed_inputs", "warn_close_views"]
 
 TARGET_KEYS = ("image", "mask", "contour")
+
+logger = logging.getLogger(__name__)
 
 
 class SceneError(InputError):
@@ -555,7 +558,19 @@ def load_scene(path, mesh_scale=None) -> Scene:
         raise SceneError(f"{where}: passes must be a whole number of at least 1, got {passes!r}")
     settings = {k: v for k, v in doc.items() if k not in SCENE_KEYS}
     registration_options(settings, where)  # the sections' keys and forms, before any work
-    return Scene(path, bones, views, settings, passes)
+    scene = Scene(path, bones, views, settings, passes)
+    warn_close_views(scene.fluoroscopes, scene.primary, where)
+    return scene
+
+
+def warn_close_views(fluoroscopes: dict, bone, where: str) -> None:
+    """Warn of views whose beams through `bone` (at its initial pose) lie within `MIN_BEAM_ANGLE_DEG` of one line."""
+    centre = bone.initial_world_from_mesh[:3, :3] @ bone.pivot_mm + bone.initial_world_from_mesh[:3, 3]
+    for a, b, angle in close_views(fluoroscopes, centre):
+        logger.warning("%s: views %r and %r look at bone %r along beams %.2g deg apart: together they see it as one "
+                       "view does, and its depth along the beams is unseen (a fit there can look good and be mm "
+                       "off); set the views at least %g deg apart (60 to 90 is best)", where, a, b, bone.name, angle,
+                       MIN_BEAM_ANGLE_DEG)
 
 
 #: Top-level keys of a scene that are not registration settings.

@@ -47,7 +47,8 @@ import numpy as np
 from ..checks import check_keys
 from .files import read_text
 from .images import TARGET_KINDS
-from .scene import SceneError, parse_bone, parse_views, registration_options, resolve_path, search_half_width
+from .scene import (SceneError, parse_bone, parse_views, registration_options, resolve_path, search_half_width,
+                    warn_close_views)
 
 __all__ = ["FRAME_TYPES", "TRACKING_KEYS", "Bone", "SequenceFile", "read_sequence"]
 
@@ -237,6 +238,7 @@ def read_sequence(path) -> SequenceFile:
         if isinstance(value, bool) or not isinstance(value, int) or not least <= value < 2 ** 31:
             raise SceneError(f"{where}: tracking.{key}: {key} must be a whole number >= {least} (below 2^31), "
                              f"got {value!r}")
+    warn_close_views({n: v.fluoroscope for n, v in views.items()}, bones[0], where)
     bone_objects = [Bone(b.name, b.model, b.pivot_mm, b.initial_world_from_mesh, frames[b.name], b.mesh_path)
                     for b in bones]
     numbers = sorted({n for b in bone_objects for files in b.frames.values() for n in files})
