@@ -583,15 +583,23 @@ def cmd_import_autoscoper(args) -> int:
     check_outputs({"--out": args.out}, [args.trial, *(spec.partition("=")[2] for spec in args.initial_tra or ())])
     scene = autoscoper_scene(args.trial, args.frame, args.pixel_spacing, cameras.LENGTH_UNITS_MM[args.length_unit])
     poses = {}
+    names = [b["name"] for b in scene["bones"]]
+    if args.initial_tra and args.tra_volumes > 1 and args.tra_volumes != len(names):
+        raise UsageError(f"--tra-volumes {args.tra_volumes}: the trial has {len(names)} volume(s) "
+                         f"({', '.join(names)}); a .tra of several volumes holds a matrix of each, in the "
+                         "trial's order")
     for spec in args.initial_tra or ():
         bone, sep, path = spec.partition("=")
-        if not sep or bone not in {b["name"] for b in scene["bones"]}:
-            raise UsageError(f"--initial-tra {spec!r}: give BONE=FILE.tra with BONE one of "
-                             f"{', '.join(b['name'] for b in scene['bones'])}")
-        frames = read_tra(path)
-        if args.frame >= len(frames) or frames[args.frame] is None:
+        if not sep or bone not in names:
+            raise UsageError(f"--initial-tra {spec!r}: give BONE=FILE.tra with BONE one of {', '.join(names)}")
+        frames = read_tra(path, rows=args.tra_order == "rows", length_unit_mm=cameras.LENGTH_UNITS_MM[args.tra_unit],
+                          volumes=args.tra_volumes)
+        pose = frames[args.frame] if args.frame < len(frames) else None
+        if args.tra_volumes > 1 and pose is not None:
+            pose = pose[names.index(bone)]  # the bone's matrix on the line
+        if pose is None:
             raise UsageError(f"--initial-tra {spec!r}: {path} has no pose for frame {args.frame}")
-        poses[bone] = frames[args.frame]
+        poses[bone] = pose
     for bone in scene["bones"]:
         if bone["name"] in poses:
             bone["initial_pose"] = {"world_from_mesh": poses[bone["name"]].tolist()}
@@ -971,6 +979,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="length unit of the camera files (default: %(default)s)")
     p.add_argument("--initial-tra", nargs="+", metavar="BONE=FILE",
                    help="initial poses from Autoscoper .tra files (the pose at --frame), e.g. radius=rad.tra")
+    p.add_argument("--tra-unit", choices=["mm", "cm", "m"], default="mm",
+                   help="length unit of the .tra files' translations (Autoscoper saves mm or cm; default: %(default)s)")
+    p.add_argument("--tra-order", choices=["rows", "columns"], default="rows",
+                   help="order of each 4x4 matrix's 16 numbers (Autoscoper's default: %(default)s)")
+    p.add_argument("--tra-volumes", type=_whole(1), default=1, metavar="N",
+                   help="matrices per line: 1 (a file per volume, default) or the trial's volume count (one file of "
+                        "all volumes, in the trial's order: each bone takes its own)")
     p.add_argument("--out", required=True, help="scene JSON to write")
     p.set_defaults(func=cmd_import_autoscoper)
 

@@ -1140,3 +1140,35 @@ def test_a_scene_of_views_along_one_line_is_warned_of_naming_them(ball_scene, tm
     err = capsys.readouterr().err
     assert (f"drrreg: warning: {scene}: views 'A' and 'B' look at bone 'bone' along beams 0.0001 deg apart" in err
             and "its depth along the beams is unseen" in err), err
+
+
+def test_import_autoscoper_reads_initial_tra_files_in_cm_by_columns_and_of_several_volumes(autoscoper_trial, tmp_path,
+                                                                                           capsys):
+    from drrreg.io.autoscoper import write_tra
+
+    for name in ("rad", "uln"):
+        tifffile.imwrite(tmp_path / "vol" / f"{name}.tif", np.zeros((3, 5, 6), np.uint16), photometric="minisblack")
+    autoscoper_trial.write_text(autoscoper_trial.read_text() + "VolumeFile vol/uln.tif\nVoxelSize 0.4 0.4 0.6\n")
+    rad, uln = world_from_mesh([10, -20, 30], [5.0, -3.0, 800.0], "xyz"), world_from_mesh([1, 2, 3], [4, 5, 6], "xyz")
+    cm_columns = write_tra(tmp_path / "rad_cm.tra", [rad], rows=False, length_unit_mm=10.0)
+    out = tmp_path / "scene.json"
+    base = ["import-autoscoper", autoscoper_trial, "--out", out]
+
+    def initial_poses(*options) -> dict:
+        assert main([str(a) for a in [*base, *options]]) == 0
+        return {b["name"]: np.array(b["initial_pose"]["world_from_mesh"])
+                for b in json.loads(out.read_text())["bones"] if "initial_pose" in b}
+
+    fails([*base, "--initial-tra", f"rad={cm_columns}"], capsys, cm_columns, "line 1", "--tra-order columns")
+    got = initial_poses("--initial-tra", f"rad={cm_columns}", "--tra-unit", "cm", "--tra-order", "columns")
+    assert got.keys() == {"rad"}
+    np.testing.assert_allclose(got["rad"], rad, atol=1e-9)
+    both = tmp_path / "all.tra"  # Autoscoper's one file of every volume: their matrices side by side
+    both.write_text(",".join(write_tra(tmp_path / f"{n}.tra", [p]).read_text().strip() for n, p in
+                             (("rad", rad), ("uln", uln))) + "\n")
+    got = initial_poses("--initial-tra", f"uln={both}", f"rad={both}", "--tra-volumes", "2")
+    np.testing.assert_allclose(got["rad"], rad, atol=1e-12)
+    np.testing.assert_allclose(got["uln"], uln, atol=1e-12)
+    fails([*base, "--initial-tra", f"rad={both}", "--tra-volumes", "3"], capsys,
+          "--tra-volumes 3: the trial has 2 volume(s) (rad, uln)")
+    fails([*base, "--initial-tra", f"rad={both}"], capsys, both, "expected 16 numbers", "got 32")

@@ -142,7 +142,7 @@ def test_tra_reads_what_autoscoper_writes(tmp_path):
     assert "," not in text[0] and text[0].split()[12] == f"{12.5 / 10:.16f}"
     again = read_tra(tmp_path / "cols.tra", rows=False, length_unit_mm=10.0)
     np.testing.assert_allclose(again[0], read[0], atol=1e-14)
-    with pytest.raises(ValueError, match="cols.tra: line 1.*try rows=False"):
+    with pytest.raises(ValueError, match="cols.tra: line 1.*rows=False"):
         read_tra(tmp_path / "cols.tra")
 
 

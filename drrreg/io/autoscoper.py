@@ -423,7 +423,8 @@ def read_tra(path, volume_from_mesh=None, rows: bool = True, length_unit_mm: flo
             try:
                 m = check_rigid(m, f"{p}: line {lineno}: volume {v} matrix")
             except ValueError as exc:
-                raise InputError(f"{exc} (written column by column? try rows=False)") from None
+                raise InputError(f"{exc} (written column by column? read it by columns: rows=False, or "
+                                 "import-autoscoper --tra-order columns)") from None
             poses.append(m if volume_to_mesh is None else m @ volume_to_mesh)
         frames.append(poses[0] if volumes == 1 else poses)
     return frames
