@@ -196,7 +196,7 @@ def _renderer(platform: str | None):
 
 
 def _kept_inputs(out: Path) -> dict | None:
-    """The `input_record` an earlier run wrote into the scene result `out`; None where there is none to keep."""
+    """The `input_record` an earlier run wrote into the scene result `out` ({} if none); None without a result."""
     try:
         kept = json.loads(out.read_text(encoding="utf-8"))["inputs"]
     except FileNotFoundError:
@@ -223,11 +223,12 @@ def run_job(renderer, job: Job) -> dict:
         inputs = input_record(job.path)
         kept = _kept_inputs(Path(job.out))
         if kept is not None:
-            changed = changed_inputs(kept, inputs)
-            if not changed:
+            changed = changed_inputs(kept, inputs) if kept else None
+            if changed == []:
                 return {**info, "status": "kept", "seconds": 0.0}
-            logger.warning("%s: registered again: %s changed since %s was written", job.path, ", ".join(changed),
-                           job.out)
+            why = f"{', '.join(changed)} changed since {job.out} was written" if changed else (
+                f"{job.out} records no inputs to compare")
+            logger.warning("%s: registered again: %s", job.path, why)
         result = register_scene(load_scene(job.path), renderer)
         write_json(job.out, {"scene": job.path, "inputs": inputs, **result.to_dict()})
         summary = {"objective": result.objective, "evaluations": result.evaluations}

@@ -145,6 +145,9 @@ class TrackingSettings:
             value = getattr(self, name)
             if not _positive_number(value):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
+        for name in ("xtol_deg", "xtol_mm"):  # as RegistrationSettings', which the narrow search is
+            if not 1e-12 <= getattr(self, name) <= 10:
+                raise ValueError(f"{name} must be a number from 1e-12 to 10, got {getattr(self, name)!r}")
         for name, low in (("downsample", 1), ("max_evals", 1), ("mask_margin_px", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -699,13 +702,13 @@ def _check_inputs(out: Path, sequence: Sequence, rows: list, inputs: dict) -> No
     """Refuse to resume rows of `out` that other inputs (the sequence's settings, rig, meshes) produced."""
     try:
         kept = json.loads(inputs_path(out).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        _log.warning("%s: no record of the inputs its %d row(s) were tracked from (%s is missing): they are kept "
+    except (OSError, ValueError):
+        kept = None
+    if not isinstance(kept, dict):  # a CSV written before inputs were recorded, or copied without the record
+        _log.warning("%s: no readable record of the inputs its %d row(s) were tracked from (%s): they are kept "
                      "unchecked", out, len(rows), inputs_path(out).name)
         return
-    except (OSError, ValueError):
-        kept = {}
-    changed = changed_inputs(kept if isinstance(kept, dict) else {}, inputs)
+    changed = changed_inputs(kept, inputs)
     if changed:
         raise InputError(f"{out}: its {len({r['frame'] for r in rows})} frame(s) were tracked from other inputs: "
                          f"{', '.join(changed)} of {sequence.path} changed since, and resuming would keep poses "

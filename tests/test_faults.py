@@ -394,6 +394,7 @@ def ball_sequence(tmp_path):
     ("tracking", "rotation_deg", [5, -5], ["tracking.rotation_deg", "half-width in deg", "one positive number"]),
     ("tracking", "translation_mm", {"min": -5, "max": 5}, ["tracking.translation_mm", "min / max"]),
     ("tracking", "max_evals", 10 ** 400, ["tracking.max_evals", "whole number"]),
+    ("tracking", "xtol_deg", 1e308, ["tracking: xtol_deg must be a number from 1e-12 to 10"]),
     ("search", "rotation_deg", [20, -20], ["search.rotation_deg", "half-width"]),
 ])
 def test_sequence_ranges_are_named_as_written(ball_sequence, tmp_path, capsys, section, key, value, fragments):
@@ -960,7 +961,8 @@ def test_a_batch_resume_registers_again_a_scene_whose_inputs_changed(ball_case, 
 
     assert run()[0] == "done"
     first = (out / "case__scene.json").read_text()
-    ball_case.write_text(json.dumps(json.loads(ball_case.read_text()), indent=4))  # the layout alone: kept
+    doc = json.loads(ball_case.read_text())
+    ball_case.write_text(json.dumps({**doc, "notes": ["checked"]}, indent=4))  # layout and ignored keys: kept
     assert run() == ("kept", "") and (out / "case__scene.json").read_text() == first
     doc = json.loads(ball_case.read_text())
     doc["optimizer"]["seed"] = 7
@@ -975,6 +977,10 @@ def test_a_batch_resume_registers_again_a_scene_whose_inputs_changed(ball_case, 
     trimesh.creation.icosphere(2, radius=31.0).export(tmp_path / "ball.stl")  # a file the scene names
     status, err = run()
     assert status == "done" and f"{tmp_path / 'ball.stl'} (edited) changed" in err and "document" not in err, err
+    result = json.loads((out / "case__scene.json").read_text())
+    write_json(out / "case__scene.json", {k: v for k, v in result.items() if k != "inputs"})  # an older drrreg's
+    status, err = run()
+    assert status == "done" and "case__scene.json records no inputs to compare" in err, err
 
 
 def test_a_track_resume_refuses_rows_of_a_sequence_whose_rig_changed(tmp_path, renderer, gl_platform, capsys):
@@ -1004,7 +1010,7 @@ def test_a_track_resume_refuses_rows_of_a_sequence_whose_rig_changed(tmp_path, r
     inputs_path(out).unlink()  # a CSV from before inputs were recorded: kept, with a warning
     capsys.readouterr()
     assert main([str(a) for a in argv]) == 0 and out.read_text() == tracked
-    assert "no record of the inputs" in capsys.readouterr().err and inputs_path(out).exists()
+    assert "no readable record of the inputs" in capsys.readouterr().err and inputs_path(out).exists()
 
 
 def test_render_poses_removes_the_temporary_folders_a_killed_run_left_and_keeps_a_live_one(ball_scene, tmp_path,

@@ -264,6 +264,8 @@ def _content_digest(path: Path) -> str:
 #: Keys whose strings name no input `input_record` hashes: names (a view's may be a frame folder's) and frame
 #: patterns (a resumed sequence may have gained frames).
 _UNHASHED_KEYS = {"name", "frames"}
+#: Top-level keys that registration and tracking ignore (`SCENE_KEYS`): left out of `input_record`.
+_IGNORED_KEYS = {"truth", "notes"}
 
 
 def input_record(path) -> dict:
@@ -273,10 +275,11 @@ def input_record(path) -> dict:
     start, geometry; not its layout), "files": {path as written: sha256 of the
     content}}`` for every string of the document that names an existing file
     or folder relative to the file's folder (meshes, volumes, targets, ROIs,
-    camera files), frame patterns left out.
+    camera files), frame patterns left out; the ignored "truth" and "notes"
+    are left out of both.
     """
     path = Path(path).expanduser().resolve()
-    doc = _read_document(path)
+    doc = {k: v for k, v in _read_document(path).items() if k not in _IGNORED_KEYS}
     files = {}
 
     def walk(value) -> None:
