@@ -30,7 +30,14 @@ Covered here:
   symbolic or a hard link; the files a scene or sequence names; an input inside
   an output folder that would be overwritten), a read-only output, a dangling
   output link, a FIFO output, before any work;
-- view and bone names that would put files outside the output folder (``../../evil``).
+- view and bone names that would put files outside the output folder (``../../evil``);
+- resumes of outputs made from other inputs: ``batch`` registers again a scene whose settings, start or mesh
+  changed, ``track`` refuses a CSV of a sequence whose SID or mesh changed;
+- ``render --poses`` removes the temporary folders a killed run left (not those of a live run);
+- malformed YAML scenes (syntax, tabs, ``!!python`` tags, aliases, an alias bomb) named by line, at once;
+- settings of absurd magnitude (1e308, 1e-308) named by key; ``evaluate`` of one bone against another's truth;
+- ``import-autoscoper`` of a missing or unreadable volume, and ``--initial-tra`` in cm, by columns, of two volumes;
+- rigs whose views look along one line (``rig`` refuses them, scenes warn).
 
 Elsewhere: symbolic links, FIFOs, folders, read-only folders, unique temporary
 files and two writers (tests/test_io_files.py); string / negative seeds and
