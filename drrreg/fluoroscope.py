@@ -430,7 +430,7 @@ def pixel_jacobian(fluoroscope, points_world) -> np.ndarray:
 def pixels_per_mm(fluoroscope, point_world) -> float:
     """The image's scale at a world point: pixels per mm moved across the beam there (the mean of the two).
 
-    >>> f = OrthographicFluoroscope(direction=(0, 0, 1), pixel_spacing_mm=0.5, image_size_px=(64, 64))
+    >>> f = OrthographicFluoroscope(pixel_spacing_mm=0.5, image_size_px=(64, 64))
     >>> pixels_per_mm(f, [0.0, 0.0, 0.0])
     2.0
     """
