@@ -161,3 +161,15 @@ def test_the_standard_errors_of_a_flagged_fit_say_what_they_describe(renderer, d
     assert result.quality["flag"] == "failed" and "bound" in result.quality["reason"]
     assert "not the error of the pose" in result.standard_errors["caveat"]
     assert result.to_dict()["standard_errors"]["caveat"] == result.standard_errors["caveat"]
+
+
+def test_views_along_one_line_make_a_fit_poor(decoy_case):
+    from drrreg.registration import fit_quality
+
+    _, views, targets, truth, _, pivot = decoy_case
+    along = biplane(1000.0, 700.0, 1.2, (128, 128), 0.0001)
+    terms = {"gradient_correlation": {name: 0.2 for name in along}}
+    centre = transform_points(truth, pivot)
+    assert fit_quality(terms, targets, views, centre)["flag"] == "good"
+    quality = fit_quality(terms, targets, along, centre)
+    assert quality["flag"] == "poor" and "views A and B look along one line" in quality["reason"], quality

@@ -9,7 +9,7 @@ import weakref
 import numpy as np
 
 from .. import objectives as obj
-from ..fluoroscope import pixels_per_mm
+from ..fluoroscope import close_views, pixels_per_mm
 from ..mesh import facet_deviation_mm
 from ..model import BoneModel
 from ..pose import transform_points
@@ -42,7 +42,8 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
     and ``local_ncc``.  The flag is "failed" when the pose ended on the
     search box's bound or a view shows a penalty (the bone left the view),
     "poor" when a view's RMS exceeds `GOOD_RMS_PX` or its correlation is
-    below `GOOD_CORRELATION`, else "good" (beyond `POOR_RMS_PX` /
+    below `GOOD_CORRELATION`, or two views look along one line
+    (`drrreg.fluoroscope.close_views`: depth unseen), else "good" (beyond `POOR_RMS_PX` /
     `POOR_CORRELATION`: "failed").  `unconfirmed_searches` global searches
     that ended in as many poses (``restart_threshold="agree"``) make it at best "poor".
 
@@ -89,6 +90,9 @@ def fit_quality(terms: dict, targets: dict, fluoroscopes: dict, pivot_world, on_
                 if corr < (POOR_CORRELATION if basins else GOOD_CORRELATION):
                     worse("poor" if corr >= POOR_CORRELATION else "failed",
                           f"view {view}: {term} correlation {corr:.2f} only")
+    for a, b, angle in close_views(fluoroscopes, pivot_world):
+        worse("poor", f"views {a} and {b} look along one line ({angle:.2g} deg apart): the bone's depth along their "
+                      "beams is unseen, as in a single view")
     if far:
         reasons.append("far from any fit: check the initial pose, the mesh's units (mesh_scale) and the "
                        "fluoroscope's geometry")
