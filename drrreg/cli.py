@@ -621,6 +621,34 @@ MAX_TRA_FRAMES = 1_000_000
 
 def cmd_export_tra(args) -> int:
     check_outputs({"--out": args.out}, [args.poses])
+    bone, poses = (_registered_pose if Path(args.poses).suffix.lower() == ".json" else _tracked_poses)(args)
+    write_tra(args.out, poses, delimiter="," if args.delimiter == "comma" else " ")
+    print(f"wrote {sum(p is not None for p in poses)} pose(s) of {bone} (frames 0-{len(poses) - 1}, NaN where none) "
+          f"-> {args.out}")
+    return 0
+
+
+def _registered_pose(args) -> tuple:
+    """(bone, [pose]) of a register result JSON, as `read_results` reads it: one frame, the bone by --bone."""
+    found = read_results(args.poses)
+    if len(found) != 1 or any(frame is not None for _, frame in found[0].poses):  # a batch.json: one per entry
+        raise UsageError(f"{args.poses} is a batch output: export one entry's own output (its 'out' in batch.json)")
+    poses = {bone: pose for (bone, _), pose in found[0].poses.items()}
+    if None in poses:  # one bone: its pose at the top level, its name not recorded
+        if args.bone is not None:
+            raise UsageError(f"--bone {args.bone}: {args.poses} holds the result of one bone (world_from_mesh at "
+                             "its top level, no bone names); leave --bone out")
+        return "the registered bone", [poses[None]]
+    if args.bone is None and len(poses) > 1:
+        raise UsageError(f"{args.poses} holds several bones ({', '.join(poses)}): choose one with --bone")
+    bone = args.bone or next(iter(poses))
+    if bone not in poses:
+        raise UsageError(f"--bone {bone}: not a bone of {args.poses} (its bones: {', '.join(poses)})")
+    return bone, [poses[bone]]
+
+
+def _tracked_poses(args) -> tuple:
+    """(bone, a pose or None per frame from 0) of a track CSV, the bone by --bone; flagged frames None."""
     rows = read_poses(args.poses)
     bones = sorted({r["bone"] for r in rows})
     if args.bone is None and len(bones) > 1:
@@ -649,11 +677,7 @@ def cmd_export_tra(args) -> int:
         flags = " or ".join(f for f in FLAGS if f not in GOOD_FLAGS)
         logger.warning("%s: %d frame(s) of %s flagged %s are written as NaN lines (not tracked, as Autoscoper writes "
                        "frames without a pose)", args.poses, untracked, bone, flags)
-    poses = [chosen.get(i) for i in range(max(chosen) + 1)]
-    write_tra(args.out, poses, delimiter="," if args.delimiter == "comma" else " ")
-    print(f"wrote {sum(p is not None for p in poses)} pose(s) of {bone} (frames 0-{len(poses) - 1}, NaN where none) "
-          f"-> {args.out}")
-    return 0
+    return bone, [chosen.get(i) for i in range(max(chosen) + 1)]
 
 
 def cmd_segment(args) -> int:
@@ -990,11 +1014,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_import_autoscoper)
 
     p = sub.add_parser("export-tra", help="poses of one bone as an Autoscoper .tra file",
-                       description="Write the poses of a track CSV (world_from_mesh, the model in Autoscoper's "
-                                   "volume frame) as Autoscoper's tracking file: one line per frame 0..last, the "
-                                   "4x4 matrix row by row, NaN where a frame has no pose.")
-    p.add_argument("poses", help="track CSV (drrreg track's output)")
-    p.add_argument("--bone", help="the bone to export (needed when the CSV holds several)")
+                       description="Write the poses of a track CSV, or the pose of a register result JSON as "
+                                   "frame 0 (world_from_mesh, the model in Autoscoper's volume frame), as "
+                                   "Autoscoper's tracking file: one line per frame 0..last, the 4x4 matrix row by "
+                                   "row, NaN where a frame has no pose.")
+    p.add_argument("poses", help="track CSV (drrreg track's output) or register result JSON")
+    p.add_argument("--bone", help="the bone to export (needed when the file holds several)")
     p.add_argument("--delimiter", choices=["comma", "space"], default="comma", help="(default: %(default)s)")
     p.add_argument("--out", required=True, help=".tra file to write")
     p.set_defaults(func=cmd_export_tra)

@@ -661,15 +661,16 @@ def _parse(fields: list[str], where: str) -> dict:
     return {c: out[c] for c in COLUMNS}
 
 
-def _read_lines(path: Path) -> tuple[list[str], str]:
-    """Complete data lines of a track CSV, and the text after its last newline ("" if none), left off."""
+def _read_lines(path: Path, fix: str) -> tuple[list[str], str]:
+    """Complete data lines of a track CSV, and the text after its last newline ("" if none), left off; `fix`
+    says what to do with a file that is not one (an input to replace, an output to choose again)."""
     text = read_text(path, "track CSV")
     lines = text.split("\n")
     partial = lines.pop()  # a line cut by an interruption, or a whole one without its newline
     header = next(csv.reader([lines[0]])) if lines else []
     if header != COLUMNS:
         raise ValueError(f"{path} is not a drrreg track CSV (its first line should be the header "
-                         f"{','.join(COLUMNS[:3])},...,flag): use another output file")
+                         f"{','.join(COLUMNS[:3])},...,flag): {fix}")
     return [line for line in lines[1:] if line], partial
 
 
@@ -682,7 +683,7 @@ def read_poses(path) -> list[dict]:
         If the file is not a track CSV or a line is malformed (naming the line).
     """
     path = Path(path)
-    lines, last = _read_lines(path)
+    lines, last = _read_lines(path, "give drrreg track's output")
     rows = [_parse(fields, f"{path}, line {i}") for i, fields in enumerate(csv.reader(lines), 2)]
     if last:  # no newline at the end: a whole row (another tool's, an editor's) is read, a cut one left off
         try:
@@ -726,7 +727,7 @@ def _resume(out: Path, sequence: Sequence) -> list[dict]:
         write_json(inputs_path(out), inputs)
         append_text(out, ",".join(COLUMNS) + "\n")
         return []
-    lines, partial = _read_lines(out)
+    lines, partial = _read_lines(out, "use another output file")
     rows = [_parse(fields, f"{out}, line {i}") for i, fields in enumerate(csv.reader(lines), 2)]
     names = {b.name for b in sequence.bones}
     foreign = sorted({r["bone"] for r in rows} - names) + sorted({r["frame"] for r in rows} - set(sequence.frames))

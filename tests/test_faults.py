@@ -929,6 +929,39 @@ def test_export_tra_refuses_an_absurd_frame_number(tmp_path, capsys):
     assert not tra.exists()
 
 
+def test_export_tra_writes_a_register_result_as_one_frame_choosing_its_bone(tmp_path, capsys):
+    from drrreg.io.autoscoper import read_tra, write_tra
+
+    rad, uln = world_from_mesh([10, -20, 30], [5.0, -3.0, 80.0], "xyz"), world_from_mesh([1, 2, 3], [4, 5, 6], "xyz")
+    one = write_json(tmp_path / "result.json", {"scene": "scene.json", "world_from_mesh": rad.tolist()})
+    tra = tmp_path / "r.tra"
+    assert main(["export-tra", str(one), "--out", str(tra)]) == 0
+    assert tra.read_bytes() == write_tra(tmp_path / "expected.tra", [rad]).read_bytes()
+    np.testing.assert_allclose(read_tra(tra)[0], rad, atol=1e-12)
+    fails(["export-tra", one, "--bone", "rad", "--out", tmp_path / "x.tra"], capsys,
+          f"--bone rad: {one} holds the result of one bone", "leave --bone out")
+    bones = {"rad": {"world_from_mesh": rad.tolist()}, "uln": {"world_from_mesh": uln.tolist()}}
+    both = write_json(tmp_path / "both.json", {"scene": "scene.json", "bones": bones})
+    fails(["export-tra", both, "--out", tmp_path / "x.tra"], capsys, f"{both} holds several bones (rad, uln)",
+          "choose one with --bone")
+    fails(["export-tra", both, "--bone", "ulnar", "--out", tmp_path / "x.tra"], capsys,
+          f"--bone ulnar: not a bone of {both} (its bones: rad, uln)")
+    assert main(["export-tra", str(both), "--bone", "uln", "--out", str(tra)]) == 0
+    (got,) = read_tra(tra)
+    np.testing.assert_allclose(got, uln, atol=1e-12)
+    batch = write_json(tmp_path / "batch.json", {"manifest": "m.json", "entries": [
+        {"path": "a.json", "out": str(one), "status": "done"}, {"path": "b.json", "out": str(both), "status": "done"}]})
+    fails(["export-tra", batch, "--out", tmp_path / "x.tra"], capsys, f"{batch} is a batch output",
+          "export one entry's own output")
+    fails(["export-tra", write_json(tmp_path / "scene.json", {"views": []}), "--out", tmp_path / "x.tra"], capsys,
+          "neither a register result (world_from_mesh)")
+    other = tmp_path / "other.csv"
+    other.write_text("a,b\n1,2\n")
+    fails(["export-tra", other, "--out", tmp_path / "x.tra"], capsys, f"{other} is not a drrreg track CSV",
+          "give drrreg track's output", absent=["output file"])
+    assert not (tmp_path / "x.tra").exists()
+
+
 def test_track_refuses_an_overlay_folder_holding_frames_it_would_overwrite(ball_sequence, tmp_path, capsys):
     review = tmp_path / "review"
     review.mkdir()
