@@ -50,6 +50,7 @@ from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
 
+from .checks import plain
 from .errors import InputError
 from .io.files import lock_folder, write_json
 from .io.manifest import Job, read_manifest
@@ -178,7 +179,7 @@ def run_jobs(task, jobs, setup, setup_args: tuple = (), scheduler: str = "local"
         A bad number of workers, or a Dask scheduler that cannot be reached.
     """
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InputError(f"the number of local workers (--jobs) must be a whole number >= 1, got {workers!r}")
+        raise InputError(f"the number of local workers (--jobs) must be a whole number >= 1, got {plain(workers)}")
     jobs = list(jobs)
     if not jobs:
         return _inline(task, jobs, state)  # nothing to run: no worker, no state

@@ -30,6 +30,7 @@ import numpy as np
 import scipy.optimize
 from scipy.spatial import cKDTree
 
+from .checks import plain
 from .errors import GeometryError
 from .fluoroscope import PerspectiveFluoroscope
 from .io.cameras import fluoroscope_from_camera_matrix, read_calibration_points
@@ -257,7 +258,7 @@ def calibrate_dlt(points_mm, uv_px, image_size_px, pixel_spacing_mm: float | Non
     pts, uv = _check_points(points_mm, uv_px)
     size = _check_in_image(uv, image_size_px)
     if pixel_spacing_mm is not None and not (np.isfinite(pixel_spacing_mm) and pixel_spacing_mm > 0):
-        raise ValueError(f"pixel_spacing_mm must be a positive spacing along u (mm), got {pixel_spacing_mm!r}")
+        raise ValueError(f"pixel_spacing_mm must be a positive spacing along u (mm), got {plain(pixel_spacing_mm)}")
     spacing = 1.0 if pixel_spacing_mm is None else float(pixel_spacing_mm)
     linear = PerspectiveFluoroscope.from_projection_matrix(_dlt(pts, uv), size, spacing)
     R0 = linear.world_from_source[:3, :3]
@@ -364,13 +365,13 @@ def calibration_cage(n_points: int = 64, size_mm: float = 150.0, layout: str = "
     if layout == "cube":
         k = round(n_points ** (1 / 3))
         if k ** 3 != n_points or k < 2:
-            raise ValueError(f"a cube lattice has k**3 >= 8 points (27, 64, 125, ...), got {n_points!r}")
+            raise ValueError(f"a cube lattice has k**3 >= 8 points (27, 64, 125, ...), got {plain(n_points)}")
         g = np.linspace(-0.5, 0.5, k) * size_mm
         return np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
     if layout != "two-plane":
         raise ValueError(f"layout must be 'cube' or 'two-plane', got {layout!r}")
     if int(n_points) != n_points or n_points < MIN_POINTS or n_points % 2:
-        raise ValueError(f"two planes take an even number >= {MIN_POINTS} of points, got {n_points!r}")
+        raise ValueError(f"two planes take an even number >= {MIN_POINTS} of points, got {plain(n_points)}")
     half = int(n_points) // 2
     rows = max(r for r in range(1, math.isqrt(half) + 1) if half % r == 0)
     depth, height = np.meshgrid(np.linspace(0.15, 1.0, half // rows) * size_mm / math.sqrt(2),

@@ -14,13 +14,34 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["MAX_IMAGE_PIXELS", "MAX_IMAGE_SIZE_PX", "all_finite", "check_image_size", "check_keys", "finite",
-           "positive",
+           "plain", "positive",
            "finite_pair", "finite_vector", "positive_pair", "image_size_px", "downsampling_factor", "unit_vector"]
 
 #: Largest image side, px, a fluoroscope or image may have (far beyond any detector).
 MAX_IMAGE_SIZE_PX = 16384
 #: Most pixels of an image drrreg reads (8192 x 8192; a detector has at most about 4096 x 4096).
 MAX_IMAGE_PIXELS = 8192 * 8192
+
+
+def plain(value) -> str:
+    """`value` as a message shows it: its repr, with numpy scalars and arrays (also inside lists and tuples) as
+    plain numbers, since ``np.int64(27)`` and ``array([1., 2.])`` are Python's words, not the user's.
+
+    Examples
+    --------
+    >>> plain([np.int64(27), np.array([1.5, np.inf])])
+    '[27, [1.5, inf]]'
+    >>> plain(("mm", np.float32(0.5)))
+    "('mm', 0.5)"
+    """
+    def python(v):
+        if isinstance(v, np.ndarray | np.generic):
+            return v.tolist()
+        if isinstance(v, list | tuple):
+            return [python(x) for x in v] if isinstance(v, list) else tuple(python(x) for x in v)
+        return v
+
+    return repr(python(value))
 
 
 def check_image_size(width: int, height: int, where) -> None:
@@ -109,9 +130,9 @@ def finite(value, name: str) -> float:
     try:
         x = float(value)
     except (TypeError, ValueError, OverflowError):
-        raise InputError(f"{name} must be a number, got {value!r}") from None
+        raise InputError(f"{name} must be a number, got {plain(value)}") from None
     if not np.isfinite(x):
-        raise InputError(f"{name} must be finite, got {value!r}")
+        raise InputError(f"{name} must be finite, got {plain(value)}")
     return x
 
 
@@ -129,7 +150,7 @@ def positive(value, name: str) -> float:
     """
     x = finite(value, name)
     if x <= 0:
-        raise InputError(f"{name} must be > 0, got {value!r}")
+        raise InputError(f"{name} must be > 0, got {plain(value)}")
     return x
 
 
@@ -150,7 +171,7 @@ def finite_pair(values, name: str) -> tuple[float, float]:
     except (TypeError, ValueError):
         arr = np.zeros(0)
     if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise InputError(f"{name} must be two finite numbers (u, v) in pixels, got {values!r}")
+        raise InputError(f"{name} must be two finite numbers (u, v) in pixels, got {plain(values)}")
     return (float(arr[0]), float(arr[1]))
 
 
@@ -169,7 +190,7 @@ def finite_vector(values, name: str, size: int = 3) -> np.ndarray:
     try:
         arr = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
-        raise InputError(f"{name} must be {size} numbers, got {values!r}") from None
+        raise InputError(f"{name} must be {size} numbers, got {plain(values)}") from None
     if arr.shape != (size,):
         raise InputError(f"{name} must have {size} values, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -194,13 +215,14 @@ def positive_pair(values, name: str, integer: bool = False) -> tuple:
     try:
         arr = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
-        raise InputError(f"{name} must be two positive finite numbers, got {values!r}") from None
+        raise InputError(f"{name} must be two positive finite numbers, got {plain(values)}") from None
     arr = np.broadcast_to(arr, (2,)) if arr.ndim == 0 else arr
     if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise InputError(f"{name} must be two positive finite numbers, got {values!r}")
+        raise InputError(f"{name} must be two positive finite numbers, got {plain(values)}")
     if integer:
         if np.any(arr != np.round(arr)) or np.any(arr > MAX_IMAGE_SIZE_PX):
-            raise InputError(f"{name} must be two whole numbers of pixels <= {MAX_IMAGE_SIZE_PX}, got {values!r}")
+            raise InputError(f"{name} must be two whole numbers of pixels <= {MAX_IMAGE_SIZE_PX}, "
+                             f"got {plain(values)}")
         return (int(arr[0]), int(arr[1]))
     return (float(arr[0]), float(arr[1]))
 
@@ -222,7 +244,7 @@ def image_size_px(values, name: str = "image_size_px") -> tuple[int, int]:
     except (TypeError, ValueError):
         arr = np.zeros(0)
     if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0) or np.any(arr != np.round(arr)):
-        raise InputError(f"{name} must be (width, height), two positive integers, got {values!r}")
+        raise InputError(f"{name} must be (width, height), two positive integers, got {plain(values)}")
     return int(arr[0]), int(arr[1])
 
 
@@ -243,7 +265,7 @@ def downsampling_factor(factor, image_size_px) -> int:
     except (TypeError, ValueError, OverflowError):
         whole = False
     if not whole:
-        raise InputError(f"downsampling factor must be a positive integer, got {factor!r}")
+        raise InputError(f"downsampling factor must be a positive integer, got {plain(factor)}")
     factor = int(factor)
     if min(image_size_px) // factor < 1:
         raise InputError(f"downsampling by {factor} leaves no pixel of a {image_size_px[0]}x{image_size_px[1]} image")

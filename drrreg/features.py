@@ -295,7 +295,7 @@ def resample_polyline(points, step_px: float, closed: bool = True) -> np.ndarray
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ValueError(f"points must have shape (N, 2), got {pts.shape}")
     if not (step_px > 0 and math.isfinite(step_px)):
-        raise ValueError(f"step_px must be a positive finite number, got {step_px!r}")
+        raise ValueError(f"step_px must be a positive finite number, got {checks.plain(step_px)}")
     if len(pts) < 2:
         return pts.copy()
     if closed:
@@ -383,7 +383,7 @@ def coverage_from_outline(points, image_size_px, supersample: int = 4) -> np.nda
     w, h = checks.image_size_px(image_size_px)
     s = int(supersample)
     if s < 1:
-        raise ValueError(f"supersample must be a positive integer, got {supersample!r}")
+        raise ValueError(f"supersample must be a positive integer, got {checks.plain(supersample)}")
     fine = [(p + 0.5) * s - 0.5 for p in polygon_pieces(points)]
     return downsample_image(_even_odd_fill(fine, w * s, h * s), s)
 
@@ -509,7 +509,7 @@ def downsample_image(img, factor: int) -> np.ndarray:
 def downsample_points(points, factor: int) -> np.ndarray:
     """Map fine ``(u, v)`` pixel coordinates to the coarse image of `downsample_image`: ``(p + 0.5) / factor - 0.5``."""
     if int(factor) != factor or factor < 1:
-        raise ValueError(f"downsampling factor must be a positive integer, got {factor!r}")
+        raise ValueError(f"downsampling factor must be a positive integer, got {checks.plain(factor)}")
     return (np.asarray(points, dtype=float) + 0.5) / int(factor) - 0.5
 
 

@@ -42,7 +42,7 @@ from functools import cached_property
 import numpy as np
 import scipy.linalg
 
-from .checks import check_keys, downsampling_factor, finite_pair, positive_pair
+from .checks import check_keys, downsampling_factor, finite_pair, plain, positive_pair
 from .errors import GeometryError, InputError
 from .pose import check_rigid, invert_rigid, rigid, transform_points
 
@@ -136,7 +136,8 @@ class PerspectiveFluoroscope:
     def __post_init__(self):
         sid = float(self.source_to_image_mm)
         if not np.isfinite(sid) or sid <= 0:
-            raise ValueError(f"source_to_image_mm must be a positive finite distance, got {self.source_to_image_mm!r}")
+            raise ValueError("source_to_image_mm must be a positive finite distance, "
+                             f"got {plain(self.source_to_image_mm)}")
         size = positive_pair(self.image_size_px, "image_size_px", integer=True)
         set_ = object.__setattr__
         set_(self, "source_to_image_mm", sid)

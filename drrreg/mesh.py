@@ -37,6 +37,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 import trimesh
 
+from .checks import plain
 from .errors import InputError
 
 __all__ = [
@@ -75,17 +76,18 @@ def _scale_factor(scale) -> float:
         key = scale.strip().lower()
         if key not in UNITS_MM:
             raise ValueError(
-                f"unknown unit {scale!r} for scale: use one of {sorted(UNITS_MM)} "
+                f"unknown unit {plain(scale)} for scale: use one of {sorted(UNITS_MM)} "
                 "(the unit the file's coordinates are in) or a number of mm per file unit"
             )
         return UNITS_MM[key]
     try:
         factor = float(scale)
     except (TypeError, ValueError, OverflowError):
-        raise ValueError(f"scale must be a positive number or a unit name {sorted(UNITS_MM)}, got {scale!r}") from None
+        raise ValueError(f"scale must be a positive number or a unit name {sorted(UNITS_MM)}, "
+                         f"got {plain(scale)}") from None
     if not np.isfinite(factor) or factor <= 0:
         raise ValueError(
-            f"scale must be a positive finite number, got {scale!r} "
+            f"scale must be a positive finite number, got {plain(scale)} "
             "(a negative scale would mirror the bone; mirror it explicitly if you mean to)"
         )
     return factor
@@ -681,12 +683,12 @@ def levels_of_detail(mesh: trimesh.Trimesh, face_counts, name: str = "mesh") -> 
     if not isinstance(mesh, trimesh.Trimesh):
         raise TypeError(f"{name} must be a trimesh.Trimesh, got {type(mesh).__name__}")
     if np.ndim(face_counts) != 1:
-        raise TypeError(f"face_counts must be a sequence of face counts, e.g. [5000, 20000], got {face_counts!r}")
+        raise TypeError(f"face_counts must be a sequence of face counts, e.g. [5000, 20000], got {plain(face_counts)}")
     closed = mesh.is_watertight
     out = []
     for count in face_counts:
         if not np.isfinite(float(count)) or int(count) != count or count < 4:
-            raise ValueError(f"face counts must be whole numbers >= 4, got {count!r}")
+            raise ValueError(f"face counts must be whole numbers >= 4, got {plain(count)}")
         count = int(count)
         if count >= len(mesh.faces):
             out.append(mesh)
@@ -721,7 +723,7 @@ def offset_surface(mesh: trimesh.Trimesh, distance_mm: float, smoothing_iteratio
     the half-thickness of the bone's thinnest part that matters.
     """
     if not np.isfinite(distance_mm):
-        raise ValueError(f"distance_mm must be finite, got {distance_mm!r}")
+        raise ValueError(f"distance_mm must be finite, got {plain(distance_mm)}")
     normals = np.asarray(mesh.vertex_normals, dtype=float).copy()
     edges = np.asarray(mesh.edges_unique)
     n = len(mesh.vertices)
@@ -813,7 +815,7 @@ def smooth_subdivide(mesh: trimesh.Trimesh, iterations: int = 2, keep_volume: bo
     1.0
     """
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
-        raise ValueError(f"iterations must be a whole number >= 1, got {iterations!r}")
+        raise ValueError(f"iterations must be a whole number >= 1, got {plain(iterations)}")
     if len(mesh.faces) * 4 ** int(iterations) > 5_000_000:
         raise ValueError(f"{name}: {len(mesh.faces)} faces subdivided {iterations} times would make "
                          f"{len(mesh.faces) * 4 ** int(iterations)} faces; subdivide fewer times")

@@ -36,6 +36,7 @@ from functools import cached_property
 import numpy as np
 import trimesh
 
+from .checks import plain
 from .errors import InputError
 from .mesh import mesh_centroid, offset_surface
 from .volume import Volume, mesh_from_volume
@@ -66,11 +67,11 @@ class CorticalShell:
 
     def __post_init__(self):
         if not (np.isfinite(self.thickness_mm) and self.thickness_mm > 0):
-            raise InputError(f"shell: thickness_mm must be a positive number of mm, got {self.thickness_mm!r}")
+            raise InputError(f"shell: thickness_mm must be a positive number of mm, got {plain(self.thickness_mm)}")
         if not (np.isfinite(self.cortex) and self.cortex > 0):
-            raise InputError(f"shell: cortex must be a positive relative attenuation, got {self.cortex!r}")
+            raise InputError(f"shell: cortex must be a positive relative attenuation, got {plain(self.cortex)}")
         if not (np.isfinite(self.marrow) and 0 <= self.marrow <= self.cortex):
-            raise InputError(f"shell: marrow must be between 0 and cortex ({self.cortex}), got {self.marrow!r}")
+            raise InputError(f"shell: marrow must be between 0 and cortex ({self.cortex}), got {plain(self.marrow)}")
 
 
 class BoneModel:

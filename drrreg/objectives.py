@@ -95,6 +95,7 @@ from scipy.spatial import cKDTree
 
 from . import features as F
 from . import similarity
+from .checks import plain
 from .contour import cut_at_crossings, cut_into_pieces, winding_number
 from .errors import GeometryError, InputError
 from .targets import (BORDER_COVERAGE, OUTLINE_LEVEL, ViewTarget, check_image, sobel_gradients,
@@ -329,7 +330,7 @@ def _robust(d2: np.ndarray, loss: str, scale_px: float) -> np.ndarray:
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}: use one of {', '.join(LOSSES)}")
     if not scale_px > 0:
-        raise ValueError(f"scale_px must be positive, got {scale_px!r}")
+        raise ValueError(f"scale_px must be positive, got {plain(scale_px)}")
     s2 = scale_px * scale_px
     if loss == "truncated":
         return np.minimum(d2, s2)
@@ -947,7 +948,7 @@ def check_objectives(weights: dict, options: dict | None = None) -> None:
         raise InputError(f"unknown objective(s) {unknown}; known objectives: {', '.join(OBJECTIVES)}")
     options = {} if options is None else options
     if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
-        raise InputError(f"options must map objective names to keyword options, "
+        raise InputError("options must map objective names to keyword options, "
                          f"e.g. {{'area': {{'normalise': False}}}}, got {options!r}")
     unknown = sorted(set(options) - set(OBJECTIVES))
     if unknown:
@@ -961,11 +962,11 @@ def check_objectives(weights: dict, options: dict | None = None) -> None:
             finite = False
         if not finite or float(wt) < 0:
             # a negative weight would maximise the mismatch
-            raise InputError(f"weight of {name!r} must be a finite number of at least 0, got {wt!r}")
+            raise InputError(f"weight of {name!r} must be a finite number of at least 0, got {plain(wt)}")
         if float(wt) and not WEIGHT_RANGE[0] <= float(wt) <= WEIGHT_RANGE[1]:
             # only the weights' ratios matter; beyond these a weighted sum overflows or a term vanishes in the others
             raise InputError(f"weight of {name!r} must be 0 or from {WEIGHT_RANGE[0]:g} to {WEIGHT_RANGE[1]:g} (only "
-                             f"the weights' ratios matter: scale them together), got {wt!r}")
+                             f"the weights' ratios matter: scale them together), got {plain(wt)}")
 
 
 def evaluate(weights: dict, targets: dict, renders: dict, options: dict | None = None):

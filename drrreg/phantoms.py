@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .checks import unit_vector
+from .checks import plain, unit_vector
 from .mesh import load_mesh, validate_mesh
 
 __all__ = [
@@ -396,7 +396,8 @@ def _check_face_count(face_count):
     except (TypeError, ValueError, OverflowError):
         ok = False
     if not ok:
-        raise ValueError(f"face_count must be a whole number >= 500 (or None for no decimation), got {face_count!r}")
+        raise ValueError("face_count must be a whole number >= 500 (or None for no decimation), "
+                         f"got {plain(face_count)}")
     return int(face_count)
 
 
@@ -416,7 +417,7 @@ def _finish(mesh: trimesh.Trimesh, face_count, name: str) -> trimesh.Trimesh:
 def _check_spacing(spacing_mm) -> float:
     spacing = float(spacing_mm)
     if not np.isfinite(spacing) or not 0.2 <= spacing <= 3.0:
-        raise ValueError(f"spacing_mm must be between 0.2 and 3 mm, got {spacing_mm!r}")
+        raise ValueError(f"spacing_mm must be between 0.2 and 3 mm, got {plain(spacing_mm)}")
     return spacing
 
 

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .checks import MAX_IMAGE_SIZE_PX, all_finite, check_keys
+from .checks import MAX_IMAGE_SIZE_PX, all_finite, check_keys, plain
 from .errors import InputError
 
 __all__ = ["POLARITIES", "DarkExclusion", "Preparation", "prepare_image"]
@@ -74,8 +74,8 @@ class Preparation:
         if self.polarity not in POLARITIES:
             raise InputError(f"preparation: polarity must be one of {POLARITIES}, got {self.polarity!r}")
         if self.flatten_px is not None and not (np.isfinite(self.flatten_px) and self.flatten_px > 0):
-            raise InputError(f"preparation: flatten_px must be a positive number of pixels or null, "
-                             f"got {self.flatten_px!r}")
+            raise InputError("preparation: flatten_px must be a positive number of pixels or null, "
+                             f"got {plain(self.flatten_px)}")
 
     @classmethod
     def from_dict(cls, d, where: str = "preparation") -> "Preparation":
@@ -83,7 +83,7 @@ class Preparation:
         check_keys(d, {f.name for f in dataclasses.fields(cls)}, where)
         for key in ("log", "normalise"):
             if key in d and not isinstance(d[key], bool):
-                raise InputError(f"{where}.{key} must be true or false, got {d[key]!r}")
+                raise InputError(f"{where}.{key} must be true or false, got {plain(d[key])}")
         try:
             return cls(**d)
         except InputError as exc:
@@ -119,11 +119,11 @@ class DarkExclusion:
 
     def __post_init__(self):
         if isinstance(self.below, bool) or not isinstance(self.below, (int, float)) or not all_finite(self.below):
-            raise InputError(f"below must be a finite grey level of the raw image, got {self.below!r}")
+            raise InputError(f"below must be a finite grey level of the raw image, got {plain(self.below)}")
         margin = self.margin_px
         if isinstance(margin, bool) or not isinstance(margin, int) or not 0 <= margin <= MAX_IMAGE_SIZE_PX:
             raise InputError(f"margin_px must be a whole number of pixels from 0 to {MAX_IMAGE_SIZE_PX}, "
-                             f"got {self.margin_px!r}")
+                             f"got {plain(self.margin_px)}")
 
     def mask(self, image) -> np.ndarray:
         """The excluded pixels of the raw `image` (True = excluded), shaped as the image."""

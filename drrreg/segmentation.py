@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checks import plain
 from .errors import InputError
 from .features import mask_from_outline
 
@@ -28,11 +29,11 @@ def roi_from_box(image_size_px, box) -> np.ndarray:
     w, h = image_size_px
     u0, v0, u1, v1 = (float(b) for b in box)
     if not (u1 > u0 and v1 > v0):
-        raise ValueError(f"ROI box must have u_max > u_min and v_max > v_min, got {box!r}")
+        raise ValueError(f"ROI box must have u_max > u_min and v_max > v_min, got {plain(box)}")
     v, u = np.mgrid[0:h, 0:w]
     roi = (u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)
     if not roi.any():
-        raise ValueError(f"ROI box {box!r} contains no pixel of the {w}x{h} image")
+        raise ValueError(f"ROI box {plain(box)} contains no pixel of the {w}x{h} image")
     return roi
 
 
@@ -121,7 +122,7 @@ def segment_bone(image, roi, method: str = "chan_vese", polarity: str = "dark", 
         keep = labels[v - box[0].start, u - box[1].start] if box[0].start <= v < box[0].stop and \
             box[1].start <= u < box[1].stop else 0
         if keep == 0:
-            raise ValueError(f"the seed point {tuple(seed_uv)} is not inside a segmented region")
+            raise ValueError(f"the seed point {plain(tuple(seed_uv))} is not inside a segmented region")
     else:
         keep = 1 + int(np.argmax(ndimage.sum_labels(inside, labels, range(1, count + 1))))
     mask = np.zeros(np.shape(image), dtype=bool)

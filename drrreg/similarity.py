@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from .checks import plain
 from .errors import InputError
 
 __all__ = ["local_ncc", "mutual_information"]
@@ -69,7 +70,7 @@ def local_ncc(a, b, patch_px=(15,), weights=None) -> float:
     a, b, w = _weights(a, b, weights)
     sizes = np.atleast_1d(np.asarray(patch_px, dtype=float))
     if sizes.size == 0 or not np.all(np.isfinite(sizes)) or np.any(sizes < 3):
-        raise InputError(f"patch sizes must be at least 3 px, got {patch_px!r}")
+        raise InputError(f"patch sizes must be at least 3 px, got {plain(patch_px)}")
     values = []
     for size in sizes:
         sigma = size / 4.0
@@ -100,7 +101,7 @@ def mutual_information(a, b, weights=None, bins: int = 32) -> float:
     """
     a, b, w = _weights(a, b, weights)
     if int(bins) != bins or bins < 2:
-        raise InputError(f"bins must be an integer of at least 2, got {bins!r}")
+        raise InputError(f"bins must be an integer of at least 2, got {plain(bins)}")
     keep = w > 0
     a, b, w = a[keep], b[keep], w[keep]
     if w.size == 0:

@@ -65,6 +65,7 @@ from pathlib import Path
 import numpy as np
 
 from . import objectives as obj
+from .checks import plain
 from .errors import InputError
 from .features import outline_contours
 from .io.files import append_text, lock_file, read_text, write_json, write_text
@@ -144,16 +145,17 @@ class TrackingSettings:
         for name in ("rotation_range_deg", "translation_range_mm", "xtol_deg", "xtol_mm"):
             value = getattr(self, name)
             if not _positive_number(value):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+                raise ValueError(f"{name} must be a positive number, got {plain(value)}")
         for name in ("xtol_deg", "xtol_mm"):  # as RegistrationSettings', which the narrow search is
             if not 1e-12 <= getattr(self, name) <= 10:
-                raise ValueError(f"{name} must be a number from 1e-12 to 10, got {getattr(self, name)!r}")
+                raise ValueError(f"{name} must be a number from 1e-12 to 10, got {plain(getattr(self, name))}")
         for name, low in (("downsample", 1), ("max_evals", 1), ("mask_margin_px", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be a whole number >= {low}, got {value!r}")
+                raise ValueError(f"{name} must be a whole number >= {low}, got {plain(value)}")
         if self.fallback_threshold is not None and not _positive_number(self.fallback_threshold):
-            raise ValueError(f"fallback_threshold must be a positive number or null, got {self.fallback_threshold!r}")
+            raise ValueError("fallback_threshold must be a positive number or null, "
+                             f"got {plain(self.fallback_threshold)}")
         if not isinstance(self.mask_others, bool):
             raise ValueError(f"mask_others must be true or false, got {self.mask_others!r}")
 
@@ -794,9 +796,9 @@ def smooth_poses(rows, pivots: dict, window: int = 5, degree: int = 2) -> list[d
     from scipy.spatial.transform import Rotation
 
     if isinstance(window, bool) or not isinstance(window, int) or window < 3 or window % 2 == 0:
-        raise ValueError(f"the smoothing window must be an odd number of frames >= 3, got {window!r}")
+        raise ValueError(f"the smoothing window must be an odd number of frames >= 3, got {plain(window)}")
     if isinstance(degree, bool) or not isinstance(degree, int) or not 0 <= degree < window:
-        raise ValueError(f"the smoothing degree must be a whole number from 0 to window - 1, got {degree!r}")
+        raise ValueError(f"the smoothing degree must be a whole number from 0 to window - 1, got {plain(degree)}")
     half = window // 2
     good = {}
     for row in rows:

@@ -362,7 +362,7 @@ def _checked_matrix(matrix, where: str) -> np.ndarray:
 
 def _pair(value, what: str) -> tuple[float, float]:
     if isinstance(value, (str, bytes)) or np.ndim(value) != 1 or len(value) != 2:
-        raise InputError(f"{what} must be [slope, intercept], got {value!r}")
+        raise InputError(f"{what} must be [slope, intercept], got {checks.plain(value)}")
     return checks.finite(value[0], what), checks.finite(value[1], what)
 
 
@@ -447,7 +447,7 @@ def mesh_from_volume(volume: Volume, threshold: float, max_faces: int | None = N
         raise InputError(f"{volume.name}: threshold {level:.6g}/mm must lie between 0 and the volume's maximum "
                          f"attenuation {top:.6g}/mm for a surface to exist")
     if max_faces is not None and (int(max_faces) != max_faces or max_faces < 100):
-        raise InputError(f"{volume.name}: the face count must be a whole number >= 100, got {max_faces!r}")
+        raise InputError(f"{volume.name}: the face count must be a whole number >= 100, got {checks.plain(max_faces)}")
     name = f"surface of {volume.name} at {level:.6g}/mm"
     mesh = _surface(volume.attenuation_per_mm, np.eye(4), volume, level, name)
     if max_faces is None or len(mesh.faces) <= max_faces:

@@ -834,6 +834,29 @@ def test_cifti_and_four_d_niftis_are_refused_in_words(tmp_path, capsys):
     assert not (tmp_path / "m.stl").exists()
 
 
+def test_an_nrrd_of_too_few_dimensions_gives_its_sizes_as_plain_numbers(tmp_path, capsys):
+    nrrd = pytest.importorskip("nrrd")
+    line = tmp_path / "line.nrrd"
+    nrrd.write(str(line), np.zeros(27, np.int16))
+    fails(["mesh", line, "--threshold", "200", "--out", tmp_path / "m.stl"], capsys, line, "needs 3 dimensions",
+          "has 1 (sizes [27])", absent=["np."])
+    assert not (tmp_path / "m.stl").exists()
+
+
+@pytest.mark.parametrize("check, value, fragment", [
+    ("finite", np.float64("nan"), "got nan"),
+    ("positive", np.int64(0), "got 0"),
+    ("finite_pair", np.array([1.0, np.inf]), "got [1.0, inf]"),
+    ("positive_pair", (np.int64(640), np.int64(0)), "got (640, 0)"),
+])
+def test_checks_of_numpy_values_name_them_as_plain_numbers(check, value, fragment):
+    from drrreg import checks
+
+    with pytest.raises(InputError, match=r"^x must .*") as caught:
+        getattr(checks, check)(value, "x")
+    assert str(caught.value).endswith(fragment) and "np." not in str(caught.value) and "array" not in str(caught.value)
+
+
 def test_a_volume_that_cannot_fit_in_memory_is_refused_from_its_header(tmp_path, capsys, monkeypatch):
     nibabel = pytest.importorskip("nibabel")
     import drrreg.io.volumes

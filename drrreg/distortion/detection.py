@@ -23,7 +23,7 @@ from skimage.filters import threshold_otsu
 
 from ..fluoroscope import pixel_grid
 from .models import FitReport, PolynomialDistortion, fit_distortion, min_correspondences
-from ..checks import finite_pair
+from ..checks import finite_pair, plain
 from .points import fit_similarity, transform_uv, uv_points
 
 __all__ = ["CalibrationReport", "calibrate_from_grid_image", "detect_beads", "match_grid"]
@@ -74,7 +74,8 @@ def detect_beads(image, min_diameter_px: float = 3.0, max_diameter_px: float = 2
     """
     img = _image(image).astype(np.float32)
     if not 0 < min_diameter_px <= max_diameter_px:
-        raise ValueError(f"need 0 < min_diameter_px <= max_diameter_px, got {min_diameter_px!r} and {max_diameter_px!r}")
+        raise ValueError("need 0 < min_diameter_px <= max_diameter_px, "
+                         f"got {plain(min_diameter_px)} and {plain(max_diameter_px)}")
     if polarity not in ("dark", "bright"):
         raise ValueError(f"polarity must be 'dark' or 'bright', got {polarity!r}")
     side = 2 * math.ceil(max_diameter_px) + 1
@@ -197,7 +198,7 @@ def match_grid(centroids, pitch_px_guess: float | None = None, centre_px=None) -
         raise ValueError(f"need at least {_MIN_GRID_POINTS} bead centroids to find a grid, got {len(pts)}: "
                          "check the image and the detection settings")
     if pitch_px_guess is not None and not (np.isfinite(pitch_px_guess) and pitch_px_guess > 0):
-        raise ValueError(f"pitch_px_guess must be a positive number of pixels, got {pitch_px_guess!r}")
+        raise ValueError(f"pitch_px_guess must be a positive number of pixels, got {plain(pitch_px_guess)}")
     centre = (pts.min(axis=0) + pts.max(axis=0)) / 2.0 if centre_px is None else np.array(finite_pair(centre_px, "centre_px"))
     tree = cKDTree(pts)
     a1, a2 = _lattice_vectors(pts, tree, centre, pitch_px_guess)
@@ -294,9 +295,9 @@ def calibrate_from_grid_image(image, pitch_px: float | None = None, *, min_diame
     """
     img = _image(image)
     if pitch_px is not None and not (np.isfinite(pitch_px) and pitch_px > 0):
-        raise ValueError(f"pitch_px must be a positive number of pixels, got {pitch_px!r}")
+        raise ValueError(f"pitch_px must be a positive number of pixels, got {plain(pitch_px)}")
     if int(n_central) != n_central or n_central < 4:
-        raise ValueError(f"n_central must be a whole number >= 4, got {n_central!r}")
+        raise ValueError(f"n_central must be a whole number >= 4, got {plain(n_central)}")
     needed = min_correspondences(degree)
     centroids = detect_beads(img, min_diameter_px, max_diameter_px, polarity)
     if len(centroids) < needed:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.polynomial.polynomial as npoly
 
-from ..checks import finite, finite_pair, positive_pair
+from ..checks import finite, finite_pair, plain, positive_pair
 from .points import fit_similarity, rotate_uv, transform_uv, uv_points
 
 __all__ = [
@@ -92,7 +92,7 @@ class RadialDistortion:
         set_(self, "centre_px", finite_pair(self.centre_px, "centre_px"))
         radius = finite(self.radius_px, "radius_px")
         if radius <= 0:
-            raise ValueError(f"radius_px must be a positive number of pixels, got {self.radius_px!r}")
+            raise ValueError(f"radius_px must be a positive number of pixels, got {plain(self.radius_px)}")
         set_(self, "radius_px", radius)
         for name in ("k1", "k2", "s"):
             set_(self, name, finite(getattr(self, name), name))
@@ -155,7 +155,8 @@ class RadialDistortion:
 # --- the calibrated model: bivariate polynomials ----------------------------------
 def _check_degree(degree) -> int:
     if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or not 1 <= degree <= _MAX_DEGREE:
-        raise ValueError(f"degree must be a whole number from 1 to {_MAX_DEGREE} (3 to 5 for distortion), got {degree!r}")
+        raise ValueError(f"degree must be a whole number from 1 to {_MAX_DEGREE} (3 to 5 for distortion), "
+                         f"got {plain(degree)}")
     return int(degree)
 
 

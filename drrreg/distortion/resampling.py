@@ -14,7 +14,7 @@ import functools
 import cv2
 import numpy as np
 
-from ..checks import positive_pair
+from ..checks import plain, positive_pair
 from ..fluoroscope import pixel_grid
 
 __all__ = ["distort_image", "remap_tables", "undistort_image"]
@@ -147,7 +147,7 @@ def _remap(image, model, direction: str, order: int, fill) -> np.ndarray:
     floating = np.issubdtype(img.dtype, np.floating)
     fill = (np.nan if floating else 0) if fill is None else fill
     if not floating and not np.isfinite(fill):
-        raise ValueError(f"fill must be a finite number for a {img.dtype} image, got {fill!r}")
+        raise ValueError(f"fill must be a finite number for a {img.dtype} image, got {plain(fill)}")
     h, w = img.shape
     maps, outside = remap_tables(model, (w, h), direction)
     out = cv2.remap(img, maps, None, _INTERPOLATION[order], borderMode=cv2.BORDER_REPLICATE)

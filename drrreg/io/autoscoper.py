@@ -70,6 +70,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from ..checks import plain
 from ..errors import InputError
 from ..pose import check_rigid
 from .cameras import read_autoscoper_camera
@@ -147,10 +148,10 @@ def _floats(value: str, n: int, where: str, positive: bool = False) -> tuple:
     try:
         numbers = tuple(float(x) for x in value.split())
     except ValueError:
-        raise InputError(f"{where}: expected {n} numbers separated by spaces, got {value!r}") from None
+        raise InputError(f"{where}: expected {n} numbers separated by spaces, got {plain(value)}") from None
     if len(numbers) != n or not all(math.isfinite(x) for x in numbers) or (positive and min(numbers) <= 0):
         raise InputError(f"{where}: expected {n} {'positive ' if positive else ''}numbers separated by spaces, "
-                         f"got {value!r}")
+                         f"got {plain(value)}")
     return numbers
 
 
@@ -185,7 +186,7 @@ def read_autoscoper_trial(path) -> AutoscoperTrial:
             try:
                 version = (int(parts[0]), int(parts[1]))
             except ValueError:
-                raise InputError(f"{where}: expected a version such as 1.1, got {value!r}") from None
+                raise InputError(f"{where}: expected a version such as 1.1, got {plain(value)}") from None
         elif key in _PATH_KEYS:
             if not value:
                 raise InputError(f"{where}: a path is missing")
@@ -197,7 +198,7 @@ def read_autoscoper_trial(path) -> AutoscoperTrial:
         elif key == "RenderResolution":
             w, h = _floats(value, 2, where, positive=True)
             if w != int(w) or h != int(h):
-                raise InputError(f"{where}: expected two whole numbers of pixels, got {value!r}")
+                raise InputError(f"{where}: expected two whole numbers of pixels, got {plain(value)}")
             lists[key].append((int(w), int(h)))
         elif key == "OptimizationOffsets":
             lists[key].append(_floats(value, 6, where))

@@ -106,6 +106,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..checks import plain
 from ..errors import InputError
 from ..fluoroscope import PerspectiveFluoroscope
 from ..pose import invert_rigid, nearest_rotation, rigid
@@ -226,8 +227,8 @@ def _pixel_from_dlt_pixel(origin: str, height: int) -> np.ndarray:
 
 def _length_unit(length_unit_mm) -> float:
     if not (np.isfinite(length_unit_mm) and length_unit_mm > 0):
-        raise InputError(f"length_unit_mm must be positive (mm per length unit of the file, 10 for cm), "
-                         f"got {length_unit_mm!r}")
+        raise InputError("length_unit_mm must be positive (mm per length unit of the file, 10 for cm), "
+                         f"got {plain(length_unit_mm)}")
     return float(length_unit_mm)
 
 
@@ -349,7 +350,7 @@ def read_xmalab_dlt(path, image_size_px, pixel_spacing_mm: float = 1.0, origin: 
     sizes = np.broadcast_to(sizes, (len(columns), 2)) if sizes.shape == (2,) else sizes
     if sizes.shape != (len(columns), 2):
         raise InputError(f"{path}: give one image size (width, height) or one per camera ({len(columns)}), "
-                         f"got {image_size_px!r}")
+                         f"got {plain(image_size_px)}")
     try:
         return [fluoroscope_from_dlt(c, s, pixel_spacing_mm, origin, length_unit_mm) for c, s in zip(columns, sizes)]
     except ValueError as exc:
@@ -538,9 +539,9 @@ def read_vtkcam(path, pixel_spacing_mm: float = 1.0, length_unit_mm: float = 1.0
         try:
             v = np.array([float(x) for x in v])
         except (TypeError, ValueError):
-            raise InputError(f"{p}: VTKCam {key!r} must be {n} number(s), got {values[key]!r}") from None
+            raise InputError(f"{p}: VTKCam {key!r} must be {n} number(s), got {plain(values[key])}") from None
         if v.shape != (n,) or not np.all(np.isfinite(v)):
-            raise InputError(f"{p}: VTKCam {key!r} must be {n} finite number(s), got {values[key]!r}")
+            raise InputError(f"{p}: VTKCam {key!r} must be {n} finite number(s), got {plain(values[key])}")
         return v if n > 1 else float(v[0])
 
     if numbers("version", 1) != 1.0:
@@ -589,7 +590,7 @@ def _vtkcam_values(p: Path, lines: list[str]) -> dict:
             values[key] = [float(x) for x in value.strip("[]").replace(",", " ").split()] if "[" in value \
                 else float(value.strip("\"'"))
         except ValueError:
-            raise InputError(f"{p}: line {lineno}: VTKCam {key!r}: not a number or [x, y, z]: {value!r}") from None
+            raise InputError(f"{p}: line {lineno}: VTKCam {key!r}: not a number or [x, y, z]: {plain(value)}") from None
     return values
 
 

@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import check_image_size
+from ..checks import check_image_size, plain
 from ..errors import InputError
 from ..fluoroscope import PerspectiveFluoroscope, world_from_source_looking_at
 
@@ -135,7 +135,7 @@ def _number(ds, key: str, where: str) -> float:
     except (TypeError, ValueError):
         raise InputError(f"{where}: {key} is not a number: {getattr(ds, key)!r}") from None
     if not np.isfinite(value):
-        raise InputError(f"{where}: {key} is not finite: {value!r}")
+        raise InputError(f"{where}: {key} is not finite: {plain(value)}")
     return value
 
 

@@ -93,7 +93,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import all_finite, check_keys, image_size_px
+from ..checks import all_finite, check_keys, image_size_px, plain
 from ..errors import InputError
 from ..fluoroscope import MIN_BEAM_ANGLE_DEG, close_views, fluoroscope_from_dict
 from ..mesh import load_mesh
@@ -393,7 +393,7 @@ def _camera_file(spec: dict, base: Path, where: str):
     spacing = spec.get("pixel_spacing_mm", 1.0)
     if isinstance(spacing, bool) or not isinstance(spacing, (int, float)) or not all_finite(spacing) or spacing <= 0:
         raise SceneError(f"{where}.pixel_spacing_mm: the detector's pixel spacing along u must be a positive number "
-                         f"of mm, got {spacing!r}")
+                         f"of mm, got {plain(spacing)}")
     unit = spec.get("length_unit", "mm")
     if not isinstance(unit, str) or unit not in LENGTH_UNITS_MM:
         raise SceneError(f"{where}.length_unit: the camera file's length unit must be one of "
@@ -508,7 +508,7 @@ def _roi_spec(spec: dict, where: str) -> RoiSpec:
     key = "margin_px" if "margin_px" in spec else "margin_mm"
     value = spec[key]
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
-        raise SceneError(f"{where}.{key}: must be a number of at least 0, got {value!r}")
+        raise SceneError(f"{where}.{key}: must be a number of at least 0, got {plain(value)}")
     follow = spec.get("follow", False)
     if not isinstance(follow, bool):
         raise SceneError(f"{where}.follow: must be true or false, got {follow!r}")
@@ -558,7 +558,7 @@ def load_scene(path, mesh_scale=None) -> Scene:
         raise SceneError(f"{where}: bones: every bone has \"register\": false; register at least one")
     passes = doc.get("passes", 1)
     if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
-        raise SceneError(f"{where}: passes must be a whole number of at least 1, got {passes!r}")
+        raise SceneError(f"{where}: passes must be a whole number of at least 1, got {plain(passes)}")
     settings = {k: v for k, v in doc.items() if k not in SCENE_KEYS}
     registration_options(settings, where)  # the sections' keys and forms, before any work
     scene = Scene(path, bones, views, settings, passes)
@@ -600,7 +600,7 @@ def parse_bone(spec, base: Path, where: str, pivot_spec=None, mesh_scale=None, i
         try:
             mesh = load_mesh(mesh_path, scale=scale, repair=repair)
         except (OSError, ValueError) as exc:
-            scaled = f" with mesh_scale {scale!r}" if mesh_scale is None and "mesh_scale" in spec else ""
+            scaled = f" with mesh_scale {plain(scale)}" if mesh_scale is None and "mesh_scale" in spec else ""
             raise SceneError(f"{where}: mesh{scaled}: {exc}") from None
     if spec.get("volume") is not None:
         try:
@@ -710,7 +710,7 @@ def search_half_width(value, where: str, unit: str, around: str, per_axis: bool 
         hint = "; not a min / max object" if isinstance(value, dict) else (
             "; a number, not a string" if isinstance(value, str) else "")
         raise SceneError(f"{where}: a search range is a half-width in {unit} (the search runs from -it to +it around "
-                         f"{around}): give {form}, got {value!r}{hint}")
+                         f"{around}): give {form}, got {plain(value)}{hint}")
     return value
 
 
@@ -719,15 +719,16 @@ def _check_renamed_optimizer_keys(optimizer: dict, where: str) -> None:
     evals = optimizer.get("max_evals", 1)
     if isinstance(evals, bool) or not isinstance(evals, int) or not 1 <= evals < 2 ** 32:
         raise SceneError(f"{where}.max_evals: the global search's evaluation budget must be a whole number of at "
-                         f"least 1 (below 2^32), got {evals!r}")
+                         f"least 1 (below 2^32), got {plain(evals)}")
     limit = optimizer.get("time_limit_s")
     if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool)
                                   and all_finite(limit) and limit > 0):
-        raise SceneError(f"{where}.time_limit_s: must be a positive number of seconds or null, got {limit!r}")
+        raise SceneError(f"{where}.time_limit_s: must be a positive number of seconds or null, got {plain(limit)}")
     for key in ("global", "local"):
         if not isinstance(optimizer.get(key, ""), (str, type(None))):
             raise SceneError(f"{where}.{key}: must be an nlopt algorithm name (e.g. "
-                             f"{'GN_CRS2_LM' if key == 'global' else 'LN_BOBYQA'}) or null, got {optimizer[key]!r}")
+                             f"{'GN_CRS2_LM' if key == 'global' else 'LN_BOBYQA'}) or null, "
+                             f"got {plain(optimizer[key])}")
 
 
 def registration_options(settings: dict, where: str = "scene") -> dict:
@@ -775,5 +776,5 @@ def registration_options(settings: dict, where: str = "scene") -> dict:
         for key, value in (settings.get(section) or {}).items():
             if not all_finite(value):
                 raise SceneError(f"{where}: {section}.{key}: numbers must be finite (no NaN, Infinity or values "
-                                 f"beyond float range), got {value!r}")
+                                 f"beyond float range), got {plain(value)}")
     return kwargs

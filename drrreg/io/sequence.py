@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import check_keys
+from ..checks import check_keys, plain
 from .files import read_text
 from .images import TARGET_KINDS
 from .scene import (SceneError, parse_bone, parse_views, registration_options, resolve_path, search_half_width,
@@ -237,7 +237,7 @@ def read_sequence(path) -> SequenceFile:
         value = tracking.get(key, least)
         if isinstance(value, bool) or not isinstance(value, int) or not least <= value < 2 ** 31:
             raise SceneError(f"{where}: tracking.{key}: {key} must be a whole number >= {least} (below 2^31), "
-                             f"got {value!r}")
+                             f"got {plain(value)}")
     warn_close_views({n: v.fluoroscope for n, v in views.items()}, bones[0], where)
     bone_objects = [Bone(b.name, b.model, b.pivot_mm, b.initial_world_from_mesh, frames[b.name], b.mesh_path)
                     for b in bones]

@@ -80,7 +80,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..checks import check_image_size
+from ..checks import check_image_size, plain
 from ..errors import InputError
 from ..mesh import SUPPORTED_EXTENSIONS, load_mesh
 from ..volume import Volume, mesh_from_voxel_affine
@@ -359,7 +359,7 @@ def volume_from_dict(d, base_dir, where: str) -> Volume:
     if rescale is not None:
         if (not isinstance(rescale, (list, tuple)) or len(rescale) != 2
                 or not all(_is_number(x) for x in rescale) or rescale[0] == 0):
-            raise InputError(f"{where}.rescale must be [slope, intercept] with a non-zero slope, got {rescale!r}")
+            raise InputError(f"{where}.rescale must be [slope, intercept] with a non-zero slope, got {plain(rescale)}")
         options["rescale"] = tuple(float(x) for x in rescale)
     mask = d.get("mask")
     if mask is not None:
@@ -368,7 +368,7 @@ def volume_from_dict(d, base_dir, where: str) -> Volume:
             if extra or "path" not in mask:
                 raise InputError(f"{where}.mask must be a path or {{\"path\": ..., \"label\": N}}, got {mask!r}")
             if "label" in mask and (not _is_number(mask["label"]) or int(mask["label"]) != mask["label"]):
-                raise InputError(f"{where}.mask.label must be a whole number, got {mask['label']!r}")
+                raise InputError(f"{where}.mask.label must be a whole number, got {plain(mask['label'])}")
             options["label"] = None if mask.get("label") is None else int(mask["label"])
             mask = mask["path"]
         options["mask"] = _path(mask, base_dir, f"{where}.mask")
@@ -393,13 +393,13 @@ def _number(x, what: str):
     if x is None:
         return None
     if not _is_number(x):
-        raise InputError(f"{what} must be a number, got {x!r}")
+        raise InputError(f"{what} must be a number, got {plain(x)}")
     return float(x)
 
 
 def _string(x, what: str):
     if x is not None and not isinstance(x, str):
-        raise InputError(f"{what} must be a string, got {x!r}")
+        raise InputError(f"{what} must be a string, got {plain(x)}")
     return x
 
 
@@ -407,9 +407,9 @@ def _triple(x, what: str, positive: bool = False):
     if x is None:
         return None
     if not isinstance(x, (list, tuple)) or len(x) != 3 or not all(_is_number(v) for v in x):
-        raise InputError(f"{what} must be three numbers (mm), got {x!r}")
+        raise InputError(f"{what} must be three numbers (mm), got {plain(x)}")
     if positive and min(x) <= 0:
-        raise InputError(f"{what} must be three positive numbers (mm), got {x!r}")
+        raise InputError(f"{what} must be three positive numbers (mm), got {plain(x)}")
     return tuple(float(v) for v in x)
 
 
@@ -417,13 +417,13 @@ def _flip(x, what: str):
     if x is None:
         return None
     if not isinstance(x, (list, tuple)) or len(x) != 3 or not all(v in (0, 1) for v in x):
-        raise InputError(f"{what} must be three 0 / 1 values (Autoscoper's VolumeFlip), got {x!r}")
+        raise InputError(f"{what} must be three 0 / 1 values (Autoscoper's VolumeFlip), got {plain(x)}")
     return tuple(bool(v) for v in x)
 
 
 def _path(x, base_dir: Path, what: str) -> Path:
     if not isinstance(x, (str, os.PathLike)) or not os.fspath(x):
-        raise InputError(f"{what} must be a file path (a string), got {x!r}")
+        raise InputError(f"{what} must be a file path (a string), got {plain(x)}")
     path = Path(os.fspath(x)).expanduser()
     return path if path.is_absolute() else base_dir / path
 
@@ -474,7 +474,7 @@ def _voxel_size(voxel_size_mm, where: str, why: str) -> np.ndarray:
         raise InputError(f"{where}: no spacing: {why}; give voxel_size_mm (mm along columns, rows, slices)")
     size = np.asarray(voxel_size_mm, dtype=np.float64).reshape(-1)
     if size.shape != (3,) or not np.all(np.isfinite(size)) or np.any(size <= 0):
-        raise InputError(f"{where}: voxel_size_mm must be three positive numbers (mm), got {voxel_size_mm!r}")
+        raise InputError(f"{where}: voxel_size_mm must be three positive numbers (mm), got {plain(voxel_size_mm)}")
     return size
 
 
@@ -483,7 +483,7 @@ def _origin(origin_mm, where: str) -> np.ndarray:
         return np.zeros(3)
     origin = np.asarray(origin_mm, dtype=np.float64).reshape(-1)
     if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-        raise InputError(f"{where}: origin_mm must be three finite numbers (mm), got {origin_mm!r}")
+        raise InputError(f"{where}: origin_mm must be three finite numbers (mm), got {plain(origin_mm)}")
     return origin
 
 
@@ -493,7 +493,7 @@ def _read_tiff(path: Path, voxel_size_mm, origin_mm, flip, frame: str, where: st
     size = _voxel_size(voxel_size_mm, where, "a TIFF stack carries no voxel size")
     flips = (False, False, False) if flip is None else tuple(bool(f) for f in flip)
     if len(flips) != 3:
-        raise InputError(f"{where}: flip must be three 0 / 1 values (Autoscoper's VolumeFlip), got {flip!r}")
+        raise InputError(f"{where}: flip must be three 0 / 1 values (Autoscoper's VolumeFlip), got {plain(flip)}")
     try:
         with tifffile.TiffFile(path) as tif:
             if len(tif.pages):  # sizes from the headers, before any slice is decoded
@@ -585,7 +585,7 @@ def _read_nrrd(path: Path, voxel_size_mm, origin_mm, where: str):
     values = np.asarray(values)
     if values.ndim != 3:
         raise InputError(f"{where}: a volume needs 3 dimensions, this NRRD file has {values.ndim} "
-                         f"(sizes {list(header.get('sizes', []))})")
+                         f"(sizes {plain(header.get('sizes', []))})")
     space = str(header.get("space", "")).lower()
     directions = header.get("space directions")
     if directions is not None:

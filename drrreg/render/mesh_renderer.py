@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import plain
 from ..errors import GeometryError
 from ..pose import transform_points
 from .resources import DrawingHalf, GLResources
@@ -204,7 +205,7 @@ class Renderer(DrawingHalf):
 def _attenuations(attenuation, mesh_count: int) -> np.ndarray:
     weights = np.ones(mesh_count) if attenuation is None else np.broadcast_to(np.asarray(attenuation, dtype=float), (mesh_count,))
     if not np.all(np.isfinite(weights)) or np.any(weights < 0):
-        raise ValueError(f"attenuation must be finite and non-negative, got {attenuation!r}")
+        raise ValueError(f"attenuation must be finite and non-negative, got {plain(attenuation)}")
     return weights
 
 

@@ -49,6 +49,7 @@ import scipy.ndimage
 import trimesh
 from trimesh.ray import ray_triangle
 
+from ..checks import plain
 from ..fluoroscope import OrthographicFluoroscope, PerspectiveFluoroscope
 from ..pose import check_rigid, transform_points
 
@@ -138,7 +139,7 @@ def _as_attenuation(attenuation, n: int) -> np.ndarray:
     try:
         arr = np.asarray(attenuation, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"attenuation must be numbers, got {attenuation!r}") from None
+        raise ValueError(f"attenuation must be numbers, got {plain(attenuation)}") from None
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     if arr.shape != (n,):

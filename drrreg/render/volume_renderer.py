@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import plain
 from ..errors import GeometryError, InputError
 from ..volume import Volume
 from .intensity import beer_lambert
@@ -105,7 +106,7 @@ class VolumeRenderer(DrawingHalf):
     def __init__(self, platform: str | None = None, max_framebuffer_px: int = 4096,
                  resources: GLResources | None = None, brick_voxels: int = BRICK_VOXELS):
         if int(brick_voxels) < 1:
-            raise InputError(f"brick_voxels must be a positive whole number, got {brick_voxels!r}")
+            raise InputError(f"brick_voxels must be a positive whole number, got {plain(brick_voxels)}")
         super().__init__(platform, max_framebuffer_px, resources)
         self.brick_voxels = int(brick_voxels)
 
@@ -149,7 +150,7 @@ class VolumeRenderer(DrawingHalf):
         if kind == "intensity" and polarity not in ("dark", "bright"):
             raise InputError(f"polarity must be 'dark' or 'bright', got {polarity!r}")
         if not (np.isfinite(step_voxels) and 0 < step_voxels <= 1):
-            raise InputError(f"step_voxels must be in (0, 1], got {step_voxels!r}")
+            raise InputError(f"step_voxels must be in (0, 1], got {plain(step_voxels)}")
         views, single_view = view_list(fluoroscope)
         volume_list = [volumes] if isinstance(volumes, Volume) else list(volumes)
         if not volume_list:

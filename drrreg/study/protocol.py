@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import plain
 from ..errors import InputError
 from ..fluoroscope import biplane, orthographic_views, single_plane
 from ..mesh import levels_of_detail, load_mesh, mesh_centroid
@@ -240,14 +241,14 @@ class StudySettings:
 
     def __post_init__(self):
         if int(self.image_size_px) != self.image_size_px or not 32 <= self.image_size_px <= 4096:
-            raise InputError(f"image_size_px must be a whole number of pixels in [32, 4096], "
-                             f"got {self.image_size_px!r}")
+            raise InputError("image_size_px must be a whole number of pixels in [32, 4096], "
+                             f"got {plain(self.image_size_px)}")
         if self.target_supersample is None:
             object.__setattr__(self, "target_supersample", max(1, FINE_TARGET_PX // int(self.image_size_px)))
         if not self.field_of_view_mm > 0:
-            raise InputError(f"field_of_view_mm must be positive, got {self.field_of_view_mm!r}")
+            raise InputError(f"field_of_view_mm must be positive, got {plain(self.field_of_view_mm)}")
         if int(self.target_supersample) != self.target_supersample or self.target_supersample < 1:
-            raise InputError(f"target_supersample must be a positive integer, got {self.target_supersample!r}")
+            raise InputError(f"target_supersample must be a positive integer, got {plain(self.target_supersample)}")
         missing = [r for r in RANGES if r not in self.global_max_evals]
         if missing:
             raise InputError(f"global_max_evals needs a budget for every range, missing {missing}")

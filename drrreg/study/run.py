@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..batch import run_jobs
+from ..checks import plain
 from ..io.files import lock_folder
 from ..errors import InputError
 from .protocol import DEFAULT_MESH, Case, StudySettings, StudyWorker, read_thesis_poses, run_case, study_mesh
@@ -86,9 +87,9 @@ def run_study(out, cases: list[Case], runs: int = 20, mesh_path=DEFAULT_MESH, se
         A worker process died (the finished runs are kept).
     """
     if int(runs) != runs or runs < 1:
-        raise InputError(f"runs must be a positive integer, got {runs!r}")
+        raise InputError(f"runs must be a positive integer, got {plain(runs)}")
     if int(jobs) != jobs or jobs < 1:
-        raise InputError(f"jobs must be a positive integer, got {jobs!r}")
+        raise InputError(f"jobs must be a positive integer, got {plain(jobs)}")
     settings = settings or StudySettings()
     with lock_folder(out):
         return _run_locked(Path(out), cases, runs, mesh_path, settings, jobs, platform, renderer, progress, scheduler)

@@ -44,6 +44,7 @@ import trimesh
 from scipy import ndimage, special
 from skimage.measure import marching_cubes
 
+from ..checks import plain
 from ..errors import InputError
 from ..phantoms import load_phantom
 from ..pose import rotation_from_angles, transform_points
@@ -393,7 +394,7 @@ def _check(value, name: str, lo: float, hi: float) -> float:
     except (TypeError, ValueError):
         number = math.nan
     if not lo <= number <= hi:
-        raise InputError(f"{name} must be a number from {lo:g} to {hi:g}, got {value!r}")
+        raise InputError(f"{name} must be a number from {lo:g} to {hi:g}, got {plain(value)}")
     return number
 
 
@@ -431,7 +432,7 @@ def phantom_ct(target: str = "humerus", spacing_mm: float = 0.75, seed: int = 0,
     spacing = _check(spacing_mm, "spacing_mm", 0.3, 3.0)
     thickness = _check(soft_tissue_mm, "soft_tissue_mm", 5.0, 60.0)
     if isinstance(n_ribs, bool) or int(_check(n_ribs, "n_ribs", 0, 6)) != n_ribs:
-        raise InputError(f"n_ribs must be a whole number from 0 to 6, got {n_ribs!r}")
+        raise InputError(f"n_ribs must be a whole number from 0 to 6, got {plain(n_ribs)}")
     rng = np.random.default_rng(seed)
     names = [name for name in _BONES if name == target or other_bone]
     meshes = {name: load_phantom(name) for name in names}

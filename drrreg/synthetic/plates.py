@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from ..distortion.points import rotate_uv
-from ..checks import positive_pair
+from ..checks import plain, positive_pair
 from ..fluoroscope import pixel_grid
 
 __all__ = ["bead_plate_image", "line_grid_image"]
@@ -50,7 +50,7 @@ def _plate_coordinates(uv, image_size_px, pitch_px, rotation_deg) -> np.ndarray:
 
 def _noisy(image, noise_sigma, seed) -> np.ndarray:
     if not (np.isfinite(noise_sigma) and noise_sigma >= 0):
-        raise ValueError(f"noise_sigma must be a non-negative number, got {noise_sigma!r}")
+        raise ValueError(f"noise_sigma must be a non-negative number, got {plain(noise_sigma)}")
     return (image + np.random.default_rng(seed).normal(0.0, noise_sigma, image.shape)).astype(np.float32)
 
 
@@ -90,7 +90,7 @@ def bead_plate_image(image_size_px=(1024, 1024), pitch_px: float = 40.0, bead_di
     """
     size = positive_pair(image_size_px, "image_size_px", integer=True)
     if not (0 < bead_diameter_px < pitch_px):
-        raise ValueError(f"need 0 < bead_diameter_px < pitch_px, got {bead_diameter_px!r} and {pitch_px!r}")
+        raise ValueError(f"need 0 < bead_diameter_px < pitch_px, got {plain(bead_diameter_px)} and {plain(pitch_px)}")
     radius = bead_diameter_px / (2.0 * pitch_px)  # in pitches
 
     def pattern(uv):
@@ -133,7 +133,7 @@ def line_grid_image(image_size_px=(1024, 1024), pitch_px: float = 40.0, line_wid
     """
     size = positive_pair(image_size_px, "image_size_px", integer=True)
     if not (0 < line_width_px < pitch_px):
-        raise ValueError(f"need 0 < line_width_px < pitch_px, got {line_width_px!r} and {pitch_px!r}")
+        raise ValueError(f"need 0 < line_width_px < pitch_px, got {plain(line_width_px)} and {plain(pitch_px)}")
     half_width = line_width_px / (2.0 * pitch_px)  # in pitches
 
     def pattern(uv):
