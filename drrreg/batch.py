@@ -45,20 +45,25 @@ import socket
 import sys
 import threading
 import time
+import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
 
 from .checks import plain
-from .errors import InputError
+from .errors import DrrregError, InputError
 from .io.files import lock_folder, write_json
 from .io.manifest import Job, read_manifest
 from .io.scene import changed_inputs, input_record, load_scene
+from .render.context import GLUnavailableError
 from .scene_registration import register_scene
 from .track import FLAGS, load_sequence, track
 
-__all__ = ["run_jobs", "run_job", "run_batch"]
+__all__ = ["USER_ERRORS", "JobError", "JobInputError", "run_jobs", "run_job", "run_batch"]
+
+#: The errors of a user's input or system (a bad file, no GL), which the command line prints without a traceback.
+USER_ERRORS = (DrrregError, ValueError, OSError, GLUnavailableError)
 
 logger = logging.getLogger(__name__)
 
@@ -75,8 +80,44 @@ def _worker_state(setup, setup_args: tuple):
     return states[key]
 
 
+class JobError(Exception):
+    """What a job raised, as it travels back from its worker: its type's name, its message and, for a fault
+    that is not one of `USER_ERRORS`, the formatted traceback.
+
+    The exception itself may not pickle (nlopt's hold a SWIG object), and the caller would then see only
+    "cannot pickle 'SwigPyObject' object" instead of the cause.
+    """
+
+    def __init__(self, type_name: str, message: str, traceback_text: str = ""):
+        super().__init__(type_name, message, traceback_text)
+        self.type_name, self.message, self.traceback_text = type_name, message, traceback_text
+
+    def __str__(self) -> str:
+        return f"{self.type_name}: {self.message}" if self.message else self.type_name
+
+
+class JobInputError(JobError, InputError):
+    """One of `USER_ERRORS` raised by a job: the command line prints its message as the original's."""
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def job_error(exc: Exception) -> JobError:
+    """`exc` as a `JobError`, which pickles whatever `exc` holds."""
+    kind = type(exc)
+    ours = kind.__module__.split(".")[0] in ("builtins", "drrreg")
+    name = kind.__qualname__ if ours else f"{kind.__module__}.{kind.__qualname__}"
+    if isinstance(exc, USER_ERRORS):
+        return JobInputError(name, str(exc))
+    return JobError(name, str(exc), "".join(traceback.format_exception(exc)))
+
+
 def _call(task, setup, setup_args: tuple, job):
-    return task(_worker_state(setup, setup_args), job)
+    try:
+        return task(_worker_state(setup, setup_args), job)
+    except Exception as exc:
+        raise job_error(exc) from None
 
 
 def _watch_parent(parent_pid: int) -> None:
@@ -123,7 +164,7 @@ def _inline(task, jobs, state):
         try:
             outcome = task(state, job)
         except Exception as exc:  # reported to the caller, as a worker's failure is
-            outcome = exc
+            outcome = job_error(exc)
         yield job, outcome
 
 
@@ -168,8 +209,9 @@ def run_jobs(task, jobs, setup, setup_args: tuple = (), scheduler: str = "local"
     Returns
     -------
     iterator of (job, result or exception)
-        In the order jobs finish; a failed job yields its exception and the
-        others go on (a local worker that died yields
+        In the order jobs finish; a failed job yields its exception as a
+        `JobError` (`JobInputError` for one of `USER_ERRORS`) and the others
+        go on (a local worker that died yields
         `concurrent.futures.process.BrokenProcessPool`).  Closing the iterator
         early cancels the jobs not started.
 
@@ -264,7 +306,8 @@ def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None =
     dict
         What ``batch.json`` holds: manifest, scheduler, seconds and the
         entries in manifest order, each with its status ("done", "kept" or
-        "error" with the message).
+        "error" with the error's type and message, and the traceback of an
+        error that is not one of `USER_ERRORS`).
 
     Raises
     ------
@@ -283,8 +326,10 @@ def run_batch(manifest, out_dir, scheduler: str = "local", workers: int | None =
         write_json(out / "batch.json", summary)
         for job, outcome in finished:
             if isinstance(outcome, BaseException):
-                logger.error("%s: %s", job.path, outcome)
-                outcome = {**asdict(job), "status": "error", "error": f"{type(outcome).__name__}: {outcome}"}
+                failure = outcome if isinstance(outcome, JobError) else job_error(outcome)  # a worker that died
+                error, trace = f"{failure.type_name}: {failure.message}", failure.traceback_text
+                logger.error("%s: %s%s", job.path, error, f" (traceback in {out / 'batch.json'})" if trace else "")
+                outcome = {**asdict(job), "status": "error", "error": error, **({"traceback": trace} if trace else {})}
             entries[job.path] = outcome
             summary.update(entries=list(entries.values()), seconds=time.perf_counter() - start)
             write_json(out / "batch.json", summary)

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from . import calibration, checks
-from .batch import run_batch
-from .errors import DrrregError, InputError
+from .batch import USER_ERRORS, run_batch
+from .errors import InputError
 from .evaluate import error_figure, evaluate, read_pose_table, read_results, read_truth, summarise, write_errors
 from .features import outline_contours
 from .fluoroscope import MIN_BEAM_ANGLE_DEG, biplane, close_views
@@ -1174,7 +1174,7 @@ def main(argv=None) -> int:
     package_logger.addHandler(handler)
     try:
         return args.func(args)
-    except (UsageError, DrrregError, ValueError, OSError, GLUnavailableError) as exc:
+    except (UsageError, *USER_ERRORS) as exc:
         if os.environ.get("DRRREG_DEBUG"):
             raise
         print(f"drrreg: error: {exc}", file=sys.stderr)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import drrreg
-from drrreg.batch import run_batch, run_jobs
+from drrreg.batch import JobError, run_batch, run_jobs
 from drrreg.io.files import lock_folder
 from drrreg.cli import main
 from drrreg.fluoroscope import biplane
@@ -194,7 +194,10 @@ def test_local_workers_die_when_their_parent_is_killed(tmp_path):
 def test_inline_jobs_share_one_state_and_a_failure_does_not_stop_the_others():
     outcomes = list(run_jobs(operator.truediv, [3, 0, 4], float, (12,), "inline"))  # state: float(12)
     assert [job for job, _ in outcomes] == [3, 0, 4]
-    assert outcomes[0][1] == 4.0 and isinstance(outcomes[1][1], ZeroDivisionError) and outcomes[2][1] == 3.0
+    failed = outcomes[1][1]  # as a local worker's failure travels back: its type's name, message and traceback
+    assert isinstance(failed, JobError) and str(failed) == "ZeroDivisionError: float division by zero"
+    assert failed.traceback_text.startswith("Traceback") and failed.traceback_text.endswith("division by zero\n")
+    assert outcomes[0][1] == 4.0 and outcomes[2][1] == 3.0
 
 
 def test_a_second_batch_into_a_folder_in_use_is_refused_before_any_work(manifest, tmp_path, capsys):

@@ -1046,6 +1046,22 @@ def test_a_batch_resume_registers_again_a_scene_whose_inputs_changed(ball_case, 
     assert status == "done" and "case__scene.json records no inputs to compare" in err, err
 
 
+def test_a_batch_entry_failing_in_nlopt_names_the_cause_across_the_process_boundary(ball_case, tmp_path, gl_platform,
+                                                                                     capsys):
+    doc = json.loads(ball_case.read_text())
+    doc["optimizer"]["population"] = 1  # CRS2 needs 7 for 6 DOF: nlopt raises invalid_argument, holding a SWIG object
+    write_json(ball_case, doc)
+    manifest = write_json(tmp_path / "manifest.json", ["case/scene.json"])
+    out = tmp_path / "out"
+    capsys.readouterr()
+    assert main(["batch", str(manifest), "--out", str(out), "--jobs", "1", "--quiet", "--platform", gl_platform]) == 1
+    err = capsys.readouterr().err
+    (entry,) = json.loads((out / "batch.json").read_text())["entries"]
+    assert entry["status"] == "error" and entry["error"].startswith("nlopt.nlopt.invalid_argument"), entry
+    assert "in optimize" in entry["traceback"] and "pickle" not in entry["error"] + entry["traceback"]
+    assert f"{ball_case}: nlopt.nlopt.invalid_argument" in err and "traceback in" in err and "Traceback" not in err, err
+
+
 def test_a_track_resume_refuses_rows_of_a_sequence_whose_rig_changed(tmp_path, renderer, gl_platform, capsys):
     from drrreg.track import inputs_path
 
