@@ -188,12 +188,12 @@ def test_sequence_with_one_bad_value(files, path, value):
 
 #: Each tracking key and whether an accepted value is in range (an independent statement of the documented forms).
 TRACKING_RANGES = {
-    "rotation_deg": lambda v: is_number(v) and 0 < v <= 180,
-    "translation_mm": lambda v: is_number(v) and 0 < v < math.inf,
+    "rotation_deg": lambda v: is_number(v) and 1e-6 <= v <= 180,
+    "translation_mm": lambda v: is_number(v) and 1e-6 <= v <= 1000,  # a search range beyond a metre is a mistake
     "downsample": lambda v: is_whole(v) and 1 <= v <= 4,  # the 64 px views keep at least 16 px
     "max_evals": lambda v: is_whole(v) and 1 <= v < 2 ** 31,
-    "xtol_deg": lambda v: is_number(v) and 0 < v < math.inf,
-    "xtol_mm": lambda v: is_number(v) and 0 < v < math.inf,
+    "xtol_deg": lambda v: is_number(v) and 1e-12 <= v <= 10,
+    "xtol_mm": lambda v: is_number(v) and 1e-12 <= v <= 10,
     "fallback_threshold": lambda v: v is None or is_number(v) and 0 < v < math.inf,
     "mask_others": lambda v: isinstance(v, bool),
     "mask_margin_px": lambda v: is_whole(v) and 0 <= v < 2 ** 31,

@@ -383,12 +383,12 @@ CAMERA_FORMATS = {"drrreg": (), "mayacam": ("pixel_spacing_mm", "length_unit"),
 
 def _camera_file(spec: dict, base: Path, where: str):
     """The fluoroscope of ``{"camera_file": path, "format": ..., ...}`` (see `CAMERA_FORMATS`)."""
+    path = resolve_path(base, spec["camera_file"], f"{where}.camera_file")
     fmt = spec.get("format")
     if not isinstance(fmt, str) or fmt not in CAMERA_FORMATS:
         raise SceneError(f"{where}.format: give the camera file's format, one of {', '.join(CAMERA_FORMATS)}, "
                          f"got {fmt!r}")
     check_keys(spec, {"camera_file", "format", *CAMERA_FORMATS[fmt]}, where, SceneError)
-    path = resolve_path(base, spec["camera_file"], f"{where}.camera_file")
     # without a pixel spacing SID is in pixels (as drrreg calibrate without --pixel-spacing): the same projection
     spacing = spec.get("pixel_spacing_mm", 1.0)
     if isinstance(spacing, bool) or not isinstance(spacing, (int, float)) or not all_finite(spacing) or spacing <= 0:
