@@ -107,7 +107,9 @@ def _render_views(renderer, fluoroscopes: dict, models, poses, kinds, out: Path)
     """Render every view and kind of the posed bone models, then write them all (nothing if a render fails)."""
     from .render import DRRRenderer  # GL: imported where used
 
-    meshes, mesh_poses = ([m.mesh for m in models], np.asarray(poses)) if len(models) > 1 else (models[0].mesh, poses[0])
+    if set(kinds) - {"volume_drr"}:  # a volume's DRR needs no mesh: none is made for it
+        meshes, mesh_poses = (([m.mesh for m in models], np.asarray(poses)) if len(models) > 1
+                              else (models[0].mesh, poses[0]))
     drr = DRRRenderer(renderer)
     images = {}
     for name, fluoro in fluoroscopes.items():

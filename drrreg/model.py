@@ -86,7 +86,7 @@ class BoneModel:
     name : str
     mesh_threshold_per_mm : float, optional
         Attenuation (1/mm) of the surface made from the volume when no mesh is
-        given; default: half the volume's 99th percentile (the cortex's edge).
+        given; default: `Volume.surface_level_per_mm` (the cortex's edge).
     """
 
     def __init__(self, mesh: trimesh.Trimesh | None = None, volume: Volume | None = None,
@@ -110,9 +110,7 @@ class BoneModel:
         if self._mesh is not None:
             return self._mesh
         level = self.mesh_threshold_per_mm
-        if level is None:
-            level = 0.5 * float(np.percentile(self.volume.attenuation_per_mm, 99.0))
-        return mesh_from_volume(self.volume, level)
+        return mesh_from_volume(self.volume, self.volume.surface_level_per_mm if level is None else level)
 
     @cached_property
     def inner_mesh(self) -> trimesh.Trimesh:

@@ -297,6 +297,19 @@ class Volume:
         return np.stack([corners.min(axis=0), corners.max(axis=0)])
 
     @cached_property
+    def surface_level_per_mm(self) -> float:
+        """Attenuation at the bone's edge, 1/mm: half the 99th percentile of the voxels above background.
+
+        Background is attenuation 0 (air, and what a threshold, ``bone_only`` or a mask removed): a CT
+        padded or cropped loosely around a small bone has it in most voxels, and the percentile of every
+        voxel would be 0, no surface.
+        """
+        bone = self.attenuation_per_mm[self.attenuation_per_mm > 0]
+        if not bone.size:
+            raise InputError(f"{self.name}: the volume is empty (all attenuation 0): it has no surface")
+        return 0.5 * float(np.percentile(bone, 99.0))
+
+    @cached_property
     def centroid_mm(self) -> np.ndarray:
         """Attenuation-weighted centre of the voxel centres, mm: the volume's default rotation pivot."""
         mu = self.attenuation_per_mm.astype(np.float64)

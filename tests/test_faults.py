@@ -872,6 +872,38 @@ def test_a_volume_that_cannot_fit_in_memory_is_refused_from_its_header(tmp_path,
           "needs about 0.0 GiB", "crop it", "downsample")
 
 
+def test_a_ct_of_a_bone_in_half_a_percent_of_its_voxels_renders_and_scores_from_its_own_surface(tmp_path, renderer,
+                                                                                                   gl_platform,
+                                                                                                   monkeypatch):
+    import drrreg.model
+
+    nrrd = pytest.importorskip("nrrd")
+    k, j, i = np.indices((64, 64, 64), dtype=float)
+    r = np.sqrt(((i - 32) / 8) ** 2 + ((j - 30) / 7) ** 2 + ((k - 33) / 9) ** 2)
+    hu = np.where(r <= 1.0, np.where(r > 0.75, 1500.0, 300.0), -1000.0)  # cortex around marrow, padded with air
+    assert np.mean(r <= 1.0) < 0.01
+    nrrd.write(str(tmp_path / "ct.nrrd"), hu.transpose(2, 1, 0).astype(np.int16),
+               {"space": "left-posterior-superior", "space directions": np.eye(3), "space origin": np.zeros(3)})
+    views = biplane(1000, 700, 1.0, (64, 64))
+    pose = world_from_mesh([0, 0, 0], [-32.0, -30.0, -33.0], "rotvec")  # the bone's centre at the isocentre
+    disk = cv2.circle(np.zeros((64, 64), np.uint8), (32, 32), 12, 255, -1)
+    for name in views:
+        cv2.imwrite(str(tmp_path / f"{name}_mask.png"), disk)
+    scene = write_json(tmp_path / "scene.json", {
+        "bones": [{"name": "bone", "volume": "ct.nrrd", "initial_pose": {"world_from_mesh": pose.tolist()}}],
+        "views": [{"name": name, "mask": f"{name}_mask.png", "roi": {"margin_mm": 5}, "fluoroscope": view.to_dict()}
+                  for name, view in views.items()]})
+    with monkeypatch.context() as patched:
+        patched.setattr(drrreg.model, "mesh_from_volume", lambda *a: pytest.fail("a mesh was made for a DRR"))
+        assert main(["render", str(scene), "--kind", "volume_drr", "--out", str(tmp_path / "drr"),
+                     "--platform", gl_platform]) == 0
+    assert np.load(tmp_path / "drr" / "A_volume_drr.npy").max() > 0
+    model = load_scene(scene).bones[0].model
+    assert model.mesh.volume == pytest.approx(4 / 3 * np.pi * 8 * 7 * 9, rel=0.15)  # the bone's outer surface
+    assert main(["score", str(scene), "--out", str(tmp_path / "score.json"), "--platform", gl_platform]) == 0
+    assert np.isfinite(json.loads((tmp_path / "score.json").read_text())["bones"]["bone"]["objective"])
+
+
 # --- export-tra of hand-edited or flagged track CSVs -----------------------------------------------------------------
 def track_csv(path: Path, frames, flags=None, final_newline: bool = True) -> Path:
     """A track CSV of bone "rad": frame f at a rotation of f deg about z, each frame's flag from `flags` (ok)."""
