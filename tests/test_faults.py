@@ -37,7 +37,11 @@ Covered here:
 - malformed YAML scenes (syntax, tabs, ``!!python`` tags, aliases, an alias bomb) named by line, at once;
 - settings of absurd magnitude (1e308, 1e-308) named by key; ``evaluate`` of one bone against another's truth;
 - ``import-autoscoper`` of a missing or unreadable volume, and ``--initial-tra`` in cm, by columns, of two volumes;
-- rigs whose views look along one line (``rig`` refuses them, scenes warn).
+- rigs whose views look along one line (``rig`` refuses them, scenes warn);
+- ``export-tra`` of a register result (one bone, or ``--bone`` of several) as one frame;
+- numpy values in messages as plain numbers (an NRRD's sizes, the argument checks);
+- a batch entry that fails in nlopt (its exception holds a SWIG object): its cause, not a pickling error;
+- a CT whose bone fills 0.5% of its voxels: rendered without a mesh, scored with its own surface.
 
 Elsewhere: symbolic links, FIFOs, folders, read-only folders, unique temporary
 files and two writers (tests/test_io_files.py); string / negative seeds and
