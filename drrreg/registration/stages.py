@@ -340,12 +340,15 @@ def search_pyramid(model, fluoroscopes, targets, T0, pivot, settings, renderer, 
                               "seconds": time.perf_counter() - began, "value": float(value),
                               "status": "moved by the Newton step and line search" if moved else "covariance"})
         search.history.extend(values)
-    basins = [{"objective": float(v), "origin": other.origin, "x": search.x_of(other).tolist(),
-               "rotation_from_best_deg": float(geodesic_angle_deg(pose, search.pose_of(other))),
-               "translation_from_best_mm": float(np.linalg.norm(transform_points(search.pose_of(other), pivot)
-                                                                - transform_points(pose, pivot)))}
-              for v, _, other, _ in scored]
-    basins[0]["objective"] = float(value)
+    basins = []
+    for v, _, other, _ in scored:
+        apart_deg = float(geodesic_angle_deg(pose, search.pose_of(other)))
+        apart_mm = float(np.linalg.norm(transform_points(search.pose_of(other), pivot) - transform_points(pose, pivot)))
+        # the best's last pass and polish may end beside another hypothesis: the same basin, not a rival
+        if other is h or apart_deg > AGREEMENT_DEG or apart_mm > AGREEMENT_MM:
+            basins.append({"objective": float(value) if other is h else float(v), "origin": other.origin,
+                           "x": search.x_of(other).tolist(), "rotation_from_best_deg": apart_deg,
+                           "translation_from_best_mm": apart_mm})
     rotation, translation = pose_parameters(pose, settings.convention, pivot)
     fitted = final.views(h.x)
     errors = ({} if covariance is None else
