@@ -863,6 +863,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--mesh-scale", metavar="S",
                        help="units of the mesh file: m, cm, mm or a factor to mm (overrides the scene's mesh_scale)")
 
+    def finest_option(p):  # register and score: where a fit is finished and scored
+        p.add_argument("--finest-size-px", type=_whole(16),
+                       help="longest image side of the finest level, where the fit is finished and scored "
+                            "(overrides optimizer.finest_size_px; default: for a CT, its pixels at the bone about "
+                            "a voxel, else the full images)")
+
     p = sub.add_parser("render", help="render every view of a scene file at its initial pose, or at a list of poses",
                        description="Render every view of SCENE at its initial pose and write, per view and kind, "
                                    "a PNG (8-bit silhouette, 16-bit depth/drr; scales in renders.json) and a "
@@ -897,9 +903,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlay", metavar="DIR", help="write overlay pictures into DIR")
     p.add_argument("--seed", type=_whole(0), help="random seed (overrides the scene's optimizer.seed)")
     p.add_argument("--max-evals", type=_whole(1), help="global-stage evaluation budget (overrides optimizer.max_evals)")
-    p.add_argument("--finest-size-px", type=_whole(16),
-                   help="longest image side of the finest level, where the fit is finished and scored (overrides "
-                        "optimizer.finest_size_px; default: the full images)")
+    finest_option(p)
     p.add_argument("--hypotheses", type=_whole(1),
                    help="distinct poses carried from the global search to the finest level (overrides "
                         "optimizer.hypotheses)")
@@ -922,8 +926,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene file (JSON or YAML)")
     p.add_argument("--poses", help="poses to score instead of the initial ones: a register result (JSON)")
     p.add_argument("--out", required=True, help="scores JSON file (written atomically)")
-    p.add_argument("--finest-size-px", type=_whole(16),
-                   help="longest image side to score at (overrides optimizer.finest_size_px; default: full images)")
+    finest_option(p)
     platform_option(p)
     scale_option(p)
     p.set_defaults(func=cmd_score)
